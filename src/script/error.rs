@@ -1,0 +1,245 @@
+//! Script errors as a user should see them: file, line and column, the source line with a caret,
+//! and what was expected. Errors raised inside imported modules or script functions name the
+//! file the failing line is in.
+
+use rhai::{EvalAltResult, ParseError, Position};
+use std::collections::BTreeMap;
+use std::fmt;
+
+/// A located script error, ready to print.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScriptError {
+    pub message: String,
+    /// File the error is in (the script, or an imported module's file).
+    pub file: String,
+    pub line: Option<usize>,
+    pub column: Option<usize>,
+    /// The offending source line, when known.
+    pub source_line: Option<String>,
+    /// Extra lines: call chain, expected signatures, hints.
+    pub notes: Vec<String>,
+    pub kind: ScriptErrorKind,
+}
+
+/// What ended a script, for status and exit codes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ScriptErrorKind {
+    Syntax,
+    Runtime,
+    /// Ctrl-C or an abort request.
+    Interrupted,
+    /// An engine limit (operations, call depth, sizes).
+    Limit,
+}
+
+impl fmt::Display for ScriptError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(f, "error: {}", self.message)?;
+        match (self.line, self.column) {
+            (Some(l), Some(c)) => writeln!(f, "  --> {}:{l}:{c}", self.file)?,
+            (Some(l), None) => writeln!(f, "  --> {}:{l}", self.file)?,
+            _ => writeln!(f, "  --> {}", self.file)?,
+        }
+        if let (Some(src), Some(line)) = (&self.source_line, self.line) {
+            let num = line.to_string();
+            let pad = " ".repeat(num.len());
+            writeln!(f, "{pad} |")?;
+            writeln!(f, "{num} | {src}")?;
+            if let Some(col) = self.column {
+                // Keep tabs so the caret lines up under the same characters.
+                let lead: String = src
+                    .chars()
+                    .take(col.saturating_sub(1))
+                    .map(|c| if c == '\t' { '\t' } else { ' ' })
+                    .collect();
+                writeln!(f, "{pad} | {lead}^")?;
+            }
+        }
+        for n in &self.notes {
+            writeln!(f, "  = {n}")?;
+        }
+        Ok(())
+    }
+}
+
+impl std::error::Error for ScriptError {}
+
+/// Source texts by file name, to quote the failing line.
+pub type Sources = BTreeMap<String, String>;
+
+fn line_of(sources: &Sources, file: &str, line: Option<usize>) -> Option<String> {
+    let text = sources.get(file)?;
+    let l = line?;
+    text.lines().nth(l.checked_sub(1)?).map(|s| s.to_string())
+}
+
+fn located(
+    message: String,
+    file: &str,
+    pos: Position,
+    sources: &Sources,
+    kind: ScriptErrorKind,
+) -> ScriptError {
+    let line = pos.line();
+    ScriptError {
+        message,
+        file: file.to_string(),
+        line,
+        column: pos.position(),
+        source_line: line_of(sources, file, line),
+        notes: Vec::new(),
+        kind,
+    }
+}
+
+/// A compile (syntax) error of `file`.
+pub fn from_parse(err: &ParseError, file: &str, sources: &Sources) -> ScriptError {
+    let ParseError(ty, pos) = err;
+    located(
+        format!("syntax error: {ty}"),
+        file,
+        *pos,
+        sources,
+        ScriptErrorKind::Syntax,
+    )
+}
+
+/// Turns a Rhai evaluation error into a located error. `file` is the main script; `signatures`
+/// lists registered function signatures, used to say what a mistyped call expected.
+pub fn from_eval(
+    err: &EvalAltResult,
+    file: &str,
+    sources: &Sources,
+    signatures: &[String],
+) -> ScriptError {
+    let mut notes = Vec::new();
+    let mut file = file.to_string();
+    let mut e = err;
+    // Unwrap module and function-call layers down to the real error, remembering the chain.
+    loop {
+        match e {
+            EvalAltResult::ErrorInModule(module, inner, pos) => {
+                let resolved = sources
+                    .keys()
+                    .find(|k| module_matches(k, module))
+                    .cloned()
+                    .unwrap_or_else(|| module.clone());
+                notes.push(format!(
+                    "in module `{module}` imported at {file}:{}",
+                    pos.line().unwrap_or(0)
+                ));
+                file = resolved;
+                e = inner;
+            }
+            EvalAltResult::ErrorInFunctionCall(name, source, inner, pos) => {
+                notes.push(format!(
+                    "in call to `{name}` at {file}:{}",
+                    pos.line().unwrap_or(0)
+                ));
+                if !source.is_empty() {
+                    if let Some(k) = sources.keys().find(|k| module_matches(k, source)) {
+                        file = k.clone();
+                    }
+                }
+                e = inner;
+            }
+            _ => break,
+        }
+    }
+    let pos = e.position();
+    let (message, kind) = match e {
+        EvalAltResult::ErrorParsing(ty, _) => {
+            (format!("syntax error: {ty}"), ScriptErrorKind::Syntax)
+        }
+        EvalAltResult::ErrorTerminated(..) => (
+            "interrupted (Ctrl-C): the script was stopped at the next operation".to_string(),
+            ScriptErrorKind::Interrupted,
+        ),
+        EvalAltResult::ErrorTooManyOperations(_) => (
+            "the script exceeded its operation limit (a runaway loop?); raise it with --max-ops"
+                .to_string(),
+            ScriptErrorKind::Limit,
+        ),
+        EvalAltResult::ErrorStackOverflow(_) => (
+            "call depth limit exceeded (runaway recursion?); raise it with --max-call-depth"
+                .to_string(),
+            ScriptErrorKind::Limit,
+        ),
+        EvalAltResult::ErrorDataTooLarge(what, _) => (
+            format!("{what} exceeds the engine's size limit"),
+            ScriptErrorKind::Limit,
+        ),
+        EvalAltResult::ErrorFunctionNotFound(sig, _) => {
+            let name = sig.split([' ', '(']).next().unwrap_or(sig).to_string();
+            let candidates: Vec<&String> = signatures
+                .iter()
+                .filter(|s| {
+                    s.strip_prefix(name.as_str())
+                        .is_some_and(|rest| rest.starts_with('('))
+                })
+                .collect();
+            if candidates.is_empty() {
+                (
+                    format!("unknown function `{sig}`"),
+                    ScriptErrorKind::Runtime,
+                )
+            } else {
+                for c in &candidates {
+                    notes.push(format!("expected: {c}"));
+                }
+                (
+                    format!("no `{name}` takes these argument types: `{sig}`"),
+                    ScriptErrorKind::Runtime,
+                )
+            }
+        }
+        EvalAltResult::ErrorRuntime(v, _) => (
+            v.clone()
+                .into_immutable_string()
+                .map(|s| s.to_string())
+                .unwrap_or_else(|_| v.to_string()),
+            ScriptErrorKind::Runtime,
+        ),
+        other => (strip_position(&other.to_string()), ScriptErrorKind::Runtime),
+    };
+    let mut out = located(message, &file, pos, sources, kind);
+    notes.reverse();
+    out.notes.extend(notes);
+    out
+}
+
+fn module_matches(file: &str, module: &str) -> bool {
+    let m = module.trim_end_matches(".rhai");
+    file == module || file.trim_end_matches(".rhai").ends_with(m)
+}
+
+/// Rhai's own messages end with " (line L, position C)"; we print positions ourselves.
+fn strip_position(s: &str) -> String {
+    match s.rfind(" (line ") {
+        Some(i) if s.ends_with(')') => s[..i].to_string(),
+        _ => s.to_string(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn caret_under_column() {
+        let e = ScriptError {
+            message: "boom".into(),
+            file: "a.rhai".into(),
+            line: Some(2),
+            column: Some(5),
+            source_line: Some("let x = 1;".into()),
+            notes: vec!["expected: f(x: f64)".into()],
+            kind: ScriptErrorKind::Runtime,
+        };
+        let text = e.to_string();
+        assert_eq!(
+            text,
+            "error: boom\n  --> a.rhai:2:5\n  |\n2 | let x = 1;\n  |     ^\n  = expected: f(x: f64)\n"
+        );
+    }
+}

@@ -1,0 +1,353 @@
+//! The Rhai experiment engine: builds an engine with limits, Ctrl-C handling, logging of
+//! `print`/`debug`, `import` relative to the script's folder, and every native capability; runs
+//! a script against an open [`Run`](crate::store::Run); checks scripts for syntax errors.
+//!
+//! Architecture invariant: this module is the only place that knows Rhai. Native capabilities
+//! are [`ScriptModule`]s listed in [`modules`]; adding one never touches the engine core here.
+
+pub mod args;
+mod core;
+pub mod error;
+mod modules;
+mod resolver;
+pub mod session;
+
+pub use self::core::{column_array, stream_seed, Frame, TableHandle};
+pub use error::{ScriptError, ScriptErrorKind};
+pub use modules::modules;
+pub use session::{Session, SessionRef};
+
+use crate::store::{ErrorRecord, Run, RunStatus};
+use rhai::{Dynamic, Engine, Scope};
+use std::cell::RefCell;
+use std::path::{Path, PathBuf};
+use std::rc::Rc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+/// A family of native script functions (tables, stage, sem, sweep, fit, mpc, trial, ...).
+pub trait ScriptModule {
+    /// Short name, used in docs and diagnostics.
+    fn name(&self) -> &'static str;
+    /// Registers the module's types and functions; closures may keep a weak `session`.
+    fn register(&self, engine: &mut Engine, session: &SessionRef);
+}
+
+/// Engine limits (guards against runaway scripts).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Limits {
+    /// Maximum Rhai operations for the whole run (0 = unlimited).
+    pub max_operations: u64,
+    pub max_call_depth: usize,
+    pub max_string_bytes: usize,
+    pub max_array_len: usize,
+    pub max_map_len: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            // ≈ 20–60 s of pure script work: far beyond any experiment script, whose heavy
+            // lifting happens in native functions.
+            max_operations: 2_000_000_000,
+            max_call_depth: 64,
+            max_string_bytes: 16 << 20,
+            max_array_len: 10_000_000,
+            max_map_len: 100_000,
+        }
+    }
+}
+
+/// How to run a script.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    pub limits: Limits,
+    /// `print`/`debug` go to the log only.
+    pub quiet: bool,
+    /// Show an indicatif progress bar for units of work.
+    pub progress: bool,
+    /// Set by the Ctrl-C handler; the script stops at its next operation.
+    pub interrupt: Arc<AtomicBool>,
+}
+
+impl Default for RunOptions {
+    fn default() -> Self {
+        RunOptions {
+            limits: Limits::default(),
+            quiet: true,
+            progress: false,
+            interrupt: Arc::new(AtomicBool::new(false)),
+        }
+    }
+}
+
+/// How a script run ended.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Outcome {
+    Completed,
+    Failed(ScriptError),
+    Interrupted(ScriptError),
+}
+
+impl Outcome {
+    pub fn status(&self) -> RunStatus {
+        match self {
+            Outcome::Completed => RunStatus::Completed,
+            Outcome::Failed(_) => RunStatus::Failed,
+            Outcome::Interrupted(_) => RunStatus::Interrupted,
+        }
+    }
+    pub fn error(&self) -> Option<&ScriptError> {
+        match self {
+            Outcome::Completed => None,
+            Outcome::Failed(e) | Outcome::Interrupted(e) => Some(e),
+        }
+    }
+}
+
+/// What a finished script run reports.
+#[derive(Debug)]
+pub struct RunReport {
+    pub outcome: Outcome,
+    pub run_dir: PathBuf,
+    pub run_id: String,
+    pub tables: Vec<(String, usize)>,
+    pub units_run: usize,
+    pub units_reused: usize,
+}
+
+fn apply_limits(engine: &mut Engine, limits: &Limits) {
+    engine
+        .set_max_operations(limits.max_operations)
+        .set_max_call_levels(limits.max_call_depth)
+        .set_max_string_size(limits.max_string_bytes)
+        .set_max_array_size(limits.max_array_len)
+        .set_max_map_size(limits.max_map_len)
+        .set_max_expr_depths(256, 256);
+}
+
+/// An engine with limits only (no native functions): enough to compile scripts.
+pub fn bare_engine(limits: &Limits) -> Engine {
+    let mut engine = Engine::new();
+    apply_limits(&mut engine, limits);
+    engine
+}
+
+/// The full engine of a run: limits, interrupt, logging, imports and every script module.
+pub fn build_engine(
+    session: &SessionRef,
+    options: &RunOptions,
+    sources: Rc<RefCell<error::Sources>>,
+) -> Engine {
+    let mut engine = bare_engine(&options.limits);
+    let flag = options.interrupt.clone();
+    engine.on_progress(move |_| {
+        flag.load(Ordering::Relaxed)
+            .then(|| Dynamic::from("interrupted"))
+    });
+    let quiet = options.quiet;
+    let s = Rc::downgrade(session);
+    engine.on_print(move |text| {
+        tracing::info!(target: "script", "{text}");
+        if !quiet {
+            match s.upgrade().as_ref().and_then(|s| s.try_borrow().ok()) {
+                Some(sess) => sess.println(text),
+                None => println!("{text}"),
+            }
+        }
+    });
+    engine.on_debug(move |text, source, pos| {
+        let at = match (source, pos.line()) {
+            (Some(src), Some(l)) => format!("{src}:{l}: "),
+            (None, Some(l)) => format!("line {l}: "),
+            _ => String::new(),
+        };
+        tracing::debug!(target: "script", "{at}{text}");
+        if !quiet {
+            eprintln!("[debug] {at}{text}");
+        }
+    });
+    let base = session.borrow().script_dir.clone();
+    engine.set_module_resolver(resolver::ScriptDirResolver::new(base, sources));
+    for m in modules() {
+        m.register(&mut engine, session);
+    }
+    engine
+}
+
+/// Signatures of every registered native function (for error messages and docs checks).
+pub fn signatures(engine: &Engine) -> Vec<String> {
+    engine.gen_fn_signatures(false)
+}
+
+/// Runs the script at `script_path` inside `run`. Params reach the script as the constant
+/// `params` (and through `param()`); the seed as `seed` (and `seed()`). Tables still in memory
+/// at the end — also after an error or an interrupt — are saved; rows of an unfinished unit of
+/// work are dropped first. The run's manifest gets the final status.
+pub fn execute(
+    script_path: &Path,
+    script_text: &str,
+    run: Run,
+    params: rhai::Map,
+    options: &RunOptions,
+) -> Result<RunReport, crate::store::StoreError> {
+    let file = script_path.display().to_string();
+    let script_dir = script_path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| PathBuf::from("."));
+    let sources = Rc::new(RefCell::new(error::Sources::new()));
+    sources
+        .borrow_mut()
+        .insert(file.clone(), script_text.to_string());
+    let seed = run.seed();
+    let session: SessionRef = Rc::new(RefCell::new(Session::new(
+        run,
+        params.clone(),
+        script_dir,
+        options.interrupt.clone(),
+        options.progress,
+    )));
+    let engine = build_engine(&session, options, sources.clone());
+    let sigs = signatures(&engine);
+
+    let outcome = match engine.compile(script_text) {
+        Err(e) => Outcome::Failed(error::from_parse(&e, &file, &sources.borrow())),
+        Ok(mut ast) => {
+            ast.set_source(file.as_str());
+            let mut scope = Scope::new();
+            scope.push_constant("params", params);
+            scope.push_constant("seed", seed as i64);
+            match engine.run_ast_with_scope(&mut scope, &ast) {
+                Ok(()) => Outcome::Completed,
+                Err(e) => {
+                    let err = error::from_eval(&e, &file, &sources.borrow(), &sigs);
+                    if err.kind == ScriptErrorKind::Interrupted {
+                        Outcome::Interrupted(err)
+                    } else {
+                        Outcome::Failed(err)
+                    }
+                }
+            }
+        }
+    };
+    drop(engine);
+
+    let session = Rc::try_unwrap(session)
+        .unwrap_or_else(|_| panic!("script session still shared after the engine was dropped"))
+        .into_inner();
+    let mut session = session;
+    session.rollback_unit()?;
+    let saved = session.save_dirty();
+    let units_run = session.units_run;
+    let units_reused = session.units_reused;
+    let mut run = session.into_run();
+    for (path, text) in sources.borrow().iter() {
+        if *path != file {
+            run.add_module(path, text)?;
+        }
+    }
+    // A failure to save tables turns a completed run into a failed one.
+    let outcome = match (saved, outcome) {
+        (Err(e), Outcome::Completed) => Outcome::Failed(ScriptError {
+            message: format!("saving tables failed: {e}"),
+            file: file.clone(),
+            line: None,
+            column: None,
+            source_line: None,
+            notes: vec![],
+            kind: ScriptErrorKind::Runtime,
+        }),
+        (_, o) => o,
+    };
+    let error = outcome.error().map(|e| ErrorRecord {
+        message: e.to_string(),
+        file: Some(e.file.clone()),
+        line: e.line,
+        column: e.column,
+    });
+    let run_dir = run.dir().to_path_buf();
+    let run_id = run.id().to_string();
+    let tables = run
+        .manifest()
+        .tables
+        .iter()
+        .map(|(n, r)| (n.clone(), r.rows))
+        .collect();
+    run.finish(outcome.status(), error)?;
+    Ok(RunReport {
+        outcome,
+        run_dir,
+        run_id,
+        tables,
+        units_run,
+        units_reused,
+    })
+}
+
+/// Compiles a script and every module it imports (relative to its folder) without running
+/// anything; returns every syntax error found. After an error the offending line is blanked
+/// and compilation retried, so several independent errors are reported in one pass.
+pub fn check(script_path: &Path, limits: &Limits) -> Result<Vec<ScriptError>, std::io::Error> {
+    const MAX_ERRORS_PER_FILE: usize = 20;
+    let engine = bare_engine(limits);
+    let base = script_path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| PathBuf::from("."));
+    let mut errors = Vec::new();
+    let mut queue = vec![(script_path.to_path_buf(), script_path.display().to_string())];
+    let mut seen = std::collections::BTreeSet::new();
+    let mut first = true;
+    while let Some((path, name)) = queue.pop() {
+        if !seen.insert(path.clone()) {
+            continue;
+        }
+        let text = match std::fs::read_to_string(&path) {
+            Ok(t) => t,
+            Err(e) if first => return Err(e),
+            Err(e) => {
+                errors.push(ScriptError {
+                    message: format!("cannot read imported module: {e}"),
+                    file: name.clone(),
+                    line: None,
+                    column: None,
+                    source_line: None,
+                    notes: vec![],
+                    kind: ScriptErrorKind::Syntax,
+                });
+                continue;
+            }
+        };
+        first = false;
+        let sources = error::Sources::from([(name.clone(), text.clone())]);
+        let mut lines: Vec<String> = text.lines().map(str::to_string).collect();
+        let mut last = None;
+        for _ in 0..MAX_ERRORS_PER_FILE {
+            match engine.compile(lines.join("\n")) {
+                Ok(_) => break,
+                Err(e) => {
+                    let err = error::from_parse(&e, &name, &sources);
+                    let at = (err.line, err.column);
+                    if last == Some(at) {
+                        break;
+                    }
+                    last = Some(at);
+                    let line = err.line;
+                    errors.push(err);
+                    match line {
+                        Some(l) if l >= 1 && l <= lines.len() => lines[l - 1].clear(),
+                        _ => break,
+                    }
+                }
+            }
+        }
+        for import in resolver::imports_in(&text) {
+            let p = resolver::module_file(&base, &import);
+            queue.push((p.clone(), p.display().to_string()));
+        }
+    }
+    Ok(errors)
+}

@@ -1,0 +1,101 @@
+//! `manifest.json`: what a run was (script, arguments, seed, versions, host), what happened
+//! (status, error with position, start/end) and what it produced (tables with schema and units).
+
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+
+/// Lifecycle of a run. `crashed` is never written: it is inferred by readers for a `running`
+/// run whose process is gone.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RunStatus {
+    Running,
+    Completed,
+    Failed,
+    Interrupted,
+    Crashed,
+}
+
+impl RunStatus {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            RunStatus::Running => "running",
+            RunStatus::Completed => "completed",
+            RunStatus::Failed => "failed",
+            RunStatus::Interrupted => "interrupted",
+            RunStatus::Crashed => "crashed",
+        }
+    }
+}
+
+/// A script or imported module as it was when the run started.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ScriptRecord {
+    pub path: String,
+    pub sha256: String,
+    pub text: String,
+}
+
+/// An error that ended the run, with its position when the script caused it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ErrorRecord {
+    pub message: String,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub file: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub line: Option<usize>,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub column: Option<usize>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TableColumn {
+    pub name: String,
+    pub dtype: String,
+    #[serde(skip_serializing_if = "String::is_empty", default)]
+    pub unit: String,
+}
+
+/// One table of the run: its file(s) relative to the run folder, rows, schema, units.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TableRecord {
+    pub files: Vec<String>,
+    pub rows: usize,
+    pub kind: String,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub partition_by: Option<String>,
+    pub schema: Vec<TableColumn>,
+    pub units: BTreeMap<String, String>,
+}
+
+/// One resumption of the run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ResumeRecord {
+    pub at: String,
+    pub script_sha256: String,
+    pub reused_units: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub run_id: String,
+    pub script: ScriptRecord,
+    #[serde(default)]
+    pub modules: Vec<ScriptRecord>,
+    pub arguments: Vec<String>,
+    pub params: serde_json::Map<String, serde_json::Value>,
+    pub seed: u64,
+    pub nanompc_version: String,
+    pub git_revision: Option<String>,
+    pub rustc_version: String,
+    pub host: String,
+    pub started_at: String,
+    pub ended_at: Option<String>,
+    pub status: RunStatus,
+    pub error: Option<ErrorRecord>,
+    #[serde(default)]
+    pub resumes: Vec<ResumeRecord>,
+    #[serde(default)]
+    pub units_completed: usize,
+    pub tables: BTreeMap<String, TableRecord>,
+}

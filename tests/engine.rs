@@ -1,0 +1,606 @@
+//! End-to-end tests of the engine, the run store and the CLI: scripts run through the real
+//! `nanompc` binary (or the library engine), and their tables are read back from Parquet.
+
+use nanompc::store::{self, parquet, RunStatus};
+use polars::prelude::*;
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_nanompc"))
+}
+
+fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
+    let p = dir.join(name);
+    if let Some(parent) = p.parent() {
+        fs::create_dir_all(parent).unwrap();
+    }
+    fs::write(&p, text).unwrap();
+    p
+}
+
+fn run_script(dir: &Path, script: &Path, extra: &[&str]) -> Output {
+    bin()
+        .arg("run")
+        .arg(script)
+        .arg("--out")
+        .arg(dir.join("runs"))
+        .arg("--quiet")
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn only_run(dir: &Path) -> PathBuf {
+    let runs: Vec<PathBuf> = fs::read_dir(dir.join("runs"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(runs.len(), 1, "expected one run folder, found {runs:?}");
+    runs.into_iter().next().unwrap()
+}
+
+fn manifest(run: &Path) -> serde_json::Value {
+    serde_json::from_str(&fs::read_to_string(run.join("manifest.json")).unwrap()).unwrap()
+}
+
+/// Every Parquet file under `dir` (not temporaries) opens and reads.
+fn all_parquet_files_open(dir: &Path) -> usize {
+    let mut n = 0;
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            let name = p.file_name().unwrap().to_string_lossy().into_owned();
+            if p.is_dir() {
+                stack.push(p);
+            } else if name.ends_with(".parquet") {
+                parquet::read_file(&p)
+                    .unwrap_or_else(|e| panic!("{} unreadable: {e}", p.display()));
+                n += 1;
+            }
+        }
+    }
+    n
+}
+
+#[test]
+fn syntax_error_reports_position_in_check_and_run() {
+    let d = tempfile::tempdir().unwrap();
+    let s = write(
+        d.path(),
+        "bad.rhai",
+        "let a = 1;\nlet b = (a + ;\nlet c = 2;\nlet = 5;\n",
+    );
+    let o = bin().arg("check").arg(&s).output().unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    let e = stderr(&o);
+    assert!(e.contains("bad.rhai:2:"), "{e}");
+    assert!(e.contains("2 | let b = (a + ;"), "source line quoted: {e}");
+    assert!(e.contains("bad.rhai:4:"), "second error also reported: {e}");
+    assert!(e.contains("2 syntax error(s)"), "{e}");
+
+    let o = run_script(d.path(), &s, &[]);
+    assert_eq!(o.status.code(), Some(1));
+    let e = stderr(&o);
+    assert!(e.contains("bad.rhai:2:"), "{e}");
+    let m = manifest(&only_run(d.path()));
+    assert_eq!(m["status"], "failed");
+    assert_eq!(m["error"]["line"], 2);
+
+    let ok = write(d.path(), "ok.rhai", "let x = 1;\n");
+    let o = bin().arg("check").arg(&ok).output().unwrap();
+    assert_eq!(o.status.code(), Some(0));
+}
+
+#[test]
+fn native_argument_errors_say_what_was_expected() {
+    let d = tempfile::tempdir().unwrap();
+    let s = write(
+        d.path(),
+        "range.rhai",
+        "let r = rng(\"a\");\nlet x = r.normal(0.0, -1.0);\n",
+    );
+    let o = run_script(d.path(), &s, &[]);
+    assert_eq!(o.status.code(), Some(1));
+    let e = stderr(&o);
+    assert!(
+        e.contains("normal(): argument `sd` = -1 is out of range: allowed 0 to"),
+        "{e}"
+    );
+    assert!(e.contains("range.rhai:2:"), "{e}");
+
+    let d = tempfile::tempdir().unwrap();
+    let s = write(d.path(), "types.rhai", "let t = table(3);\n");
+    let o = run_script(d.path(), &s, &[]);
+    let e = stderr(&o);
+    assert!(e.contains("no `table` takes these argument types"), "{e}");
+    assert!(e.contains("expected: table(name: string) -> Table"), "{e}");
+    assert!(e.contains("types.rhai:1:9"), "{e}");
+
+    let d = tempfile::tempdir().unwrap();
+    let s = write(
+        d.path(),
+        "row.rhai",
+        "let t = table(\"m\");\nt.append(#{x_um: 1.0});\nt.append(#{x_um: \"far\"});\n",
+    );
+    let e = stderr(&run_script(d.path(), &s, &[]));
+    assert!(
+        e.contains("table `m`, row 1: column `x_um` holds float values, got a string"),
+        "{e}"
+    );
+    assert!(e.contains("row.rhai:3:"), "{e}");
+}
+
+#[test]
+fn errors_in_imported_modules_name_the_module_file() {
+    let d = tempfile::tempdir().unwrap();
+    write(
+        d.path(),
+        "lib/helpers.rhai",
+        "fn twice(x) { x * 2 }\nfn broken() { let t = table(\"m\"); t.append(#{}); }\n",
+    );
+    let s = write(
+        d.path(),
+        "main.rhai",
+        "import \"lib/helpers\" as h;\nlet y = h::twice(21);\nprint(y);\nh::broken();\n",
+    );
+    let o = run_script(d.path(), &s, &[]);
+    assert_eq!(o.status.code(), Some(1));
+    let e = stderr(&o);
+    assert!(e.contains("lib/helpers.rhai:2:"), "{e}");
+    assert!(e.contains("a row needs at least one column"), "{e}");
+    let m = manifest(&only_run(d.path()));
+    let modules = m["modules"].as_array().unwrap();
+    assert_eq!(modules.len(), 1);
+    assert!(modules[0]["path"]
+        .as_str()
+        .unwrap()
+        .ends_with("lib/helpers.rhai"));
+    assert!(modules[0]["text"].as_str().unwrap().contains("fn twice"));
+
+    // A syntax error inside a module names the module file too, in `check` and `run`.
+    let d = tempfile::tempdir().unwrap();
+    write(d.path(), "lib/bad.rhai", "fn f( { 1 }\n");
+    let s = write(d.path(), "main.rhai", "import \"lib/bad\" as b;\n");
+    let e = stderr(&bin().arg("check").arg(&s).output().unwrap());
+    assert!(e.contains("lib/bad.rhai:1:"), "{e}");
+    let e = stderr(&run_script(d.path(), &s, &[]));
+    assert!(e.contains("lib/bad.rhai:1:"), "{e}");
+}
+
+#[test]
+fn runaway_loop_is_stopped_and_saved_tables_are_kept() {
+    let d = tempfile::tempdir().unwrap();
+    let s = write(
+        d.path(),
+        "loop.rhai",
+        "let t = table(\"before\");\nt.append(#{i: 1});\nt.save();\nloop { }\n",
+    );
+    let o = run_script(d.path(), &s, &["--max-ops", "100000"]);
+    assert_eq!(o.status.code(), Some(1));
+    let e = stderr(&o);
+    assert!(e.contains("operation limit"), "{e}");
+    assert!(e.contains("loop.rhai:4:"), "{e}");
+    let run = only_run(d.path());
+    let df = parquet::read_file(&run.join("before.parquet")).unwrap();
+    assert_eq!(df.height(), 1);
+    assert_eq!(manifest(&run)["status"], "failed");
+}
+
+#[test]
+fn set_values_are_typed() {
+    let d = tempfile::tempdir().unwrap();
+    let s = write(
+        d.path(),
+        "params.rhai",
+        r#"
+let t = table("p", ["kind_n", "kind_f", "kind_b", "kind_s", "quoted", "via_param"]);
+t.append(#{
+    kind_n: type_of(params.n), kind_f: type_of(params.f), kind_b: type_of(params.b),
+    kind_s: type_of(params.s), quoted: type_of(params.q),
+    via_param: param("f", 1.0) + param("missing", 0.5),
+});
+"#,
+    );
+    let o = run_script(
+        d.path(),
+        &s,
+        &[
+            "--set", "n=3", "--set", "f=2.5", "--set", "b=true", "--set", "s=hello", "--set",
+            "q=\"42\"",
+        ],
+    );
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let run = only_run(d.path());
+    let df = parquet::read_file(&run.join("p.parquet")).unwrap();
+    let get = |c: &str| df.column(c).unwrap().get(0).unwrap().to_string();
+    assert_eq!(get("kind_n"), "\"i64\"");
+    assert_eq!(get("kind_f"), "\"f64\"");
+    assert_eq!(get("kind_b"), "\"bool\"");
+    assert_eq!(get("kind_s"), "\"string\"");
+    assert_eq!(get("quoted"), "\"string\"");
+    assert_eq!(get("via_param"), "3.0");
+    let m = manifest(&run);
+    assert_eq!(m["params"]["n"], 3);
+    assert_eq!(m["params"]["f"], 2.5);
+    assert_eq!(m["params"]["b"], true);
+    assert_eq!(m["params"]["q"], "42");
+
+    // A param of the wrong type for its default is an error naming it.
+    let d = tempfile::tempdir().unwrap();
+    let s = write(d.path(), "p.rhai", "let n = param(\"trials\", 10);\n");
+    let e = stderr(&run_script(d.path(), &s, &["--set", "trials=many"]));
+    assert!(e.contains("parameter `trials` = many is a string"), "{e}");
+    let o = run_script(d.path(), &s, &["--set", "=3"]);
+    assert_eq!(o.status.code(), Some(2));
+}
+
+#[test]
+fn manifest_records_provenance_and_tables() {
+    let d = tempfile::tempdir().unwrap();
+    let s = write(
+        d.path(),
+        "prov.rhai",
+        "let t = table(\"trajectory\", [\"t_s\", \"x_um\"]);\nfor i in 0..3 { t.append(#{t_s: i * 0.1, x_um: i * 2.0}); }\n",
+    );
+    let o = run_script(d.path(), &s, &["--seed", "42"]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let run = only_run(d.path());
+    let name = run.file_name().unwrap().to_string_lossy().into_owned();
+    assert!(name.contains("-prov-"), "{name}");
+    assert!(name.starts_with("20"), "starts with the UTC time: {name}");
+    let m = manifest(&run);
+    assert_eq!(m["run_id"], name.as_str());
+    assert_eq!(m["seed"], 42);
+    assert_eq!(m["status"], "completed");
+    assert_eq!(m["script"]["sha256"].as_str().unwrap().len(), 64);
+    assert!(m["script"]["text"].as_str().unwrap().contains("trajectory"));
+    assert_eq!(m["nanompc_version"], env!("CARGO_PKG_VERSION"));
+    assert!(m["rustc_version"].as_str().unwrap().starts_with("rustc "));
+    assert!(!m["host"].as_str().unwrap().is_empty());
+    assert!(m["ended_at"].is_string());
+    assert!(m["arguments"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|a| a == "--seed"));
+    let t = &m["tables"]["trajectory"];
+    assert_eq!(t["rows"], 3);
+    assert_eq!(t["files"][0], "trajectory.parquet");
+    assert_eq!(t["units"]["x_um"], "µm");
+    assert_eq!(t["schema"][0]["name"], "t_s");
+    assert_eq!(t["schema"][0]["unit"], "s");
+    assert!(run.join("run.log").is_file());
+    assert!(!run.join(".lock").exists(), "lock released at the end");
+
+    // `runs` and `show` present it.
+    let o = bin()
+        .arg("runs")
+        .arg(d.path().join("runs"))
+        .output()
+        .unwrap();
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        out.contains(&name) && out.contains("completed") && out.contains("trajectory(3)"),
+        "{out}"
+    );
+    let o = bin().arg("show").arg(&run).output().unwrap();
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(out.contains("seed       42"), "{out}");
+    assert!(out.contains("x_um") && out.contains("[µm]"), "{out}");
+    assert!(out.contains("3 rows"), "{out}");
+}
+
+#[test]
+fn table_round_trip_with_key_value_metadata_and_partitions() {
+    let d = tempfile::tempdir().unwrap();
+    let s = write(
+        d.path(),
+        "rt.rhai",
+        r#"
+let t = table("steps", ["trial", "k", "t_s", "x_um", "ok", "label"]);
+for trial in 0..3 {
+    for k in 0..4 {
+        t.append(#{trial: trial, k: k, t_s: k * 1.5, x_um: trial * 10.0 + k, ok: k % 2 == 0, label: `s${k}`});
+    }
+}
+t.partition_by("trial");
+t.save();
+let back = load_table("steps");
+if back.len() != 12 { throw "partitioned table did not read back whole"; }
+let m = table("m");
+m.append(#{ value_um: 1.25 });
+m.save();
+let f = load_table("m");
+if f.column("value_um")[0] != 1.25 { throw "value changed in the round trip"; }
+"#,
+    );
+    let o = run_script(d.path(), &s, &[]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let run = only_run(d.path());
+    let part = run.join("steps/trial=1/part-0.parquet");
+    assert!(part.is_file());
+    let md = parquet::read_metadata(&part).unwrap();
+    let m = manifest(&run);
+    assert_eq!(md["nanompc.run_id"], m["run_id"].as_str().unwrap());
+    assert_eq!(md["nanompc.table"], "steps");
+    assert_eq!(md["nanompc.schema_version"], "1");
+    let units: serde_json::Value = serde_json::from_str(&md["nanompc.units"]).unwrap();
+    assert_eq!(units["t_s"], "s");
+    assert_eq!(units["x_um"], "µm");
+    // Hive scan restores the partition column.
+    let all = parquet::read_table(&run.join("steps"))
+        .unwrap()
+        .sort(["trial", "k"], Default::default())
+        .unwrap();
+    assert_eq!(all.height(), 12);
+    let x: Vec<f64> = all
+        .column("x_um")
+        .unwrap()
+        .f64()
+        .unwrap()
+        .into_no_null_iter()
+        .collect();
+    assert_eq!(x[4..8], [10.0, 11.0, 12.0, 13.0]);
+    let trial = all.column("trial").unwrap().cast(&DataType::Int64).unwrap();
+    assert_eq!(trial.i64().unwrap().get(11), Some(2));
+    let label = all.column("label").unwrap();
+    assert_eq!(label.get(1).unwrap().to_string(), "\"s1\"");
+    assert_eq!(m["tables"]["steps"]["partition_by"], "trial");
+    assert_eq!(m["tables"]["steps"]["files"].as_array().unwrap().len(), 3);
+}
+
+/// A script of many units of work with seeded random rows; slow enough to be killed midway.
+const UNITS_SCRIPT: &str = r#"
+let n = param("units", 40);
+units_expected(n);
+let t = table("samples", ["unit", "j", "value_um"]);
+let total = 0.0;
+for i in 0..n {
+    let s = unit(`sample/${i}`, || {
+        let r = rng(`sample/${i}`);
+        let acc = 0.0;
+        for j in 0..5 {
+            let v = r.normal(0.0, 1.0);
+            t.append(#{unit: i, j: j, value_um: v});
+            acc += v;
+        }
+        let spin = 0;
+        for w in 0..param("spin", 0) { spin += 1; }
+        acc
+    });
+    total += s;
+}
+let summary = table("summary");
+summary.append(#{ total_um: total, units: n });
+"#;
+
+fn frame(run: &Path, name: &str) -> DataFrame {
+    parquet::read_file(&run.join(format!("{name}.parquet"))).unwrap()
+}
+
+fn wait_for_units(run_root: &Path, n: usize, child: &mut std::process::Child) -> PathBuf {
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        assert!(Instant::now() < deadline, "the run never reached {n} units");
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!("the run ended early: {status}");
+        }
+        if let Some(Ok(e)) = fs::read_dir(run_root).ok().and_then(|mut r| r.next()) {
+            let units = e.path().join("units");
+            let done = fs::read_dir(&units)
+                .map(|r| {
+                    r.filter(|u| u.as_ref().unwrap().path().join("unit.json").is_file())
+                        .count()
+                })
+                .unwrap_or(0);
+            if done >= n {
+                return e.path();
+            }
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[test]
+fn kill_9_then_resume_gives_the_tables_of_an_uninterrupted_run() {
+    let d = tempfile::tempdir().unwrap();
+    let s = write(d.path(), "units.rhai", UNITS_SCRIPT);
+    // Reference: uninterrupted.
+    let ref_dir = d.path().join("ref");
+    let o = bin()
+        .args(["run", s.to_str().unwrap(), "--quiet", "--seed", "5"])
+        .args(["--set", "spin=20000", "--out"])
+        .arg(&ref_dir)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let reference = fs::read_dir(&ref_dir)
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+
+    // Interrupted by SIGKILL after some units.
+    let kill_dir = d.path().join("killed");
+    let mut child = bin()
+        .args(["run", s.to_str().unwrap(), "--quiet", "--seed", "5"])
+        .args(["--set", "spin=20000", "--out"])
+        .arg(&kill_dir)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let run = wait_for_units(&kill_dir, 8, &mut child);
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    assert!(all_parquet_files_open(&run) >= 8);
+    let listed = store::list_runs(&kill_dir).unwrap();
+    assert_eq!(listed[0].status, RunStatus::Crashed);
+    let o = bin().arg("runs").arg(&kill_dir).output().unwrap();
+    assert!(String::from_utf8_lossy(&o.stdout).contains("crashed"));
+
+    // Resume: same seed and params from the manifest, completed units reused.
+    let o = bin()
+        .args(["run", s.to_str().unwrap(), "--quiet", "--resume"])
+        .arg(&run)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let m = manifest(&run);
+    assert_eq!(m["status"], "completed");
+    let reused = m["resumes"][0]["reused_units"].as_u64().unwrap();
+    assert!(reused >= 8 && reused < 40, "reused {reused}");
+    assert_eq!(frame(&run, "samples"), frame(&reference, "samples"));
+    assert_eq!(frame(&run, "summary"), frame(&reference, "summary"));
+    assert_eq!(frame(&run, "samples").height(), 200);
+
+    // A completed run cannot be resumed.
+    let o = bin()
+        .args(["run", s.to_str().unwrap(), "--quiet", "--resume"])
+        .arg(&run)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("already completed"));
+}
+
+#[test]
+fn sigint_marks_the_run_interrupted_and_keeps_tables() {
+    let d = tempfile::tempdir().unwrap();
+    let s = write(d.path(), "units.rhai", UNITS_SCRIPT);
+    let out = d.path().join("runs");
+    let mut child = bin()
+        .args(["run", s.to_str().unwrap(), "--quiet", "--seed", "9"])
+        .args(["--set", "spin=20000", "--set", "units=100000", "--out"])
+        .arg(&out)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let run = wait_for_units(&out, 5, &mut child);
+    let status = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let o = child.wait_with_output().unwrap();
+    assert_eq!(o.status.code(), Some(130), "{}", stderr(&o));
+    assert!(stderr(&o).contains("interrupted"), "{}", stderr(&o));
+    let m = manifest(&run);
+    assert_eq!(m["status"], "interrupted");
+    // Tables hold exactly the completed units' rows (5 per unit), saved under final names.
+    let samples = frame(&run, "samples");
+    let units = m["units_completed"].as_u64().unwrap() as usize;
+    assert!(units >= 5);
+    assert_eq!(samples.height(), units * 5);
+    assert!(all_parquet_files_open(&run) >= 1);
+    assert!(!run.join(".lock").exists());
+    // ... and the interrupted run can be resumed.
+    assert_eq!(
+        store::list_runs(&out).unwrap()[0].status,
+        RunStatus::Interrupted
+    );
+}
+
+#[test]
+fn units_are_not_nested_and_keys_are_unique() {
+    let d = tempfile::tempdir().unwrap();
+    let s = write(
+        d.path(),
+        "dup.rhai",
+        "unit(\"a\", || 1);\nunit(\"a\", || 2);\n",
+    );
+    let e = stderr(&run_script(d.path(), &s, &[]));
+    assert!(
+        e.contains("unit of work `a`: this key was already used"),
+        "{e}"
+    );
+    assert!(e.contains("dup.rhai:2:"), "{e}");
+    let d = tempfile::tempdir().unwrap();
+    let s = write(
+        d.path(),
+        "nest.rhai",
+        "unit(\"a\", || { unit(\"b\", || 2) });\n",
+    );
+    let e = stderr(&run_script(d.path(), &s, &[]));
+    assert!(e.contains("units of work cannot be nested"), "{e}");
+}
+
+#[test]
+fn same_seed_same_tables() {
+    let d = tempfile::tempdir().unwrap();
+    let s = write(d.path(), "units.rhai", UNITS_SCRIPT);
+    let mut frames = Vec::new();
+    for (i, seed) in ["3", "3", "4"].iter().enumerate() {
+        let out = d.path().join(format!("r{i}"));
+        let o = bin()
+            .args([
+                "run",
+                s.to_str().unwrap(),
+                "--quiet",
+                "--seed",
+                seed,
+                "--set",
+                "units=6",
+                "--out",
+            ])
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+        let run = fs::read_dir(&out).unwrap().next().unwrap().unwrap().path();
+        frames.push(frame(&run, "samples"));
+    }
+    assert_eq!(frames[0], frames[1]);
+    assert_ne!(frames[0], frames[2]);
+}
+
+#[test]
+fn help_has_examples_and_usage_errors_exit_2() {
+    for sub in ["run", "check", "runs", "show"] {
+        let o = bin().args([sub, "--help"]).output().unwrap();
+        assert_eq!(o.status.code(), Some(0));
+        let out = String::from_utf8_lossy(&o.stdout);
+        assert!(out.contains("Example"), "{sub} --help: {out}");
+    }
+    let o = bin().args(["run"]).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    let o = bin()
+        .args(["run", "/no/such/script.rhai"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    let o = bin().args(["frobnicate"]).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+}
+
+#[test]
+fn example_scripts_run() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let d = tempfile::tempdir().unwrap();
+    let o = run_script(d.path(), &root.join("scripts/example.rhai"), &[]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let run = only_run(d.path());
+    let fits = frame(&run, "fits");
+    assert_eq!(fits.height(), 4);
+    let v: Vec<f64> = fits
+        .column("velocity_um_s")
+        .unwrap()
+        .f64()
+        .unwrap()
+        .into_no_null_iter()
+        .collect();
+    // 20 samples over 9.5 s with 0.05 µm noise: slope error well below 0.05 µm/s.
+    for (p, v) in v.iter().enumerate() {
+        assert!((v - (1.0 + p as f64)).abs() < 0.05, "point {p}: {v}");
+    }
+}
