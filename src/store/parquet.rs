@@ -102,25 +102,27 @@ pub fn is_temporary(name: &str) -> bool {
     name.starts_with('.') && name.ends_with(".tmp")
 }
 
+fn parquet_err(path: &Path) -> impl Fn(PolarsError) -> StoreError + '_ {
+    move |source| StoreError::Parquet {
+        path: path.display().to_string(),
+        source,
+    }
+}
+
+fn reader(path: &Path) -> Result<ParquetReader<File>, StoreError> {
+    let file = File::open(path).map_err(|e| StoreError::io(path, e))?;
+    Ok(ParquetReader::new(file))
+}
+
 /// Reads one Parquet file into a frame.
 pub fn read_file(path: &Path) -> Result<DataFrame, StoreError> {
-    let file = File::open(path).map_err(|e| StoreError::io(path, e))?;
-    ParquetReader::new(file)
-        .finish()
-        .map_err(|e| StoreError::Parquet {
-            path: path.display().to_string(),
-            source: e,
-        })
+    reader(path)?.finish().map_err(parquet_err(path))
 }
 
 /// The key-value metadata of one Parquet file.
 pub fn read_metadata(path: &Path) -> Result<BTreeMap<String, String>, StoreError> {
-    let file = File::open(path).map_err(|e| StoreError::io(path, e))?;
-    let mut reader = ParquetReader::new(file);
-    let md = reader.get_metadata().map_err(|e| StoreError::Parquet {
-        path: path.display().to_string(),
-        source: e,
-    })?;
+    let mut reader = reader(path)?;
+    let md = reader.get_metadata().map_err(parquet_err(path))?;
     Ok(md
         .key_value_metadata()
         .iter()
@@ -131,22 +133,13 @@ pub fn read_metadata(path: &Path) -> Result<BTreeMap<String, String>, StoreError
 
 /// Number of rows of one Parquet file (from its footer, without reading data).
 pub fn count_rows(path: &Path) -> Result<usize, StoreError> {
-    let file = File::open(path).map_err(|e| StoreError::io(path, e))?;
-    ParquetReader::new(file)
-        .num_rows()
-        .map_err(|e| StoreError::Parquet {
-            path: path.display().to_string(),
-            source: e,
-        })
+    reader(path)?.num_rows().map_err(parquet_err(path))
 }
 
 /// Lazily scans a table: a single `.parquet` file, or a hive-partitioned folder whose
 /// partition columns (`trial=3`) are restored from the paths.
 pub fn scan(path: &Path) -> Result<LazyFrame, StoreError> {
-    let wrap = |e| StoreError::Parquet {
-        path: path.display().to_string(),
-        source: e,
-    };
+    let wrap = parquet_err(path);
     if path.is_dir() {
         let glob = format!("{}/**/*.parquet", path.display());
         let args = ScanArgsParquet {
@@ -167,10 +160,7 @@ pub fn scan(path: &Path) -> Result<LazyFrame, StoreError> {
 /// Reads a table (file or partitioned folder) whole.
 pub fn read_table(path: &Path) -> Result<DataFrame, StoreError> {
     if path.is_dir() {
-        scan(path)?.collect().map_err(|e| StoreError::Parquet {
-            path: path.display().to_string(),
-            source: e,
-        })
+        scan(path)?.collect().map_err(parquet_err(path))
     } else {
         read_file(path)
     }
