@@ -229,16 +229,6 @@ pub fn from_json_exact(j: &serde_json::Value) -> Dynamic {
     }
 }
 
-/// Registers a native function with parameter names and types (the last entry is the return
-/// type), so that error messages and docs show `table(name: string) -> Table`.
-macro_rules! reg {
-    ($engine:expr, $name:expr, [$($info:expr),* $(,)?], $f:expr $(,)?) => {
-        rhai::FuncRegistration::new($name)
-            .with_params_info([$($info),*])
-            .register_into_engine($engine, $f)
-    };
-}
-
 pub struct CoreModule;
 
 impl ScriptModule for CoreModule {

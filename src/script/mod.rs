@@ -5,6 +5,16 @@
 //! Architecture invariant: this module is the only place that knows Rhai. Native capabilities
 //! are [`ScriptModule`]s listed in [`modules`]; adding one never touches the engine core here.
 
+/// Registers a native function with parameter names and types (the last entry is the return
+/// type), so that error messages and docs show `table(name: string) -> Table`.
+macro_rules! reg {
+    ($engine:expr, $name:expr, [$($info:expr),* $(,)?], $f:expr $(,)?) => {
+        rhai::FuncRegistration::new($name)
+            .with_params_info([$($info),*])
+            .register_into_engine($engine, $f)
+    };
+}
+
 pub mod args;
 mod core;
 pub mod error;
