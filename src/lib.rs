@@ -1,4 +1,6 @@
 //! nanompc: MPC with obstacle avoidance for stick-slip actuated AFM probes inside a SEM.
 
 pub mod axis;
+pub mod characterize;
 pub mod plant;
+pub mod velocity_map;
