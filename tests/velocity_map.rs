@@ -5,11 +5,33 @@ use nanompc::axis::{Axis, Direction, VelocityModel};
 use nanompc::characterize::{run_sweep, SweepOrder, SweepPlan, TruthProbe};
 use nanompc::plant::{Drive, PlantError, Stage};
 use nanompc::velocity_map::{
-    fit_sweep, sha256_file, Domain, FitSettings, MapError, MapFile, MapFileError, MapSet,
-    OperatingRule, Provenance, SweepRow, VelocityMap, INVERSE_SCAN_POINTS,
+    fit_sweep, sha256_file, Domain, FitSettings, MapFile, MapFileError, MapSet, OperatingRule,
+    Provenance, SweepRow, VelocityMap,
 };
 use proptest::prelude::*;
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
 use std::ops::ControlFlow;
+
+/// Counts allocations per thread, to check that map evaluation is allocation free.
+struct CountingAlloc;
+
+thread_local! {
+    static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
+}
+
+unsafe impl GlobalAlloc for CountingAlloc {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.with(|c| c.set(c.get() + 1));
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: CountingAlloc = CountingAlloc;
 
 /// Issue 5 acceptance: RMS error at held-out grid points ≤ 3 % of the velocity range with
 /// true-position measurement.
@@ -211,6 +233,26 @@ fn map_file_round_trip_and_errors() {
     assert!(e.contains("`format` is \"other\""), "{e}");
 }
 
+#[test]
+fn map_evaluation_does_not_allocate() {
+    let rows = sweep_rows(5);
+    let maps = fit_sweep(&rows, &FitSettings::fixed(3, 3)).unwrap().maps;
+    let before = ALLOCATIONS.with(Cell::get);
+    let mut acc = 0.0;
+    for k in 0..1000 {
+        let a = 30.0 + 0.07 * k as f64;
+        let f = 0.5 + 0.021 * k as f64;
+        for axis in Axis::PLANE {
+            for d in Direction::BOTH {
+                let s = maps.sample(axis, d, a, f);
+                acc += s.velocity_um_s + s.d_da_um_s_per_v + s.d_df_um_s_per_hz;
+            }
+        }
+    }
+    assert_eq!(ALLOCATIONS.with(Cell::get), before);
+    assert!(acc.is_finite());
+}
+
 /// Exact data of the truth on the paper grid, fitted with the truth's own degree (1, 2).
 fn exact_map(axis: Axis, d: Direction) -> VelocityMap {
     let mut rows = Vec::new();
@@ -307,24 +349,19 @@ proptest! {
         a in 35.0f64..=90.0,
         f in 1.0f64..=20.0,
     ) {
-        let m = random_map(&c, 3, 3);
-        let v = m.velocity_um_s(a, f);
-        prop_assume!(v >= 0.0);
-        match m.amplitude_for_speed(v, f, (35.0, 90.0)) {
-            Ok(a2) => {
-                prop_assert!(a2 <= a + INVERSE_INPUT_TOL, "lowest amplitude rule: {} > {}", a2, a);
-                prop_assert!((m.velocity_um_s(a2, f) - v).abs() <= INVERSE_SPEED_TOL_UM_S * v.max(1.0));
-            }
-            Err(MapError::Unreachable { reachable_max_um_s, .. }) => {
-                // Documented limitation: a root pair narrower than one scan cell (a tangency)
-                // is missed. Then v exceeds the scanned maximum by at most ½·max|∂²F/∂u²|·Δu²
-                // with Δu = 2/(N − 1) and |∂²F/∂u²| ≤ 6·Σ|c|.
-                let du = 2.0 / (INVERSE_SCAN_POINTS - 1) as f64;
-                let bound = 0.5 * 6.0 * c.iter().map(|x| x.abs()).sum::<f64>() * du * du;
-                prop_assert!(v - reachable_max_um_s <= bound, "missed root by {}", v - reachable_max_um_s);
-            }
-            Err(e) => prop_assert!(false, "{}", e),
-        }
+        // The direction whose sign matches F(a, f), so that the speed sign·F is ≥ 0.
+        let fwd = random_map(&c, 3, 3);
+        let d = Direction::from_sign(fwd.velocity_um_s(a, f));
+        let m = VelocityMap::new(Axis::X, d, &fwd.coefficients(), *fwd.domain(), 35.0).unwrap();
+        let v = d.sign() * m.velocity_um_s(a, f);
+        // The inverse splits the line at its stationary points, so the lowest root is found
+        // even for non-monotone maps.
+        let a2 = m.amplitude_for_speed(v, f, (35.0, 90.0)).unwrap();
+        prop_assert!(a2 <= a + INVERSE_INPUT_TOL, "lowest amplitude rule: {} > {}", a2, a);
+        prop_assert!((d.sign() * m.velocity_um_s(a2, f) - v).abs() <= INVERSE_SPEED_TOL_UM_S * v.max(1.0));
+        let f2 = m.frequency_for_speed(v, a, (1.0, 20.0)).unwrap();
+        prop_assert!(f2 <= f + INVERSE_INPUT_TOL, "lowest frequency rule: {} > {}", f2, f);
+        prop_assert!((d.sign() * m.velocity_um_s(a, f2) - v).abs() <= INVERSE_SPEED_TOL_UM_S * v.max(1.0));
     }
 
     #[test]

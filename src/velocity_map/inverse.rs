@@ -2,19 +2,24 @@
 //! variable fixed, and a chosen operating point (a, f) for a desired speed. Speeds are magnitudes
 //! ≥ 0 in the map's direction: the solver looks for sign·F(a, f) = speed.
 //!
-//! Method: the admissible interval (bounds ∩ fitted domain, above the dead zone) is scanned at
-//! [`INVERSE_SCAN_POINTS`] points; the first sign change of sign·F − speed (from the low end) is
-//! refined by bisection. Hence the result is the lowest amplitude (or frequency) reaching the
-//! speed, up to the scan resolution for non-monotone maps.
+//! Method: along a line of constant frequency (or amplitude) the map is a polynomial of degree
+//! ≤ 3 in the scaled variable. Its stationary points split the admissible interval (bounds ∩
+//! fitted domain, above the dead zone) into monotone pieces; the first piece whose ends bracket
+//! the speed is bisected. Hence the result is exactly the lowest amplitude (or frequency)
+//! reaching the speed, and the reachable range reported on failure is exact.
+//! [`OperatingRule::LowestFrequency`] scans the frequency range at [`INVERSE_SCAN_POINTS`] points
+//! and bisects the feasibility boundary.
 
 use super::error::MapError;
-use super::poly::{Domain, VelocityMap};
+use super::poly::{Domain, Line, VelocityMap};
 use serde::{Deserialize, Serialize};
 
-/// Number of points of the bracketing scan of an inverse (resolution 1/(N − 1) of the interval).
+/// Points of the frequency scan of [`OperatingRule::LowestFrequency`] (resolution 1/(N − 1) of
+/// the frequency range: a feasible frequency interval narrower than that can be missed).
 pub const INVERSE_SCAN_POINTS: usize = 65;
-/// Bisection steps after bracketing: 2^-60 of a cell, below f64 resolution of the variable.
-const BISECTION_STEPS: usize = 60;
+/// Bisection steps after bracketing: 2^-80 of the interval is below f64 resolution, and the loop
+/// stops earlier once the midpoint no longer moves.
+const BISECTION_STEPS: usize = 80;
 
 /// How [`VelocityMap::operating_point`] picks (a, f) for a desired speed.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -59,7 +64,8 @@ impl VelocityMap {
             return Ok(lo);
         }
         let (lo, hi) = self.usable(Var::Amplitude, lo, hi)?;
-        self.solve(speed_um_s, lo, hi, |a| self.velocity_um_s(a, frequency_hz))
+        let line = self.line_in_amplitude(frequency_hz);
+        self.solve(speed_um_s, lo, hi, line)
             .map_err(|(min, max)| MapError::Unreachable {
                 axis: self.axis(),
                 direction: self.direction(),
@@ -83,7 +89,8 @@ impl VelocityMap {
         check_speed(speed_um_s)?;
         check_input("amplitude_v", amplitude_v)?;
         let (lo, hi) = self.usable(Var::Frequency, frequency_bounds_hz.0, frequency_bounds_hz.1)?;
-        self.solve(speed_um_s, lo, hi, |f| self.velocity_um_s(amplitude_v, f))
+        let line = self.line_in_frequency(amplitude_v);
+        self.solve(speed_um_s, lo, hi, line)
             .map_err(|(min, max)| MapError::Unreachable {
                 axis: self.axis(),
                 direction: self.direction(),
@@ -240,41 +247,52 @@ impl VelocityMap {
         Ok((ulo, uhi))
     }
 
-    /// Lowest x in [lo, hi] with sign·v(x) = speed; Err((min, max)) of sign·v over the scan.
+    /// Lowest x in [lo, hi] (raw units) with sign·F = speed along `line` (None: F ≡ 0 on the
+    /// line); Err((min, max)) of sign·F over [lo, hi] otherwise.
     fn solve(
         &self,
         speed_um_s: f64,
         lo: f64,
         hi: f64,
-        v: impl Fn(f64) -> f64,
+        line: Option<Line>,
     ) -> Result<f64, (f64, f64)> {
-        let sign = self.direction().sign();
-        let g = |x: f64| sign * v(x) - speed_um_s;
-        let n = if hi > lo { INVERSE_SCAN_POINTS } else { 1 };
-        let at = |k: usize| {
-            if k + 1 == n {
-                hi
+        let Some(line) = line else {
+            return if speed_um_s == 0.0 {
+                Ok(lo)
             } else {
-                lo + (hi - lo) * k as f64 / (n - 1) as f64
-            }
+                Err((0.0, 0.0))
+            };
         };
-        let (mut min, mut max) = (f64::INFINITY, f64::NEG_INFINITY);
-        let mut prev: Option<(f64, f64)> = None;
-        for k in 0..n {
-            let x = at(k);
-            let gx = g(x);
-            min = min.min(gx + speed_um_s);
-            max = max.max(gx + speed_um_s);
-            if gx == 0.0 {
-                return Ok(x);
+        let sign = self.direction().sign();
+        let g = |t: f64| sign * line.eval(t) - speed_um_s;
+        let (tlo, thi) = (line.scale.apply(lo), line.scale.apply(hi));
+        let to_raw = |t: f64| (line.scale.mid + t / line.scale.k).clamp(lo, hi);
+        // Breakpoints: the ends and the interior stationary points; g is monotone between them.
+        let mut knots = vec![tlo];
+        knots.extend(line.stationary_points(tlo, thi));
+        knots.push(thi);
+        let values: Vec<f64> = knots.iter().map(|&t| g(t)).collect();
+        for k in 0..knots.len() {
+            if values[k] == 0.0 {
+                return Ok(if k == 0 {
+                    lo
+                } else if k + 1 == knots.len() {
+                    hi
+                } else {
+                    to_raw(knots[k])
+                });
             }
-            if let Some((xp, gp)) = prev {
-                if (gp < 0.0) != (gx < 0.0) {
-                    return Ok(bisect(&g, xp, gp, x));
-                }
+            if k + 1 < knots.len() && (values[k] < 0.0) != (values[k + 1] < 0.0) {
+                let t = bisect(&g, knots[k], values[k], knots[k + 1]);
+                return Ok(to_raw(t));
             }
-            prev = Some((x, gx));
         }
+        let min = values
+            .iter()
+            .fold(f64::INFINITY, |m, v| m.min(v + speed_um_s));
+        let max = values
+            .iter()
+            .fold(f64::NEG_INFINITY, |m, v| m.max(v + speed_um_s));
         Err((min, max))
     }
 }

@@ -286,6 +286,48 @@ impl VelocityMap {
         (p, dpu, dpw)
     }
 
+    /// The restriction of the polynomial to a line of constant frequency (clamped to the
+    /// domain), as coefficients of u^i; None when F ≡ 0 on that line (f ≤ 0).
+    pub(crate) fn line_in_amplitude(&self, frequency_hz: f64) -> Option<Line> {
+        if frequency_hz <= 0.0 {
+            return None;
+        }
+        let fc = frequency_hz.clamp(self.domain.frequency_min_hz, self.domain.frequency_max_hz);
+        let w = self.scale_f.apply(fc);
+        let mut p = [0.0; N];
+        for (i, pi) in p.iter_mut().enumerate().take(self.deg_a + 1) {
+            *pi = (0..=self.deg_f)
+                .rev()
+                .fold(0.0, |g, j| g * w + self.coefficients[i][j]);
+        }
+        Some(Line {
+            p,
+            deg: self.deg_a,
+            scale: self.scale_a,
+        })
+    }
+
+    /// The restriction to a line of constant amplitude (clamped to the domain), as
+    /// coefficients of w^j; None when F ≡ 0 on that line (a in the dead zone).
+    pub(crate) fn line_in_frequency(&self, amplitude_v: f64) -> Option<Line> {
+        if amplitude_v < self.dead_zone_v {
+            return None;
+        }
+        let ac = amplitude_v.clamp(self.domain.amplitude_min_v, self.domain.amplitude_max_v);
+        let u = self.scale_a.apply(ac);
+        let mut p = [0.0; N];
+        for (j, pj) in p.iter_mut().enumerate().take(self.deg_f + 1) {
+            *pj = (0..=self.deg_a)
+                .rev()
+                .fold(0.0, |g, i| g * u + self.coefficients[i][j]);
+        }
+        Some(Line {
+            p,
+            deg: self.deg_f,
+            scale: self.scale_f,
+        })
+    }
+
     /// Unclamped polynomial value at raw (a, f), used by cross-validation (extrapolates).
     pub(crate) fn polynomial_um_s(&self, amplitude_v: f64, frequency_hz: f64) -> f64 {
         self.eval_scaled(
@@ -293,6 +335,47 @@ impl VelocityMap {
             self.scale_f.apply(frequency_hz),
         )
         .0
+    }
+}
+
+/// A univariate polynomial Σ p_k t^k (k ≤ deg) in the scaled variable t of `scale`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Line {
+    pub p: [f64; N],
+    pub deg: usize,
+    pub scale: Scale,
+}
+
+impl Line {
+    #[inline]
+    pub fn eval(&self, t: f64) -> f64 {
+        (0..=self.deg).rev().fold(0.0, |acc, k| acc * t + self.p[k])
+    }
+
+    /// Stationary points (roots of the derivative) strictly inside (lo, hi), sorted.
+    pub fn stationary_points(&self, lo: f64, hi: f64) -> Vec<f64> {
+        // p' = d0 + d1 t + d2 t² (degree ≤ 3 ⇒ derivative ≤ 2).
+        let d = [self.p[1], 2.0 * self.p[2], 3.0 * self.p[3]];
+        let mut roots = Vec::with_capacity(2);
+        if self.deg >= 3 && d[2] != 0.0 {
+            let disc = d[1] * d[1] - 4.0 * d[2] * d[0];
+            if disc >= 0.0 {
+                // Numerically stable quadratic roots.
+                let q = -0.5 * (d[1] + d[1].signum() * disc.sqrt());
+                if q != 0.0 {
+                    roots.push(q / d[2]);
+                    roots.push(d[0] / q);
+                } else {
+                    roots.push(0.0);
+                }
+            }
+        } else if self.deg >= 2 && d[1] != 0.0 {
+            roots.push(-d[0] / d[1]);
+        }
+        roots.retain(|t| t.is_finite() && *t > lo && *t < hi);
+        roots.sort_by(f64::total_cmp);
+        roots.dedup();
+        roots
     }
 }
 
