@@ -64,6 +64,11 @@ fn bench(c: &mut Criterion) {
     g.bench_function("operating_point_lowest_frequency_3x3", |b| {
         b.iter(|| m.operating_point(black_box(3.0), &bounds, OperatingRule::LowestFrequency))
     });
+    // Near the top of the range: the lowest feasible frequency lies inside the scan and is
+    // bisected.
+    g.bench_function("operating_point_lowest_frequency_bisected_3x3", |b| {
+        b.iter(|| m.operating_point(black_box(12.0), &bounds, OperatingRule::LowestFrequency))
+    });
     let r = rows();
     g.bench_function("fit_cv_4_maps_paper_grid", |b| {
         b.iter(|| fit_sweep(black_box(&r), &FitSettings::default()).unwrap())
