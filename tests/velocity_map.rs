@@ -107,18 +107,126 @@ fn new_stage() -> TestStage {
     }
 }
 
-fn sweep_rows(seed: u64) -> Vec<SweepRow> {
+/// Stick-slip-like test stage with the `Stage` timing contract: a drive change takes effect at
+/// the next period boundary (an idle axis starts at once), a stop at the end of the current
+/// period. Within a period the probe sticks and moves by (|step| + back) with the ramp, then
+/// slips back by `back` at the flyback, so the net step per period is truth/f and the position
+/// shows the per-period "vibration" the paper mentions.
+struct PeriodicStage {
+    t_s: f64,
+    base_um: [f64; 3],
+    axes: [PeriodicAxis; 3],
+}
+
+#[derive(Clone, Copy, Default)]
+struct PeriodicAxis {
+    current: Option<Drive>,
+    /// Some(next) when a change (new drive or stop) waits for the period boundary.
+    pending: Option<Option<Drive>>,
+    phase_s: f64,
+}
+
+/// Slip-back at each flyback [µm].
+const SLIP_BACK_UM: f64 = 0.3;
+
+fn period_step_um(axis: Axis, d: &Drive) -> f64 {
+    truth_um_s(axis, d.direction(), d.amplitude_v(), d.frequency_hz()) / d.frequency_hz()
+}
+
+impl PeriodicStage {
+    fn new() -> PeriodicStage {
+        PeriodicStage {
+            t_s: 0.0,
+            base_um: [0.0; 3],
+            axes: [PeriodicAxis::default(); 3],
+        }
+    }
+}
+
+impl Stage for PeriodicStage {
+    fn axes(&self) -> &[Axis] {
+        &Axis::PLANE
+    }
+    fn set_drive(&mut self, axis: Axis, drive: Drive) -> Result<(), PlantError> {
+        let ax = &mut self.axes[axis.index()];
+        if ax.current.is_none() {
+            ax.current = Some(drive);
+            ax.phase_s = 0.0;
+        } else {
+            ax.pending = Some(Some(drive));
+        }
+        Ok(())
+    }
+    fn stop(&mut self, axis: Axis) -> Result<(), PlantError> {
+        let ax = &mut self.axes[axis.index()];
+        if ax.current.is_some() {
+            ax.pending = Some(None);
+        }
+        Ok(())
+    }
+    fn drive(&self, axis: Axis) -> Option<Drive> {
+        let ax = &self.axes[axis.index()];
+        match ax.pending {
+            Some(next) => next,
+            None => ax.current,
+        }
+    }
+    fn advance(&mut self, dt_s: f64) -> Result<(), PlantError> {
+        for axis in Axis::PLANE {
+            let i = axis.index();
+            let mut remaining = dt_s;
+            while remaining > 0.0 {
+                let ax = &mut self.axes[i];
+                let Some(d) = ax.current else { break };
+                let to_end = d.period_s() - ax.phase_s;
+                if remaining < to_end {
+                    ax.phase_s += remaining;
+                    break;
+                }
+                remaining -= to_end;
+                ax.phase_s = 0.0;
+                self.base_um[i] += period_step_um(axis, &d);
+                if let Some(next) = ax.pending.take() {
+                    ax.current = next;
+                }
+            }
+        }
+        self.t_s += dt_s;
+        Ok(())
+    }
+    fn time_s(&self) -> f64 {
+        self.t_s
+    }
+    fn true_position_um(&self) -> Option<[f64; 3]> {
+        let mut p = self.base_um;
+        for axis in Axis::PLANE {
+            let ax = &self.axes[axis.index()];
+            if let Some(d) = ax.current {
+                let step = period_step_um(axis, &d);
+                if step != 0.0 {
+                    let stick = step + step.signum() * SLIP_BACK_UM;
+                    p[axis.index()] += stick * ax.phase_s / d.period_s();
+                }
+            }
+        }
+        Some(p)
+    }
+    fn max_frequency_hz(&self) -> f64 {
+        1000.0
+    }
+}
+
+fn sweep_rows_on(stage: &mut dyn Stage, seed: u64) -> Vec<SweepRow> {
     let plan = SweepPlan {
         order: SweepOrder::Randomized { seed },
         ..SweepPlan::default()
     };
-    let mut stage = new_stage();
     // 0.5 µm position noise at 10 Hz with 10 % lost samples.
     let mut probe = TruthProbe::new(10.0, 0.5, seed)
         .unwrap()
         .with_loss_probability(0.1)
         .unwrap();
-    let out = run_sweep(&plan, &mut stage, &mut probe, &|_| false, &mut |_| {
+    let out = run_sweep(&plan, stage, &mut probe, &|_| false, &mut |_| {
         ControlFlow::Continue(())
     })
     .unwrap();
@@ -126,10 +234,13 @@ fn sweep_rows(seed: u64) -> Vec<SweepRow> {
     out.rows()
 }
 
-#[test]
-fn sweep_fit_matches_truth_at_held_out_points() {
-    let rows = sweep_rows(11);
-    let fit = fit_sweep(&rows, &FitSettings::default()).unwrap();
+fn sweep_rows(seed: u64) -> Vec<SweepRow> {
+    sweep_rows_on(&mut new_stage(), seed)
+}
+
+/// Fits the rows and checks every map against the truth at held-out points.
+fn check_held_out(rows: &[SweepRow]) {
+    let fit = fit_sweep(rows, &FitSettings::default()).unwrap();
     fit.maps.require(&Axis::PLANE).unwrap();
     assert_eq!(fit.reports.len(), 4);
     // Held out: midpoints between the paper grid values (never swept).
@@ -162,17 +273,25 @@ fn sweep_fit_matches_truth_at_held_out_points() {
                 "{axis}/{d}: RMS {rms} µm/s > {} of range {range}",
                 HELD_OUT_RMS_FRACTION
             );
-            let r = fit
-                .reports
-                .iter()
-                .find(|r| r.axis == axis && r.direction == d)
-                .unwrap();
             assert_eq!(r.n_points, 55);
             assert!(r.r2 > 0.99, "{axis}/{d}: R² {}", r.r2);
         }
     }
+}
+
+#[test]
+fn sweep_fit_matches_truth_at_held_out_points() {
+    let rows = sweep_rows(11);
+    check_held_out(&rows);
     // Same seed, same rows, bit for bit.
     assert_eq!(rows, sweep_rows(11));
+}
+
+#[test]
+fn staircase_stage_with_period_boundaries_meets_accuracy() {
+    let mut stage = PeriodicStage::new();
+    let rows = sweep_rows_on(&mut stage, 12);
+    check_held_out(&rows);
 }
 
 #[test]
@@ -197,6 +316,7 @@ fn map_file_round_trip_and_errors() {
         Some(sha256_file(&sweep_path).unwrap())
     );
     let maps = loaded.map_set().unwrap();
+    assert_eq!(MapSet::load(&path).unwrap(), maps);
     for axis in Axis::PLANE {
         for d in Direction::BOTH {
             for &(a, f) in &[(35.0, 1.0), (47.0, 6.5), (90.0, 20.0), (120.0, 30.0)] {

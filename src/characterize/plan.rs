@@ -330,6 +330,19 @@ impl SweepPlan {
         Ok(())
     }
 
+    /// Stage time of the units without re-centring and probe overheads [s]: Σ (settle + window +
+    /// one period), for progress estimates.
+    pub fn estimated_duration_s(&self) -> f64 {
+        let per_f: f64 = self
+            .frequencies_hz
+            .iter()
+            .map(|&f| self.unit_duration_s(f))
+            .sum();
+        per_f
+            * (self.axes.len() * self.directions.len() * self.amplitudes_v.len()) as f64
+            * self.repeats as f64
+    }
+
     /// Number of units (operating points × repeats).
     pub fn unit_count(&self) -> usize {
         self.axes.len()
@@ -400,6 +413,9 @@ mod tests {
         let p = SweepPlan::default();
         let u = p.units().unwrap();
         assert_eq!(u.len(), 220);
+        // 20 × 11 × 12 s + 20 × Σ 1/f.
+        let inv: f64 = PAPER_FREQUENCIES_HZ.iter().map(|f| 1.0 / f).sum();
+        assert!((p.estimated_duration_s() - (20.0 * 11.0 * 12.0 + 20.0 * inv)).abs() < 1e-9);
         assert_eq!(u[0].key, "sweep/x/forward/a=35/f=1/r=0");
         assert_eq!(u[1].key, "sweep/x/backward/a=35/f=1/r=0");
         assert_eq!(u[219].key, "sweep/y/backward/a=90/f=20/r=0");

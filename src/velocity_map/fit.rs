@@ -618,8 +618,13 @@ fn cross_validate(
                     ));
                     break;
                 };
-                let map = VelocityMap::new(Axis::X, Direction::Forward, &c, domain, 0.0)
-                    .expect("coefficients of a finite LS solution on a valid domain");
+                let map = match VelocityMap::new(Axis::X, Direction::Forward, &c, domain, 0.0) {
+                    Ok(m) => m,
+                    Err(e) => {
+                        note = Some(format!("degree ({da}, {df}): fold {fi}: {e}"));
+                        break;
+                    }
+                };
                 for (p, _) in test {
                     let e = p.velocity_um_s - map.polynomial_um_s(p.amplitude_v, p.frequency_hz);
                     sse += e * e;

@@ -1,7 +1,8 @@
 //! The set of velocity maps of a platform, one per (axis, direction), implementing
 //! [`VelocityModel`] for the MPC prediction model and the ideal kinematic stage.
 
-use super::error::MapError;
+use super::error::{MapError, MapFileError};
+use super::file::MapFile;
 use super::poly::VelocityMap;
 use crate::axis::{Axis, Direction, VelocityModel, VelocitySample};
 
@@ -26,6 +27,11 @@ fn slot(axis: Axis, direction: Direction) -> usize {
 impl MapSet {
     pub fn new() -> MapSet {
         MapSet::default()
+    }
+
+    /// Loads the maps of a map file (see [`MapFile::load`] for the checks).
+    pub fn load(path: impl AsRef<std::path::Path>) -> Result<MapSet, MapFileError> {
+        MapFile::load(path)?.map_set()
     }
 
     /// Inserts a map in the slot of its axis and direction, returning the one replaced.
