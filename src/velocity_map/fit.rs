@@ -20,6 +20,12 @@ use serde::{Deserialize, Serialize};
 /// grid are far better conditioned than this).
 const RANK_RCOND: f64 = 1e-10;
 
+/// CV errors within this relative tolerance of the lowest count as ties (rounding level)...
+const CV_TIE_REL: f64 = 1e-6;
+/// ... or within this absolute one [µm/s], far below any position measurement: exact data
+/// then selects the simplest exact degree instead of the one with the smallest rounding noise.
+const CV_TIE_ABS_UM_S: f64 = 1e-9;
+
 /// How the polynomial degree is chosen.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(tag = "mode", rename_all = "snake_case")]
@@ -29,7 +35,7 @@ pub enum DegreeSelection {
     /// k-fold cross-validation over candidates deg_a ∈ 1..=max_deg_a, deg_f ∈ 1..=max_deg_f
     /// (0 if the maximum is 0). Folds are sets of operating points (all repeats of a point in
     /// the same fold), assigned by a seeded shuffle. The candidate with the lowest CV RMSE wins;
-    /// exact ties go to fewer coefficients.
+    /// ties (within 1e-6 relative or 1e-9 µm/s) go to fewer coefficients.
     CrossValidation {
         max_deg_a: usize,
         max_deg_f: usize,
@@ -361,13 +367,17 @@ fn fit_points(group: &Group, settings: &FitSettings) -> Result<(VelocityMap, Fit
             let (min_a, min_f) = (max_deg_a.min(1), max_deg_f.min(1));
             check_enough(axis, direction, &used, min_a, min_f)?;
             let cv = cross_validate(&used, max_deg_a, max_deg_f, folds, seed);
-            let best = cv
+            // Candidates are ordered by coefficient count: the first within the tie tolerance
+            // of the lowest CV error wins.
+            let lowest = cv
                 .iter()
-                .filter_map(|c| c.cv_rmse_um_s.map(|e| (c.deg_a, c.deg_f, e)))
-                .fold(None::<(usize, usize, f64)>, |best, c| match best {
-                    Some(b) if b.2 <= c.2 => Some(b),
-                    _ => Some(c),
-                });
+                .filter_map(|c| c.cv_rmse_um_s)
+                .fold(f64::INFINITY, f64::min);
+            let best = cv.iter().find_map(|c| {
+                c.cv_rmse_um_s
+                    .filter(|&e| e <= lowest * (1.0 + CV_TIE_REL) + CV_TIE_ABS_UM_S)
+                    .map(|e| (c.deg_a, c.deg_f, e))
+            });
             let Some((da, df, _)) = best else {
                 return Err(FitError::NoCandidate {
                     axis,
@@ -691,6 +701,9 @@ mod tests {
         for &(a, f) in &[(37.0, 2.0), (85.0, 18.0)] {
             assert!((m.velocity_um_s(a, f) + truth(a, f)).abs() < EXACT_FIT_TOL_UM_S);
         }
+        // Exact data under CV: the simplest exact degree, not the one with least rounding.
+        let cv = fit_sweep(&rows, &FitSettings::default()).unwrap();
+        assert_eq!((cv.reports[0].deg_a, cv.reports[0].deg_f), (1, 2));
         // Raw coefficients of −0.012(a − 10) f (1 − 0.01 f): d[1][1] = −0.012.
         assert!(
             (r.coefficients_raw[1][1] + 0.012).abs() < 1e-9,
