@@ -1,6 +1,8 @@
 //! nanompc: MPC with obstacle avoidance for stick-slip actuated AFM probes inside a SEM.
 
 pub mod axis;
+pub mod characterize;
 pub mod plant;
 pub mod script;
 pub mod store;
+pub mod velocity_map;
