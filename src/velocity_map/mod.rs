@@ -18,6 +18,7 @@ mod inverse;
 mod poly;
 mod rows;
 mod set;
+mod table;
 
 pub use error::{FitError, MapError, MapFileError};
 pub use file::{
@@ -32,6 +33,7 @@ pub use inverse::{OperatingPoint, OperatingRule, INVERSE_SCAN_POINTS};
 pub use poly::{Domain, VelocityMap, MAX_DEGREE};
 pub use rows::{SweepRow, SWEEP_COLUMNS};
 pub use set::MapSet;
+pub use table::{coefficient_frame, residual_frame, rows_from_frame, sweep_frame, SweepTableError};
 
 /// Default dead-zone threshold [V]: below it the map is zero (paper §III, "below 35 V the
 /// velocity is considered equal to zero").
