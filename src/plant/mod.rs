@@ -8,6 +8,20 @@
 
 use crate::axis::{Axis, Direction};
 
+pub mod axis_sim;
+pub mod calibrate;
+pub mod dynamics;
+pub mod ideal;
+pub mod params;
+pub mod physics_stage;
+pub mod trajectory;
+
+pub use axis_sim::{AxisSimulator, Integrator};
+pub use ideal::IdealStage;
+pub use params::{AxisParams, DirectionParams, PlatformParams, RealismParams};
+pub use physics_stage::PhysicsStage;
+pub use trajectory::{drive_for, record, TrajectorySample};
+
 /// Largest sawtooth amplitude accepted by any stage [V] (amplifier limit of the platform).
 pub const MAX_AMPLITUDE_V: f64 = 150.0;
 
@@ -94,6 +108,12 @@ pub trait Stage {
     fn stop(&mut self, axis: Axis) -> Result<(), PlantError>;
     /// The drive currently requested for `axis`, if any.
     fn drive(&self, axis: Axis) -> Option<Drive>;
+    /// The drive of the sawtooth period being executed on `axis` (`None` while it rests). A
+    /// requested drive becomes active at the next period boundary. Defaults to [`Stage::drive`]
+    /// for stages that apply drives at once.
+    fn active_drive(&self, axis: Axis) -> Option<Drive> {
+        self.drive(axis)
+    }
     /// Advances (simulation) or waits (hardware) by `dt_s` seconds.
     fn advance(&mut self, dt_s: f64) -> Result<(), PlantError>;
     /// The stage clock [s].

@@ -1,0 +1,454 @@
+//! One simulated stick-slip axis: the sawtooth drive scheduler (periods, ramp and flyback
+//! segments, drive changes at period boundaries, seeded period-to-period gain variation and slow
+//! drift) and the two integrators of [`super::dynamics`]:
+//!
+//! * [`Integrator::EventDriven`] (default): exact matrix-exponential propagation while the
+//!   contact sticks, with large steps once an energy bound proves the contact cannot break loose
+//!   before the next input kink, and a closed-form affine solution once the transient has died
+//!   out (the quasi-static ramp costs O(1)); classical RK4 at ≤ 0.25 µs only while sliding.
+//! * [`Integrator::ReferenceRk4`]: fixed-step RK4, every drive segment cut into equal steps of
+//!   at most 0.25 µs. Kept for validation.
+//!
+//! The internal step grid never depends on when the state is queried: positions between grid
+//! points are evaluated from the last committed grid state without committing, so logging at
+//! any rate yields bit-identical trajectories.
+
+use super::dynamics::{Dynamics, State, LEVELS, STICK_MARGIN};
+use super::params::{dir_index, PlatformParams};
+use super::{Drive, PlantError};
+use crate::axis::{Axis, Direction};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+
+/// Step of the reference RK4 and largest sub-step of the default integrator while sliding [µs].
+pub const RK4_MAX_STEP_US: f64 = 0.25;
+/// Base step h0 of the default integrator (upper bound; the flyback is cut into equal steps) [µs].
+pub const BASE_STEP_US: f64 = 1.0;
+/// Once every future deviation from the steady ramp motion is provably below this bound [µm]
+/// (0.1 pm), the axis switches to the closed-form solution.
+pub const SETTLE_TOLERANCE_UM: f64 = 1e-7;
+
+/// Integration scheme of a simulated axis.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Integrator {
+    /// Structure-exploiting integrator (default).
+    #[default]
+    EventDriven,
+    /// Fixed-step RK4 at ≤ 0.25 µs (validation only: ≈ 4 million steps per simulated second).
+    ReferenceRk4,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Phase {
+    Idle,
+    Ramp,
+    Flyback,
+}
+
+/// The sawtooth period being executed.
+#[derive(Debug, Clone, Copy)]
+struct Period {
+    start_s: f64,
+    drive: Drive,
+    ramp_s: f64,
+    /// Effective gain of this period (direction gain × seeded variation) [µm/V].
+    gain_um_per_v: f64,
+}
+
+/// A piece of the input with affine voltage: u(τ) = u0 + r τ, τ in µs since `start_s`.
+#[derive(Debug, Clone, Copy)]
+struct Segment {
+    start_s: f64,
+    len_us: f64,
+    u0_um: f64,
+    r_um_us: f64,
+    dir: usize,
+    /// Reference integrator step for this segment [µs].
+    ref_step_us: f64,
+}
+
+/// Slow drift of the measured position: constant rate plus a slow sinusoidal wander.
+#[derive(Debug, Clone, Copy)]
+struct Drift {
+    rate_um_s: f64,
+    amplitude_um: f64,
+    omega_rad_s: f64,
+    phase_rad: f64,
+}
+
+impl Drift {
+    #[inline]
+    fn at(&self, t_s: f64) -> f64 {
+        if self.amplitude_um == 0.0 && self.rate_um_s == 0.0 {
+            return 0.0;
+        }
+        self.rate_um_s * t_s
+            + self.amplitude_um
+                * ((self.omega_rad_s * t_s + self.phase_rad).sin() - self.phase_rad.sin())
+    }
+}
+
+/// One simulated axis (see the module documentation).
+#[derive(Debug, Clone)]
+pub struct AxisSimulator {
+    axis: Axis,
+    dynamics: [Dynamics; 2],
+    integrator: Integrator,
+    flyback_s: f64,
+    max_frequency_hz: f64,
+    step_variation_rel: f64,
+    rng: ChaCha8Rng,
+    drift: Drift,
+    requested: Option<Drive>,
+    period: Option<Period>,
+    phase: Phase,
+    seg: Segment,
+    /// Committed state at τ = `tau_us` in the current segment.
+    x: State,
+    tau_us: f64,
+    /// Contact offset c when the transient has died out (closed-form mode).
+    settled_c_um: Option<f64>,
+    /// Number of committed integration steps (diagnostics and benchmarks).
+    steps: u64,
+}
+
+impl AxisSimulator {
+    /// A resting axis at position 0; `seed` drives the step variation and the drift.
+    pub fn new(
+        platform: &PlatformParams,
+        axis: Axis,
+        seed: u64,
+        integrator: Integrator,
+    ) -> AxisSimulator {
+        let ap = platform.axis(axis);
+        let flyback_us = ap.flyback_time_us;
+        let n = (flyback_us / BASE_STEP_US - 1e-9).ceil().max(1.0);
+        let h0_us = flyback_us / n;
+        let dynamics = [
+            Dynamics::new(ap, ap.direction(Direction::Forward), h0_us),
+            Dynamics::new(ap, ap.direction(Direction::Backward), h0_us),
+        ];
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        rng.set_stream(axis.index() as u64 + 1);
+        let r = &platform.realism;
+        let rate_draw: f64 = rng.sample(StandardNormal);
+        let phase_draw: f64 = rng.random::<f64>();
+        let drift = Drift {
+            rate_um_s: rate_draw * r.drift_rate_sigma_nm_s * 1e-3,
+            amplitude_um: r.drift_wander_amplitude_nm * 1e-3,
+            omega_rad_s: 2.0 * std::f64::consts::PI / r.drift_wander_period_s,
+            phase_rad: 2.0 * std::f64::consts::PI * phase_draw,
+        };
+        AxisSimulator {
+            axis,
+            dynamics,
+            integrator,
+            flyback_s: flyback_us * 1e-6,
+            max_frequency_hz: platform.max_frequency_hz,
+            step_variation_rel: r.step_variation_rel,
+            rng,
+            drift,
+            requested: None,
+            period: None,
+            phase: Phase::Idle,
+            seg: Segment {
+                start_s: 0.0,
+                len_us: f64::INFINITY,
+                u0_um: 0.0,
+                r_um_us: 0.0,
+                dir: 0,
+                ref_step_us: RK4_MAX_STEP_US,
+            },
+            x: [0.0; 5],
+            tau_us: 0.0,
+            settled_c_um: Some(0.0),
+            steps: 0,
+        }
+    }
+
+    pub fn axis(&self) -> Axis {
+        self.axis
+    }
+    pub fn integrator(&self) -> Integrator {
+        self.integrator
+    }
+    pub fn max_frequency_hz(&self) -> f64 {
+        self.max_frequency_hz
+    }
+    /// Committed integration steps so far (closed-form jumps are not counted).
+    pub fn step_count(&self) -> u64 {
+        self.steps
+    }
+    /// The drive last requested (`None` after `stop`).
+    pub fn requested_drive(&self) -> Option<Drive> {
+        self.requested
+    }
+    /// The drive of the period being executed (`None` while idle).
+    pub fn active_drive(&self) -> Option<Drive> {
+        match self.phase {
+            Phase::Idle => None,
+            _ => self.period.map(|p| p.drive),
+        }
+    }
+    /// Start time of the period being executed [s] (`None` while idle).
+    pub fn period_start_s(&self) -> Option<f64> {
+        match self.phase {
+            Phase::Idle => None,
+            _ => self.period.map(|p| p.start_s),
+        }
+    }
+
+    /// Requests a drive at stage time `t_s`: it starts at once on an idle axis, otherwise at the
+    /// next period boundary. `t_s` must not precede earlier calls.
+    pub fn set_drive(&mut self, drive: Drive, t_s: f64) -> Result<(), PlantError> {
+        if drive.frequency_hz() > self.max_frequency_hz {
+            return Err(PlantError::OutOfRange {
+                field: "frequency_hz",
+                value: drive.frequency_hz(),
+                allowed: format!("greater than 0 and at most {} Hz", self.max_frequency_hz),
+            });
+        }
+        self.advance_to(t_s);
+        self.requested = Some(drive);
+        if self.phase == Phase::Idle {
+            // Commit exactly to t_s, then start the first period there.
+            let tau = (t_s - self.seg.start_s) * 1e6;
+            if tau > self.tau_us {
+                self.x = self.eval(tau);
+                self.tau_us = tau;
+            }
+            if let Some(c) = self.settled_c_um {
+                self.x =
+                    self.current_dyn()
+                        .particular(self.seg.u0_um, self.seg.r_um_us, c, self.tau_us);
+            }
+            self.start_period(t_s);
+        }
+        Ok(())
+    }
+
+    /// Stops the drive: the current period is completed, then the axis rests.
+    pub fn stop(&mut self) {
+        self.requested = None;
+    }
+
+    fn current_dyn(&self) -> &Dynamics {
+        &self.dynamics[self.seg.dir]
+    }
+
+    fn start_period(&mut self, t0_s: f64) {
+        self.settled_c_um = None;
+        let Some(drive) = self.requested else {
+            let dir = self.seg.dir;
+            self.phase = Phase::Idle;
+            self.period = None;
+            self.set_segment(t0_s, f64::INFINITY, 0.0, 0.0, dir);
+            return;
+        };
+        let draw: f64 = self.rng.sample(StandardNormal);
+        let scale = 1.0 + self.step_variation_rel * draw.clamp(-3.0, 3.0);
+        let dir = dir_index(drive.direction());
+        let gain = self.dynamics[dir].gain_um_per_v * scale;
+        let ramp_s = drive.period_s() - self.flyback_s;
+        self.period = Some(Period {
+            start_s: t0_s,
+            drive,
+            ramp_s,
+            gain_um_per_v: gain,
+        });
+        self.phase = Phase::Ramp;
+        let u_top = drive.direction().sign() * gain * drive.amplitude_v();
+        let len = ramp_s * 1e6;
+        self.set_segment(t0_s, len, 0.0, u_top / len, dir);
+    }
+
+    fn set_segment(&mut self, start_s: f64, len_us: f64, u0_um: f64, r_um_us: f64, dir: usize) {
+        let ref_step_us = if len_us.is_finite() {
+            len_us / (len_us / RK4_MAX_STEP_US - 1e-9).ceil().max(1.0)
+        } else {
+            RK4_MAX_STEP_US
+        };
+        self.seg = Segment {
+            start_s,
+            len_us,
+            u0_um,
+            r_um_us,
+            dir,
+            ref_step_us,
+        };
+        self.tau_us = 0.0;
+    }
+
+    fn next_segment(&mut self) {
+        // Materialize the closed-form state at the segment end.
+        if let Some(c) = self.settled_c_um {
+            self.x =
+                self.current_dyn()
+                    .particular(self.seg.u0_um, self.seg.r_um_us, c, self.seg.len_us);
+        }
+        self.settled_c_um = None;
+        let p = self.period.expect("a finite segment belongs to a period");
+        match self.phase {
+            Phase::Ramp => {
+                self.phase = Phase::Flyback;
+                let u_top = p.drive.direction().sign() * p.gain_um_per_v * p.drive.amplitude_v();
+                let len = self.flyback_s * 1e6;
+                let dir = self.seg.dir;
+                self.set_segment(p.start_s + p.ramp_s, len, u_top, -u_top / len, dir);
+            }
+            Phase::Flyback => self.start_period(p.start_s + p.drive.period_s()),
+            Phase::Idle => unreachable!("the idle segment has no end"),
+        }
+    }
+
+    /// Advances the committed state to the last grid point not after `t_s`.
+    pub fn advance_to(&mut self, t_s: f64) {
+        loop {
+            let tau_target = (t_s - self.seg.start_s) * 1e6;
+            if tau_target >= self.seg.len_us {
+                while self.settled_c_um.is_none() && self.tau_us < self.seg.len_us {
+                    let (x, tau, settled) = self.try_step();
+                    self.commit(x, tau, settled);
+                }
+                self.next_segment();
+                continue;
+            }
+            while self.settled_c_um.is_none() {
+                let (x, tau, settled) = self.try_step();
+                if tau > tau_target {
+                    break;
+                }
+                self.commit(x, tau, settled);
+            }
+            return;
+        }
+    }
+
+    #[inline]
+    fn commit(&mut self, x: State, tau: f64, settled: Option<f64>) {
+        self.x = x;
+        self.tau_us = tau;
+        self.settled_c_um = settled;
+        self.steps += 1;
+    }
+
+    /// The next grid step from the committed state (pure): (state, τ, settled offset).
+    fn try_step(&self) -> (State, f64, Option<f64>) {
+        let seg = &self.seg;
+        let d = self.current_dyn();
+        let remaining = seg.len_us - self.tau_us;
+        match self.integrator {
+            Integrator::ReferenceRk4 => {
+                let h = seg.ref_step_us.min(remaining);
+                let u0 = seg.u0_um + seg.r_um_us * self.tau_us;
+                let x = d.rk4_step(&self.x, u0, seg.r_um_us, h);
+                let tau = if h == remaining {
+                    seg.len_us
+                } else {
+                    self.tau_us + h
+                };
+                (x, tau, None)
+            }
+            Integrator::EventDriven => {
+                if d.is_elastic(&self.x) {
+                    let (e, c) = d.deviation(&self.x, seg.u0_um, seg.r_um_us, self.tau_us);
+                    let (zb, xb) = d.bounds_um(d.transient_energy_j(&e));
+                    if zb <= STICK_MARGIN * d.z_ba_um {
+                        if xb <= SETTLE_TOLERANCE_UM {
+                            let x = d.particular(seg.u0_um, seg.r_um_us, c, self.tau_us);
+                            return (x, self.tau_us, Some(c));
+                        }
+                        let big = d.h0_us * 4f64.powi(LEVELS as i32 - 1);
+                        let (h, tau) = clip(big, remaining, self.tau_us, seg.len_us);
+                        let e2 = d.propagate(&e, h);
+                        return (
+                            d.from_deviation(&e2, seg.u0_um, seg.r_um_us, c, tau),
+                            tau,
+                            None,
+                        );
+                    }
+                    let (h, tau) = clip(d.h0_us, remaining, self.tau_us, seg.len_us);
+                    let e2 = d.propagate(&e, h);
+                    let x2 = d.from_deviation(&e2, seg.u0_um, seg.r_um_us, c, tau);
+                    if d.is_safely_elastic(&x2) {
+                        return (x2, tau, None);
+                    }
+                }
+                let (h, tau) = clip(d.h0_us, remaining, self.tau_us, seg.len_us);
+                (self.rk4_span(&self.x, self.tau_us, h), tau, None)
+            }
+        }
+    }
+
+    /// RK4 over `h` µs from τ0 with equal sub-steps of at most [`RK4_MAX_STEP_US`].
+    fn rk4_span(&self, x0: &State, tau0: f64, h: f64) -> State {
+        let seg = &self.seg;
+        let d = self.current_dyn();
+        let n = (h / RK4_MAX_STEP_US - 1e-9).ceil().max(1.0) as usize;
+        let hs = h / n as f64;
+        let mut x = *x0;
+        for i in 0..n {
+            let u0 = seg.u0_um + seg.r_um_us * (tau0 + i as f64 * hs);
+            x = d.rk4_step(&x, u0, seg.r_um_us, hs);
+        }
+        x
+    }
+
+    /// State at τ (µs into the current segment), τ at or after the committed point and before
+    /// the next grid point; evaluated without committing.
+    fn eval(&self, tau: f64) -> State {
+        let seg = &self.seg;
+        let d = self.current_dyn();
+        if let Some(c) = self.settled_c_um {
+            return d.particular(seg.u0_um, seg.r_um_us, c, tau);
+        }
+        let dt = tau - self.tau_us;
+        if dt <= 0.0 {
+            return self.x;
+        }
+        match self.integrator {
+            Integrator::ReferenceRk4 => {
+                let u0 = seg.u0_um + seg.r_um_us * self.tau_us;
+                d.rk4_step(&self.x, u0, seg.r_um_us, dt)
+            }
+            Integrator::EventDriven => {
+                if d.is_elastic(&self.x) {
+                    let (e, c) = d.deviation(&self.x, seg.u0_um, seg.r_um_us, self.tau_us);
+                    let (zb, _) = d.bounds_um(d.transient_energy_j(&e));
+                    let x2 = d.from_deviation(&d.propagate(&e, dt), seg.u0_um, seg.r_um_us, c, tau);
+                    if zb <= STICK_MARGIN * d.z_ba_um || d.is_safely_elastic(&x2) {
+                        return x2;
+                    }
+                }
+                self.rk4_span(&self.x, self.tau_us, dt)
+            }
+        }
+    }
+
+    /// Full internal state at `t_s` (after `advance_to(t_s)`): `[x_p µm, v_p m/s, x_s µm,
+    /// v_s m/s, z µm]`, without drift.
+    pub fn state_at(&self, t_s: f64) -> State {
+        self.eval((t_s - self.seg.start_s) * 1e6)
+    }
+
+    /// True slider position [µm] at `t_s` (after `advance_to(t_s)`), including the slow drift.
+    pub fn position_um(&self, t_s: f64) -> f64 {
+        self.state_at(t_s)[2] + self.drift.at(t_s)
+    }
+
+    /// Piezo input gain × voltage at the committed segment [µm] (diagnostics).
+    pub fn piezo_input_um(&self, t_s: f64) -> f64 {
+        let tau = (t_s - self.seg.start_s) * 1e6;
+        self.seg.u0_um + self.seg.r_um_us * tau
+    }
+}
+
+#[inline]
+fn clip(h: f64, remaining: f64, tau: f64, len: f64) -> (f64, f64) {
+    if h >= remaining {
+        (remaining, len)
+    } else {
+        (h, tau + h)
+    }
+}
