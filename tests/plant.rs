@@ -184,7 +184,13 @@ fn assert_agreement(axis: Axis, d: Direction, a: f64, f: f64, periods: usize) ->
 #[test]
 fn reference_agreement_subset() {
     for d in Direction::BOTH {
-        for (a, f) in [(35.0, 20.0), (90.0, 20.0), (60.0, 13.0), (9.0, 20.0)] {
+        for (a, f) in [
+            (35.0, 20.0),
+            (90.0, 20.0),
+            (60.0, 13.0),
+            (9.0, 20.0),
+            (150.0, 20.0),
+        ] {
             let r = assert_agreement(Axis::Y, d, a, f, 3);
             println!("y {d} {a} V {f} Hz: {r:?}");
         }
@@ -519,5 +525,81 @@ fn print_calibration() {
             }
             println!("{line}");
         }
+    }
+}
+
+/// Prints how many steps of each kind one period costs.
+#[test]
+#[ignore]
+fn print_step_counts() {
+    let p = quiet_platform();
+    for a in [10.0, 35.0, 90.0, 150.0] {
+        let mut sim = AxisSimulator::new(&p, Axis::Y, 0, Integrator::EventDriven);
+        sim.set_drive(drive(a, 20.0, Direction::Forward), 0.0)
+            .unwrap();
+        sim.advance_to(1.0);
+        println!(
+            "{a} V: {} steps, {} sliding, per period",
+            sim.step_count() as f64 / 20.0,
+            sim.slide_step_count() as f64 / 20.0
+        );
+    }
+}
+
+/// Prints wall-clock cost of 10 simulated seconds (no assertion on time; see benches/plant.rs).
+#[test]
+#[ignore]
+fn print_speed() {
+    let p = quiet_platform();
+    for (a, f, log) in [
+        (90.0, 20.0, 0.0),
+        (90.0, 20.0, 1e-3),
+        (90.0, 1.0, 0.0),
+        (90.0, 1.0, 1e-3),
+    ] {
+        let mut sim = AxisSimulator::new(&p, Axis::Y, 0, Integrator::EventDriven);
+        sim.set_drive(drive(a, f, Direction::Forward), 0.0).unwrap();
+        let t0 = std::time::Instant::now();
+        let mut acc = 0.0;
+        if log > 0.0 {
+            for k in 1..=10000 {
+                let t = k as f64 * 1e-3;
+                sim.advance_to(t);
+                acc += sim.position_um(t);
+            }
+        } else {
+            sim.advance_to(10.0);
+            acc += sim.position_um(10.0);
+        }
+        let el = t0.elapsed().as_secs_f64();
+        println!(
+            "{a} V {f} Hz log {log}: {:.1} µs per simulated s ({:.0}x real time) {acc:.3}",
+            el / 10.0 * 1e6,
+            10.0 / el
+        );
+    }
+}
+
+#[test]
+#[ignore]
+fn print_settle_time() {
+    let p = quiet_platform();
+    for f in [1.0, 20.0] {
+        let mut sim = AxisSimulator::new(&p, Axis::Y, 0, Integrator::EventDriven);
+        sim.set_drive(drive(90.0, f, Direction::Forward), 0.0)
+            .unwrap();
+        let t_fly_end = 3.0 / f;
+        let mut settle = None;
+        for k in 0..20000 {
+            let t = t_fly_end + k as f64 * 1e-6;
+            sim.advance_to(t);
+            if sim.is_settled() && settle.is_none() {
+                settle = Some(k);
+            }
+        }
+        println!(
+            "{f} Hz: settled {settle:?} µs after the flyback, steps {}",
+            sim.step_count()
+        );
     }
 }

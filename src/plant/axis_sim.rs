@@ -5,7 +5,7 @@
 //! * [`Integrator::EventDriven`] (default): exact matrix-exponential propagation while the
 //!   contact sticks, with large steps once an energy bound proves the contact cannot break loose
 //!   before the next input kink, and a closed-form affine solution once the transient has died
-//!   out (the quasi-static ramp costs O(1)); classical RK4 at ≤ 0.25 µs only while sliding.
+//!   out (the quasi-static ramp costs O(1)); classical RK4 at ≤ 0.25 µs sub-steps only while sliding.
 //! * [`Integrator::ReferenceRk4`]: fixed-step RK4, every drive segment cut into equal steps of
 //!   at most 0.25 µs. Kept for validation.
 //!
@@ -23,6 +23,10 @@ use rand_distr::StandardNormal;
 
 /// Step of the reference RK4 and largest sub-step of the default integrator while sliding [µs].
 pub const RK4_MAX_STEP_US: f64 = 0.25;
+/// RK4 sub-step of the default integrator while the contact slides [µs]. At 0.25 µs it agrees
+/// with the reference to ~1e-6 relative; 0.5 µs would halve the cost but the non-smooth
+/// friction switching degrades the agreement to ~1e-3 (up to 7 nm at 150 V), see docs/plant.md §6.
+pub const SLIDE_SUBSTEP_US: f64 = 0.25;
 /// Base step h0 of the default integrator (upper bound; the flyback is cut into equal steps) [µs].
 pub const BASE_STEP_US: f64 = 1.0;
 /// Once every future deviation from the steady ramp motion is provably below this bound [µm]
@@ -111,6 +115,8 @@ pub struct AxisSimulator {
     settled_c_um: Option<f64>,
     /// Number of committed integration steps (diagnostics and benchmarks).
     steps: u64,
+    /// Committed steps that needed RK4 (sliding contact).
+    slide_steps: u64,
 }
 
 impl AxisSimulator {
@@ -164,6 +170,7 @@ impl AxisSimulator {
             tau_us: 0.0,
             settled_c_um: Some(0.0),
             steps: 0,
+            slide_steps: 0,
         }
     }
 
@@ -179,6 +186,14 @@ impl AxisSimulator {
     /// Committed integration steps so far (closed-form jumps are not counted).
     pub fn step_count(&self) -> u64 {
         self.steps
+    }
+    /// True once the transient after the last input kink has died out (closed-form motion).
+    pub fn is_settled(&self) -> bool {
+        self.settled_c_um.is_some()
+    }
+    /// Committed steps integrated with RK4 because the contact was sliding.
+    pub fn slide_step_count(&self) -> u64 {
+        self.slide_steps
     }
     /// The drive last requested (`None` after `stop`).
     pub fn requested_drive(&self) -> Option<Drive> {
@@ -308,33 +323,34 @@ impl AxisSimulator {
             let tau_target = (t_s - self.seg.start_s) * 1e6;
             if tau_target >= self.seg.len_us {
                 while self.settled_c_um.is_none() && self.tau_us < self.seg.len_us {
-                    let (x, tau, settled) = self.try_step();
-                    self.commit(x, tau, settled);
+                    let (x, tau, settled, slide) = self.try_step();
+                    self.commit(x, tau, settled, slide);
                 }
                 self.next_segment();
                 continue;
             }
             while self.settled_c_um.is_none() {
-                let (x, tau, settled) = self.try_step();
+                let (x, tau, settled, slide) = self.try_step();
                 if tau > tau_target {
                     break;
                 }
-                self.commit(x, tau, settled);
+                self.commit(x, tau, settled, slide);
             }
             return;
         }
     }
 
     #[inline]
-    fn commit(&mut self, x: State, tau: f64, settled: Option<f64>) {
+    fn commit(&mut self, x: State, tau: f64, settled: Option<f64>, slide: bool) {
         self.x = x;
         self.tau_us = tau;
         self.settled_c_um = settled;
         self.steps += 1;
+        self.slide_steps += slide as u64;
     }
 
     /// The next grid step from the committed state (pure): (state, τ, settled offset).
-    fn try_step(&self) -> (State, f64, Option<f64>) {
+    fn try_step(&self) -> (State, f64, Option<f64>, bool) {
         let seg = &self.seg;
         let d = self.current_dyn();
         let remaining = seg.len_us - self.tau_us;
@@ -348,7 +364,7 @@ impl AxisSimulator {
                 } else {
                     self.tau_us + h
                 };
-                (x, tau, None)
+                (x, tau, None, true)
             }
             Integrator::EventDriven => {
                 if d.is_elastic(&self.x) {
@@ -357,7 +373,7 @@ impl AxisSimulator {
                     if zb <= STICK_MARGIN * d.z_ba_um {
                         if xb <= SETTLE_TOLERANCE_UM {
                             let x = d.particular(seg.u0_um, seg.r_um_us, c, self.tau_us);
-                            return (x, self.tau_us, Some(c));
+                            return (x, self.tau_us, Some(c), false);
                         }
                         let big = d.h0_us * 4f64.powi(LEVELS as i32 - 1);
                         let (h, tau) = clip(big, remaining, self.tau_us, seg.len_us);
@@ -366,26 +382,27 @@ impl AxisSimulator {
                             d.from_deviation(&e2, seg.u0_um, seg.r_um_us, c, tau),
                             tau,
                             None,
+                            false,
                         );
                     }
                     let (h, tau) = clip(d.h0_us, remaining, self.tau_us, seg.len_us);
                     let e2 = d.propagate(&e, h);
                     let x2 = d.from_deviation(&e2, seg.u0_um, seg.r_um_us, c, tau);
                     if d.is_safely_elastic(&x2) {
-                        return (x2, tau, None);
+                        return (x2, tau, None, false);
                     }
                 }
                 let (h, tau) = clip(d.h0_us, remaining, self.tau_us, seg.len_us);
-                (self.rk4_span(&self.x, self.tau_us, h), tau, None)
+                (self.rk4_span(&self.x, self.tau_us, h), tau, None, true)
             }
         }
     }
 
-    /// RK4 over `h` µs from τ0 with equal sub-steps of at most [`RK4_MAX_STEP_US`].
+    /// RK4 over `h` µs from τ0 with equal sub-steps of at most [`SLIDE_SUBSTEP_US`].
     fn rk4_span(&self, x0: &State, tau0: f64, h: f64) -> State {
         let seg = &self.seg;
         let d = self.current_dyn();
-        let n = (h / RK4_MAX_STEP_US - 1e-9).ceil().max(1.0) as usize;
+        let n = (h / SLIDE_SUBSTEP_US - 1e-9).ceil().max(1.0) as usize;
         let hs = h / n as f64;
         let mut x = *x0;
         for i in 0..n {

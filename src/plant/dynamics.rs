@@ -105,7 +105,13 @@ impl Dynamics {
     #[inline]
     fn z_ss_um(&self, v: f64) -> f64 {
         let r = v / self.vs_um_us;
-        (self.fc_n + (self.fs_n - self.fc_n) * (-r * r).exp()) / self.sigma0_n_per_m * 1e6
+        // exp(−r²) < 1e-17 beyond r² = 40: skip the call, the result is F_c to rounding.
+        let g = if r * r > 40.0 {
+            self.fc_n
+        } else {
+            self.fc_n + (self.fs_n - self.fc_n) * (-r * r).exp()
+        };
+        g / self.sigma0_n_per_m * 1e6
     }
 
     /// Dupont's α(z, v): 0 in the elastic region (|z| ≤ z_ba, or z and v of opposite sign),
@@ -146,10 +152,15 @@ impl Dynamics {
     #[inline]
     pub fn rhs(&self, x: &State, u_um: f64) -> State {
         let v = x[1] - x[3];
-        let zss = self.z_ss_um(v);
-        let alpha = self.alpha(x[4], v, zss);
-        let zdot = v - alpha * v.abs() * x[4] / zss;
-        let f_n = self.sigma0_n_per_m * x[4] * 1e-6
+        let z = x[4];
+        let zdot = if z * v <= 0.0 || z.abs() <= self.z_ba_um {
+            // Elastic region: α = 0, no sliding (z_ss is not needed).
+            v
+        } else {
+            let zss = self.z_ss_um(v);
+            v - self.alpha(z, v, zss) * v.abs() * z / zss
+        };
+        let f_n = self.sigma0_n_per_m * z * 1e-6
             + self.sigma1_n_s_per_m * zdot
             + self.sigma2_n_s_per_m * v;
         let fp_n = self.kp_n_per_m * (u_um - x[0]) * 1e-6 - self.cp_n_s_per_m * x[1] - f_n;
