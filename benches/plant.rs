@@ -2,19 +2,15 @@
 //! (event-driven) integrator at 1, 5 and 20 Hz, beside the fixed-step RK4 reference, and the cost
 //! of SEM-style line sampling (advance by 3 ms + read the true position).
 
-use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use nanompc::axis::{Axis, Direction};
 use nanompc::plant::*;
 use std::hint::black_box;
 
-fn quiet() -> PlatformParams {
-    PlatformParams::default_platform()
-}
-
-/// Simulates `sim_s` seconds of one axis at 90 V in 1 ms log steps.
-fn run(integrator: Integrator, f_hz: f64, sim_s: f64) -> f64 {
-    let p = quiet();
-    let mut sim = AxisSimulator::new(&p, Axis::Y, 1, integrator);
+/// Simulates `sim_s` seconds of one axis (Y, default platform with its realism) at 90 V,
+/// reading the position every 1 ms (the logging rate of a trajectory table).
+fn run(p: &PlatformParams, integrator: Integrator, f_hz: f64, sim_s: f64) -> f64 {
+    let mut sim = AxisSimulator::new(p, Axis::Y, 1, integrator);
     let drive = Drive::new(90.0, f_hz, Direction::Forward, p.max_frequency_hz).unwrap();
     sim.set_drive(drive, 0.0).unwrap();
     let n = (sim_s * 1000.0).round() as usize;
@@ -28,12 +24,15 @@ fn run(integrator: Integrator, f_hz: f64, sim_s: f64) -> f64 {
 }
 
 fn bench_axis(c: &mut Criterion) {
+    let p = PlatformParams::default_platform();
+    c.bench_function("axis_simulator_new", |b| {
+        b.iter(|| black_box(AxisSimulator::new(&p, Axis::Y, 1, Integrator::EventDriven)))
+    });
     let mut g = c.benchmark_group("plant_axis_1s_simulated");
     g.sample_size(10);
     for f_hz in [1.0, 5.0, 20.0] {
-        g.throughput(Throughput::Elements(1));
         g.bench_with_input(BenchmarkId::new("event_driven", f_hz), &f_hz, |b, &f| {
-            b.iter(|| black_box(run(Integrator::EventDriven, f, 1.0)))
+            b.iter(|| black_box(run(&p, Integrator::EventDriven, f, 1.0)))
         });
     }
     // The reference is ~1000x slower: time 0.05 s of simulated motion and scale.
@@ -41,7 +40,7 @@ fn bench_axis(c: &mut Criterion) {
         g.bench_with_input(
             BenchmarkId::new("reference_rk4_0.05s", f_hz),
             &f_hz,
-            |b, &f| b.iter(|| black_box(run(Integrator::ReferenceRk4, f, 0.05))),
+            |b, &f| b.iter(|| black_box(run(&p, Integrator::ReferenceRk4, f, 0.05))),
         );
     }
     g.finish();

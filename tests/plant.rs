@@ -345,11 +345,11 @@ fn bad_parameter_files_name_the_field() {
     let base = nanompc::plant::params::DEFAULT_PLATFORM_TOML;
     let cases = [
         (
-            base.replace("gain_nm_per_v = 13.2201", "gain_nm_per_v = -1.0"),
+            base.replace("gain_nm_per_v = 14.0556", "gain_nm_per_v = -1.0"),
             "axis.y.backward.gain_nm_per_v",
         ),
         (
-            base.replace("gain_nm_per_v = 13.2201\n", ""),
+            base.replace("gain_nm_per_v = 14.0556\n", ""),
             "axis.y.backward.gain_nm_per_v",
         ),
         (
