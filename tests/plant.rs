@@ -603,3 +603,22 @@ fn print_settle_time() {
         );
     }
 }
+
+#[test]
+#[ignore]
+fn print_slide_window() {
+    let p = quiet_platform();
+    for a in [10.0, 35.0, 90.0] {
+        let mut sim = AxisSimulator::new(&p, Axis::Y, 0, Integrator::EventDriven);
+        sim.set_drive(drive(a, 20.0, Direction::Forward), 0.0).unwrap();
+        let fly_start = 0.1 - 5e-6;
+        sim.advance_to(fly_start);
+        let mut last = sim.slide_step_count();
+        let mut last_t = 0;
+        for k in 0..3000 {
+            sim.advance_to(fly_start + k as f64 * 1e-6);
+            if sim.slide_step_count() != last { last = sim.slide_step_count(); last_t = k; }
+        }
+        println!("{a} V: last sliding step {last_t} µs after the flyback start");
+    }
+}
