@@ -496,129 +496,127 @@ proptest! {
     }
 }
 
-/// Prints the calibration table of docs/plant.md.
-/// `cargo test --release --test plant print_calibration -- --ignored --nocapture`
+/// The velocity table of docs/plant.md §5 (realism off) [µm/s]; keep both in sync.
+const DOCUMENTED_VELOCITIES_UM_S: [(Axis, Direction, [f64; 6]); 4] = [
+    (
+        Axis::X,
+        Direction::Forward,
+        [2.225, 8.899, 7.075, 0.950, 9.501, 19.002],
+    ),
+    (
+        Axis::X,
+        Direction::Backward,
+        [-1.947, -7.790, -6.149, -0.830, -8.300, -16.602],
+    ),
+    (
+        Axis::Y,
+        Direction::Forward,
+        [2.026, 8.103, 6.335, 0.861, 8.615, 17.232],
+    ),
+    (
+        Axis::Y,
+        Direction::Backward,
+        [-2.702, -10.809, -8.412, -1.148, -11.482, -22.965],
+    ),
+];
+const DOCUMENTED_POINTS: [(f64, f64); 6] = [
+    (35.0, 5.0),
+    (35.0, 20.0),
+    (60.0, 10.0),
+    (90.0, 1.0),
+    (90.0, 10.0),
+    (90.0, 20.0),
+];
+/// The table is printed with 3 decimals.
+const TABLE_ROUNDING_UM_S: f64 = 6e-4;
+
+/// Checks (and with `--nocapture` prints) the documented calibration table.
 #[test]
-#[ignore]
-fn print_calibration() {
+fn documented_calibration_table() {
     let p = quiet_platform();
-    for axis in [Axis::X, Axis::Y] {
-        for dir in Direction::BOTH {
-            let mut line = format!("{axis} {dir} step/period at 20 Hz [µm]:");
-            for a in [
-                6.0, 8.0, 9.0, 10.0, 11.0, 12.0, 15.0, 20.0, 35.0, 40.0, 60.0, 80.0, 90.0,
-            ] {
-                let v = velocity(&p, axis, dir, a, 20.0);
-                line += &format!(" {a}V:{:.4}", v / 20.0);
-            }
-            println!("{line}");
-            let mut line = format!("{axis} {dir} v [µm/s]:");
-            for (a, f) in [
-                (35.0, 5.0),
-                (35.0, 20.0),
-                (60.0, 10.0),
-                (90.0, 1.0),
-                (90.0, 10.0),
-                (90.0, 20.0),
-            ] {
-                line += &format!(" ({a} V, {f} Hz): {:.3}", velocity(&p, axis, dir, a, f));
-            }
-            println!("{line}");
+    for (axis, dir, expected) in DOCUMENTED_VELOCITIES_UM_S {
+        let mut line = format!("{axis} {dir} v [µm/s]:");
+        for ((a, f), want) in DOCUMENTED_POINTS.into_iter().zip(expected) {
+            let v = velocity(&p, axis, dir, a, f);
+            line += &format!(" ({a} V, {f} Hz): {v:.3}");
+            assert!(
+                (v - want).abs() < TABLE_ROUNDING_UM_S,
+                "{axis} {dir} {a} V {f} Hz: {v} vs documented {want}"
+            );
         }
+        println!("{line}");
     }
 }
 
-/// Prints how many steps of each kind one period costs.
+/// Cost guard of the default integrator (step counts, not wall time): a 20 Hz period stays
+/// around 50 committed steps, against 200 000 for the reference (docs/plant.md §6).
+const MAX_STEPS_PER_PERIOD: f64 = 100.0;
+const MAX_SLIDE_STEPS_PER_PERIOD: f64 = 40.0;
+
 #[test]
-#[ignore]
-fn print_step_counts() {
+fn default_integrator_step_budget() {
     let p = quiet_platform();
     for a in [10.0, 35.0, 90.0, 150.0] {
         let mut sim = AxisSimulator::new(&p, Axis::Y, 0, Integrator::EventDriven);
         sim.set_drive(drive(a, 20.0, Direction::Forward), 0.0)
             .unwrap();
         sim.advance_to(1.0);
-        println!(
-            "{a} V: {} steps, {} sliding, per period",
-            sim.step_count() as f64 / 20.0,
-            sim.slide_step_count() as f64 / 20.0
+        let steps = sim.step_count() as f64 / 20.0;
+        let slide = sim.slide_step_count() as f64 / 20.0;
+        println!("{a} V: {steps} steps, {slide} sliding, per period");
+        assert!(
+            steps < MAX_STEPS_PER_PERIOD,
+            "{a} V: {steps} steps per period"
+        );
+        assert!(
+            slide < MAX_SLIDE_STEPS_PER_PERIOD,
+            "{a} V: {slide} sliding steps per period"
         );
     }
 }
 
-/// Prints wall-clock cost of 10 simulated seconds (no assertion on time; see benches/plant.rs).
-#[test]
-#[ignore]
-fn print_speed() {
-    let p = quiet_platform();
-    for (a, f, log) in [
-        (90.0, 20.0, 0.0),
-        (90.0, 20.0, 1e-3),
-        (90.0, 1.0, 0.0),
-        (90.0, 1.0, 1e-3),
-    ] {
-        let mut sim = AxisSimulator::new(&p, Axis::Y, 0, Integrator::EventDriven);
-        sim.set_drive(drive(a, f, Direction::Forward), 0.0).unwrap();
-        let t0 = std::time::Instant::now();
-        let mut acc = 0.0;
-        if log > 0.0 {
-            for k in 1..=10000 {
-                let t = k as f64 * 1e-3;
-                sim.advance_to(t);
-                acc += sim.position_um(t);
-            }
-        } else {
-            sim.advance_to(10.0);
-            acc += sim.position_um(10.0);
-        }
-        let el = t0.elapsed().as_secs_f64();
-        println!(
-            "{a} V {f} Hz log {log}: {:.1} µs per simulated s ({:.0}x real time) {acc:.3}",
-            el / 10.0 * 1e6,
-            10.0 / el
-        );
-    }
-}
+/// The transient after a flyback dies out within this time [µs] (closed-form ramp afterwards).
+const MAX_SETTLE_US: usize = 10_000;
+/// Sliding ends within this time after the flyback start [µs] (docs/plant.md §2).
+const MAX_SLIDING_US: usize = 100;
 
 #[test]
-#[ignore]
-fn print_settle_time() {
+fn transient_settles_and_sliding_ends_quickly() {
     let p = quiet_platform();
     for f in [1.0, 20.0] {
         let mut sim = AxisSimulator::new(&p, Axis::Y, 0, Integrator::EventDriven);
         sim.set_drive(drive(90.0, f, Direction::Forward), 0.0)
             .unwrap();
         let t_fly_end = 3.0 / f;
-        let mut settle = None;
-        for k in 0..20000 {
-            let t = t_fly_end + k as f64 * 1e-6;
-            sim.advance_to(t);
-            if sim.is_settled() && settle.is_none() {
-                settle = Some(k);
-            }
-        }
-        println!(
-            "{f} Hz: settled {settle:?} µs after the flyback, steps {}",
-            sim.step_count()
+        let settle = (0..MAX_SETTLE_US).find(|&k| {
+            sim.advance_to(t_fly_end + k as f64 * 1e-6);
+            sim.is_settled()
+        });
+        println!("{f} Hz: settled {settle:?} µs after the flyback");
+        assert!(
+            settle.is_some(),
+            "{f} Hz: not settled after {MAX_SETTLE_US} µs"
         );
     }
-}
-
-#[test]
-#[ignore]
-fn print_slide_window() {
-    let p = quiet_platform();
     for a in [10.0, 35.0, 90.0] {
         let mut sim = AxisSimulator::new(&p, Axis::Y, 0, Integrator::EventDriven);
-        sim.set_drive(drive(a, 20.0, Direction::Forward), 0.0).unwrap();
+        sim.set_drive(drive(a, 20.0, Direction::Forward), 0.0)
+            .unwrap();
         let fly_start = 0.1 - 5e-6;
         sim.advance_to(fly_start);
         let mut last = sim.slide_step_count();
-        let mut last_t = 0;
+        let mut last_us = 0;
         for k in 0..3000 {
             sim.advance_to(fly_start + k as f64 * 1e-6);
-            if sim.slide_step_count() != last { last = sim.slide_step_count(); last_t = k; }
+            if sim.slide_step_count() != last {
+                last = sim.slide_step_count();
+                last_us = k;
+            }
         }
-        println!("{a} V: last sliding step {last_t} µs after the flyback start");
+        println!("{a} V: last sliding step {last_us} µs after the flyback start");
+        assert!(
+            last_us > 0 && last_us < MAX_SLIDING_US,
+            "{a} V: sliding until {last_us} µs"
+        );
     }
 }
