@@ -180,7 +180,8 @@ fn assert_agreement(axis: Axis, d: Direction, a: f64, f: f64, periods: usize) ->
     r
 }
 
-/// Representative subset of the paper grid (the full grid: `full_grid_reference_agreement`).
+/// Representative subset of the paper grid (the full grid: `full_grid_reference_agreement`),
+/// plus the amplifier limit and high frequencies where the transient overlaps the next flyback.
 #[test]
 fn reference_agreement_subset() {
     for d in Direction::BOTH {
@@ -190,6 +191,8 @@ fn reference_agreement_subset() {
             (60.0, 13.0),
             (9.0, 20.0),
             (150.0, 20.0),
+            (90.0, 1000.0),
+            (40.0, 300.0),
         ] {
             let r = assert_agreement(Axis::Y, d, a, f, 3);
             println!("y {d} {a} V {f} Hz: {r:?}");
@@ -474,6 +477,10 @@ fn trajectory_rows_follow_the_drive() {
     st.stop(Axis::X).unwrap();
     let rest = record(&mut st, Axis::X, 0.2, 0.1).unwrap();
     assert_eq!(rest.last().unwrap().amplitude_v, 0.0);
+    let both = record_axes(&mut st, &[Axis::X, Axis::Y], 0.1, 0.05).unwrap();
+    assert_eq!(both.len(), 6);
+    assert_eq!((both[0].axis, both[1].axis), (Axis::X, Axis::Y));
+    assert_eq!(both[4].t_s, both[5].t_s);
 }
 
 proptest! {

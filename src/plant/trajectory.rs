@@ -47,17 +47,35 @@ pub fn record(
     duration_s: f64,
     log_period_s: f64,
 ) -> Result<Vec<TrajectorySample>, PlantError> {
-    check_axis(stage, axis)?;
+    record_axes(stage, &[axis], duration_s, log_period_s)
+}
+
+/// Like [`record`] for several axes: at each instant one row per axis, in the order given.
+pub fn record_axes(
+    stage: &mut dyn Stage,
+    axes: &[Axis],
+    duration_s: f64,
+    log_period_s: f64,
+) -> Result<Vec<TrajectorySample>, PlantError> {
+    for &axis in axes {
+        check_axis(stage, axis)?;
+    }
     check_durations(duration_s, log_period_s)?;
     let t0 = stage.time_s();
     let n = (duration_s / log_period_s - 1e-9).ceil().max(0.0) as usize;
-    let mut out = Vec::with_capacity(n + 1);
-    let fallback_dir = stage.drive(axis).map(|d| d.direction());
-    out.push(sample(stage, axis, fallback_dir));
-    for k in 1..=n {
-        let target = t0 + (k as f64 * log_period_s).min(duration_s);
-        stage.advance(target - stage.time_s())?;
-        out.push(sample(stage, axis, fallback_dir));
+    let mut out = Vec::with_capacity((n + 1) * axes.len());
+    let fallback: Vec<Option<Direction>> = axes
+        .iter()
+        .map(|&a| stage.drive(a).map(|d| d.direction()))
+        .collect();
+    for k in 0..=n {
+        if k > 0 {
+            let target = t0 + (k as f64 * log_period_s).min(duration_s);
+            stage.advance(target - stage.time_s())?;
+        }
+        for (&axis, &fb) in axes.iter().zip(&fallback) {
+            out.push(sample(stage, axis, fb));
+        }
     }
     Ok(out)
 }
