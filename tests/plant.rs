@@ -494,6 +494,25 @@ proptest! {
         prop_assert!(steps.iter().all(|s| s.abs() < DEAD_ZONE_STEP_UM), "{:?}", steps);
     }
 
+    /// Advancing in arbitrary chunks (as an SEM sampling lines would) gives the trajectory of a
+    /// single long advance: queries never change the integration grid.
+    #[test]
+    fn chunked_advance_matches_single_advance(chunks_us in proptest::collection::vec(1u32..20_000, 5..60), a in 20.0f64..90.0) {
+        let d = drive(a, 20.0, Direction::Backward);
+        let mut chunked = PhysicsStage::new(quiet_platform(), 0).unwrap();
+        chunked.set_drive(Axis::Y, d).unwrap();
+        for c in &chunks_us {
+            chunked.advance(*c as f64 * 1e-6).unwrap();
+            prop_assert!(chunked.true_position_um().unwrap()[1].is_finite());
+        }
+        let mut single = PhysicsStage::new(quiet_platform(), 0).unwrap();
+        single.set_drive(Axis::Y, d).unwrap();
+        single.advance(chunked.time_s()).unwrap();
+        let (yc, ys) = (chunked.true_position_um().unwrap()[1], single.true_position_um().unwrap()[1]);
+        // Only the rounding of the summed clock differs (≤ 1e-15 s · 0.2 m/s).
+        prop_assert!((yc - ys).abs() < 1e-9, "{} vs {}", yc, ys);
+    }
+
     /// Above the dead zone every period steps in the drive direction.
     #[test]
     fn steps_follow_the_direction(a in 15.0f64..150.0, f in 1.0f64..20.0, fwd in any::<bool>()) {
