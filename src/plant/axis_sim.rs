@@ -453,12 +453,6 @@ impl AxisSimulator {
     pub fn position_um(&self, t_s: f64) -> f64 {
         self.state_at(t_s)[2] + self.drift.at(t_s)
     }
-
-    /// Piezo input gain × voltage at the committed segment [µm] (diagnostics).
-    pub fn piezo_input_um(&self, t_s: f64) -> f64 {
-        let tau = (t_s - self.seg.start_s) * 1e6;
-        self.seg.u0_um + self.seg.r_um_us * tau
-    }
 }
 
 #[inline]
@@ -467,5 +461,62 @@ fn clip(h: f64, remaining: f64, tau: f64, len: f64) -> (f64, f64) {
         (remaining, len)
     } else {
         (h, tau + h)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sim(integrator: Integrator, seed: u64) -> AxisSimulator {
+        AxisSimulator::new(
+            &PlatformParams::default_platform(),
+            Axis::X,
+            seed,
+            integrator,
+        )
+    }
+
+    #[test]
+    fn periods_follow_the_drive_and_both_integrators_draw_the_same_gains() {
+        let d = Drive::new(50.0, 100.0, Direction::Forward, 1000.0).unwrap();
+        let mut a = sim(Integrator::EventDriven, 5);
+        let mut b = sim(Integrator::ReferenceRk4, 5);
+        a.set_drive(d, 0.0).unwrap();
+        b.set_drive(d, 0.0).unwrap();
+        let mut gains = Vec::new();
+        for k in 1..=5 {
+            let t = k as f64 * 0.01 + 1e-4;
+            a.advance_to(t);
+            b.advance_to(t);
+            assert!((a.period_start_s().unwrap() - k as f64 * 0.01).abs() < 1e-12);
+            let (ga, gb) = (
+                a.period.unwrap().gain_um_per_v,
+                b.period.unwrap().gain_um_per_v,
+            );
+            assert_eq!(ga.to_bits(), gb.to_bits());
+            gains.push(ga);
+        }
+        // The 1 % variation makes consecutive periods differ.
+        assert!(gains.windows(2).all(|w| w[0] != w[1]));
+        // Flyback phase just before a boundary.
+        a.advance_to(0.06 - 2e-6);
+        assert_eq!(a.phase, Phase::Flyback);
+    }
+
+    #[test]
+    fn idle_axis_starts_at_once_and_stop_finishes_the_period() {
+        let mut a = sim(Integrator::EventDriven, 0);
+        a.advance_to(0.123);
+        let d = Drive::new(30.0, 10.0, Direction::Backward, 1000.0).unwrap();
+        a.set_drive(d, 0.123).unwrap();
+        assert_eq!(a.period_start_s(), Some(0.123));
+        a.stop();
+        a.advance_to(0.2229);
+        assert_eq!(a.active_drive(), Some(d));
+        a.advance_to(0.2231);
+        assert_eq!(a.active_drive(), None);
+        let too_fast = Drive::new(30.0, 2000.0, Direction::Backward, 1e4).unwrap();
+        assert!(a.set_drive(too_fast, 0.3).is_err());
     }
 }
