@@ -21,6 +21,7 @@ pub mod error;
 mod modules;
 mod resolver;
 pub mod session;
+pub mod stage;
 
 pub use self::core::{column_array, stream_seed, Frame, TableHandle};
 pub use error::{ScriptError, ScriptErrorKind};

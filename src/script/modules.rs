@@ -5,5 +5,8 @@ use super::ScriptModule;
 
 /// Every native module, in registration order.
 pub fn modules() -> Vec<Box<dyn ScriptModule>> {
-    vec![Box::new(super::core::CoreModule)]
+    vec![
+        Box::new(super::core::CoreModule),
+        Box::new(super::stage::StageModule),
+    ]
 }
