@@ -1,34 +1,35 @@
-// The generic table API: record your own measurements, derive results, read them back.
-// Run: cargo run --release -- run scripts/example.rhai --set points=5
+// Drive each axis of the simulated ISIR-robotex stage both ways and record the trajectories.
+//   cargo run --release -- run scripts/example.rhai [--set amplitude_v=60 --set frequency_hz=10]
+// Tables: `trajectory` (t_s, axis, x_um, amplitude_v, frequency_hz, direction) and
+// `velocities` (axis, direction, amplitude_v, frequency_hz, velocity_um_s, r2), the velocity
+// being the slope of x(t) over the drive.
 import "lib/stats" as stats;
 
-let points = param("points", 4);
-let noise_um = param("noise_um", 0.05);
-units_expected(points);
+let amplitude_v = param("amplitude_v", 90.0);
+let frequency_hz = param("frequency_hz", 20.0);
+let duration_s = param("duration_s", 2.0);
 
-// One unit of work per operating point: resumable with --resume.
-let raw = table("readings", ["point", "t_s", "x_um"]);
-let fits = table("fits", ["point", "velocity_um_s", "r2"]);
-for p in 0..points {
-    unit(`readings/point=${p}`, || {
-        let r = rng(`readings/${p}`);        // independent seeded stream per point
-        let v_true = 1.0 + p;                // µm/s
-        let ts = [];
-        let xs = [];
-        for k in 0..20 {
-            let t = k * 0.5;
-            let x = v_true * t + r.normal(0.0, noise_um);
-            raw.append(#{ point: p, t_s: t, x_um: x });
-            ts.push(t);
-            xs.push(x);
-        }
-        let fit = stats::linear_fit(ts, xs);
-        fits.append(#{ point: p, velocity_um_s: fit.slope, r2: fit.r2 });
-        fit.slope
-    });
+let velocities = table("velocities", ["axis", "direction", "amplitude_v", "frequency_hz", "velocity_um_s", "r2"]);
+units_expected(4);
+
+for axis in ["x", "y"] {
+    for direction in ["forward", "backward"] {
+        let key = `drive/${axis}/${direction}`;
+        unit(key, || {
+            // Each unit builds its own stage (seeded by the run seed and the key), so a resumed
+            // run that skips completed units draws exactly the same numbers.
+            let s = stage(#{ stream: key });
+            let first = table("trajectory").len();
+            s.drive(axis, #{ amplitude_v: amplitude_v, frequency_hz: frequency_hz,
+                             direction: direction, duration_s: duration_s, log_period_s: 0.01 });
+            s.stop(axis);
+            let t = table("trajectory").column("t_s");
+            let x = table("trajectory").column("x_um");
+            let fit = stats::linear_fit(t.extract(first), x.extract(first));
+            velocities.append(#{ axis: axis, direction: direction, amplitude_v: amplitude_v,
+                                 frequency_hz: frequency_hz, velocity_um_s: fit.slope, r2: fit.r2 });
+            print(`${axis} ${direction}: ${fit.slope} µm/s`);
+            fit.slope
+        });
+    }
 }
-raw.save();
-fits.save();
-
-let back = load_table("fits");
-print(`fitted ${back.len()} points; mean velocity ${back.mean("velocity_um_s")} µm/s`);

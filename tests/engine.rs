@@ -584,23 +584,77 @@ fn help_has_examples_and_usage_errors_exit_2() {
 }
 
 #[test]
-fn example_scripts_run() {
+fn example_script_drives_each_axis_both_ways() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let d = tempfile::tempdir().unwrap();
     let o = run_script(d.path(), &root.join("scripts/example.rhai"), &[]);
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     let run = only_run(d.path());
-    let fits = frame(&run, "fits");
-    assert_eq!(fits.height(), 4);
-    let v: Vec<f64> = fits
+    let v = frame(&run, "velocities");
+    assert_eq!(v.height(), 4);
+    let vel: Vec<f64> = v
         .column("velocity_um_s")
         .unwrap()
         .f64()
         .unwrap()
         .into_no_null_iter()
         .collect();
-    // 20 samples over 9.5 s with 0.05 µm noise: slope error well below 0.05 µm/s.
-    for (p, v) in v.iter().enumerate() {
-        assert!((v - (1.0 + p as f64)).abs() < 0.05, "point {p}: {v}");
+    // Order: x forward, x backward, y forward, y backward. The paper's Y maxima at 90 V / 20 Hz
+    // are +17.23 / −22.96 µm/s; the simulator is calibrated to ±0.5 µm/s of them.
+    assert!(vel[0] > 10.0 && vel[1] < -10.0, "{vel:?}");
+    assert!((vel[2] - 17.2).abs() < 0.5, "{vel:?}");
+    assert!((vel[3] + 23.0).abs() < 0.5, "{vel:?}");
+    let traj = frame(&run, "trajectory");
+    let names: Vec<String> = traj
+        .get_column_names()
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    assert_eq!(
+        names,
+        [
+            "t_s",
+            "axis",
+            "x_um",
+            "amplitude_v",
+            "frequency_hz",
+            "direction"
+        ]
+    );
+    assert_eq!(traj.height(), 4 * 201);
+}
+
+#[test]
+fn stage_functions_check_their_arguments() {
+    let cases = [
+        (
+            "let s = stage();\ns.drive(\"y\", #{amplitude_v: 160, frequency_hz: 20});\n",
+            "drive(): argument `amplitude_v` = 160 is out of range: allowed 0 to 150 V",
+        ),
+        (
+            "let s = stage();\ns.drive(\"w\", #{amplitude_v: 60, frequency_hz: 20});\n",
+            "drive(): unknown axis `w` (expected one of: x, y, z)",
+        ),
+        (
+            "let s = stage();\ns.drive(\"x\", #{amplitude_v: 60, frequncy_hz: 20});\n",
+            "drive(): unknown option `frequncy_hz`",
+        ),
+        (
+            "let s = stage();\ns.drive(\"x\", #{amplitude_v: 60, frequency_hz: 20, direction: \"up\"});\n",
+            "drive(): unknown direction `up`",
+        ),
+        (
+            "let s = stage(#{platform: \"missing.toml\"});\n",
+            "stage(): cannot read platform file",
+        ),
+    ];
+    for (script, expected) in cases {
+        let d = tempfile::tempdir().unwrap();
+        let s = write(d.path(), "s.rhai", script);
+        let o = run_script(d.path(), &s, &[]);
+        assert_eq!(o.status.code(), Some(1));
+        let e = stderr(&o);
+        assert!(e.contains(expected), "expected `{expected}` in:\n{e}");
+        assert!(e.contains("s.rhai:"), "{e}");
     }
 }

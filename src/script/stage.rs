@@ -6,7 +6,9 @@ use super::args::{self, fail, lib_err, Options, RhaiResult};
 use super::session::SessionRef;
 use super::{stream_seed, ScriptModule};
 use crate::axis::{Axis, Direction};
-use crate::plant::{self, Drive, IdealStage, PhysicsStage, PlatformParams, Stage, TrajectorySample};
+use crate::plant::{
+    self, Drive, IdealStage, PhysicsStage, PlatformParams, Stage, TrajectorySample,
+};
 use polars::prelude::*;
 use rhai::{Dynamic, Engine, Map};
 use std::cell::RefCell;
@@ -55,11 +57,13 @@ pub fn derived_seed(run_seed: u64, name: &str) -> u64 {
 
 pub fn parse_axis(v: &Dynamic, func: &str) -> RhaiResult<Axis> {
     let s = args::text(v, func, "axis")?;
-    s.parse::<Axis>().or_else(|e| fail(format!("{func}(): {e}")))
+    s.parse::<Axis>()
+        .or_else(|e| fail(format!("{func}(): {e}")))
 }
 
 pub fn parse_direction(s: &str, func: &str) -> RhaiResult<Direction> {
-    s.parse::<Direction>().or_else(|e| fail(format!("{func}(): {e}")))
+    s.parse::<Direction>()
+        .or_else(|e| fail(format!("{func}(): {e}")))
 }
 
 /// Rows of the `trajectory` table.
@@ -84,7 +88,14 @@ fn position_map(stage: &dyn Stage) -> Map {
     m
 }
 
-const STAGE_OPTIONS: &[&str] = &["kind", "platform", "map", "seed", "max_frequency_hz"];
+const STAGE_OPTIONS: &[&str] = &[
+    "kind",
+    "platform",
+    "map",
+    "seed",
+    "stream",
+    "max_frequency_hz",
+];
 const DRIVE_OPTIONS: &[&str] = &[
     "amplitude_v",
     "frequency_hz",
@@ -98,14 +109,15 @@ fn make_stage(session: &SessionRef, opts: &Map) -> RhaiResult<StageHandle> {
     let sess = session.borrow();
     let seed = match o.raw("seed") {
         Some(v) => args::count(v, "stage", "seed", i64::MAX)? as u64,
-        None => derived_seed(sess.seed, "stage"),
+        None => derived_seed(sess.seed, &o.text_or("stream", "stage")?),
     };
     let kind = o.text_or("kind", "physics")?;
     let spec = match kind.as_str() {
         "physics" => {
             let params = match o.text_opt("platform")? {
-                Some(p) => PlatformParams::from_file(&sess.resolve_path(&p))
-                    .map_err(lib_err("stage"))?,
+                Some(p) => {
+                    PlatformParams::from_file(&sess.resolve_path(&p)).map_err(lib_err("stage"))?
+                }
                 None => PlatformParams::default_platform(),
             };
             StageSpec::Physics(Arc::new(params))
@@ -145,9 +157,14 @@ impl ScriptModule for StageModule {
     fn register(&self, engine: &mut Engine, session: &SessionRef) {
         engine.register_type_with_name::<StageHandle>("Stage");
         let s = Rc::downgrade(session);
-        reg!(engine, "stage", ["Stage"], move || -> RhaiResult<StageHandle> {
-            make_stage(&s.upgrade().expect("session"), &Map::new())
-        });
+        reg!(
+            engine,
+            "stage",
+            ["Stage"],
+            move || -> RhaiResult<StageHandle> {
+                make_stage(&s.upgrade().expect("session"), &Map::new())
+            }
+        );
         let s = Rc::downgrade(session);
         reg!(
             engine,
@@ -193,7 +210,13 @@ impl ScriptModule for StageModule {
         reg!(
             engine,
             "record",
-            ["stage: Stage", "axis: string", "duration_s: number", "log_period_s: number", "float"],
+            [
+                "stage: Stage",
+                "axis: string",
+                "duration_s: number",
+                "log_period_s: number",
+                "float"
+            ],
             move |h: &mut StageHandle,
                   axis: Dynamic,
                   duration_s: Dynamic,
@@ -240,8 +263,11 @@ impl ScriptModule for StageModule {
             ["stage: Stage", "map"],
             |h: &mut StageHandle| -> Map { position_map(h.stage.borrow().as_ref()) }
         );
-        reg!(engine, "time_s", ["stage: Stage", "float"], |h: &mut StageHandle| -> f64 {
-            h.stage.borrow().time_s()
-        });
+        reg!(
+            engine,
+            "time_s",
+            ["stage: Stage", "float"],
+            |h: &mut StageHandle| -> f64 { h.stage.borrow().time_s() }
+        );
     }
 }
