@@ -54,12 +54,35 @@ enum Command {
         #[arg(default_value = store::DEFAULT_RUNS_DIR)]
         dir: PathBuf,
     },
+    /// Fit velocity maps F(a, f) per axis and direction to a `sweep` table (Parquet).
+    #[command(
+        after_help = "Examples:\n  nanompc fit data/runs/RUN/sweep.parquet --out maps.json\n  \
+        nanompc fit sweep.parquet --degree 2,1 --dead-zone-v 35 --out maps.json"
+    )]
+    Fit(FitArgs),
     /// Show a run's manifest and, per table, its schema (with units) and row count.
     #[command(after_help = "Example:\n  nanompc show data/runs/20261213T080000Z-example-1a2b3c")]
     Show {
         /// The run folder.
         run_dir: PathBuf,
     },
+}
+
+#[derive(Args)]
+struct FitArgs {
+    /// The sweep table (columns axis, direction, amplitude_v, frequency_hz, repeat,
+    /// velocity_um_s, velocity_se_um_s, r2, n_samples, window_s, source).
+    sweep: PathBuf,
+    /// Fixed polynomial degrees in amplitude and frequency, e.g. `2,1` (each 0–3). Without it
+    /// the degree is chosen by 5-fold cross-validation up to 3,3.
+    #[arg(long, value_name = "A,F")]
+    degree: Option<String>,
+    /// Amplitude below which the map is zero [V].
+    #[arg(long, default_value_t = 35.0)]
+    dead_zone_v: f64,
+    /// Where to write the map file (JSON).
+    #[arg(long, default_value = "maps.json")]
+    out: PathBuf,
 }
 
 #[derive(Args)]
@@ -304,6 +327,60 @@ fn cmd_run(args: RunArgs) -> Result<u8> {
     })
 }
 
+fn cmd_fit(args: FitArgs) -> Result<u8> {
+    use nanompc::velocity_map::FitSettings;
+    let mut settings = FitSettings::default();
+    if let Some(d) = &args.degree {
+        let parts: Vec<Option<usize>> = d.split(',').map(|p| p.trim().parse().ok()).collect();
+        match parts.as_slice() {
+            [Some(a), Some(f)] => settings = FitSettings::fixed(*a, *f),
+            _ => {
+                eprintln!("error: --degree `{d}`: expected two integers A,F (each 0 to 3)");
+                return Ok(EXIT_USAGE);
+            }
+        }
+    }
+    settings.dead_zone_v = args.dead_zone_v;
+    if let Err(e) = settings.validate() {
+        eprintln!("error: {e}");
+        return Ok(EXIT_USAGE);
+    }
+    let df = match store::parquet::read_file(&args.sweep) {
+        Ok(df) => df,
+        Err(e) => {
+            eprintln!("error: cannot read the sweep table: {e}");
+            return Ok(EXIT_USAGE);
+        }
+    };
+    let (file, outcome) = match script::characterize::fit_frame(&df, &args.sweep, &settings) {
+        Ok(x) => x,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return Ok(EXIT_SCRIPT);
+        }
+    };
+    file.save(&args.out)
+        .with_context(|| format!("writing {}", args.out.display()))?;
+    println!(
+        "{:<4} {:<9} {:>6} {:>10} {:>8} {:>13} {:>7}",
+        "axis", "direction", "degree", "rmse um/s", "r2", "max|res| um/s", "points"
+    );
+    for r in &outcome.reports {
+        println!(
+            "{:<4} {:<9} {:>6} {:>10.4} {:>8.5} {:>13.4} {:>7}",
+            r.axis.as_str(),
+            r.direction.as_str(),
+            format!("{},{}", r.deg_a, r.deg_f),
+            r.rmse_um_s,
+            r.r2,
+            r.max_abs_residual_um_s,
+            r.n_points
+        );
+    }
+    println!("maps written to {}", args.out.display());
+    Ok(EXIT_OK)
+}
+
 fn cmd_check(path: &Path) -> Result<u8> {
     let errors = match script::check(path, &Limits::default()) {
         Ok(e) => e,
@@ -443,6 +520,7 @@ fn main() -> ExitCode {
         Command::Check { script } => cmd_check(&script),
         Command::Runs { dir } => cmd_runs(&dir),
         Command::Show { run_dir } => cmd_show(&run_dir),
+        Command::Fit(args) => cmd_fit(args),
     };
     match result {
         Ok(code) => ExitCode::from(code),

@@ -175,6 +175,16 @@ const F64_TAG: &str = "$f64";
 /// A unit result as JSON, floats encoded exactly (`{"$f64": "0.1"}`, Rust's shortest round-trip
 /// form) so that a resumed run returns bit-identical values. Errors with the offending type.
 pub fn to_json_exact(v: &Dynamic) -> Result<serde_json::Value, String> {
+    to_json(v, true)
+}
+
+/// A script value as plain JSON (floats as JSON numbers), e.g. to deserialize settings structs
+/// with serde (JSON accepts an int where a float is expected, as scripts do).
+pub fn to_json_plain(v: &Dynamic) -> Result<serde_json::Value, String> {
+    to_json(v, false)
+}
+
+fn to_json(v: &Dynamic, exact: bool) -> Result<serde_json::Value, String> {
     use serde_json::Value as J;
     Ok(if v.is_unit() {
         J::Null
@@ -182,6 +192,10 @@ pub fn to_json_exact(v: &Dynamic) -> Result<serde_json::Value, String> {
         J::Bool(b)
     } else if let Ok(i) = v.as_int() {
         J::from(i)
+    } else if let (Ok(x), false) = (v.as_float(), exact) {
+        serde_json::Number::from_f64(x)
+            .map(J::Number)
+            .ok_or_else(|| format!("non-finite float {x}"))?
     } else if let Ok(x) = v.as_float() {
         J::Object(serde_json::Map::from_iter([(
             F64_TAG.to_string(),
@@ -191,12 +205,16 @@ pub fn to_json_exact(v: &Dynamic) -> Result<serde_json::Value, String> {
         J::String(v.to_string())
     } else if v.is_array() {
         let a = v.clone().into_array().expect("is array");
-        J::Array(a.iter().map(to_json_exact).collect::<Result<_, _>>()?)
+        J::Array(
+            a.iter()
+                .map(|x| to_json(x, exact))
+                .collect::<Result<_, _>>()?,
+        )
     } else if v.is_map() {
         let m = v.clone().cast::<Map>();
         J::Object(
             m.iter()
-                .map(|(k, x)| Ok((k.to_string(), to_json_exact(x)?)))
+                .map(|(k, x)| Ok((k.to_string(), to_json(x, exact)?)))
                 .collect::<Result<_, String>>()?,
         )
     } else {

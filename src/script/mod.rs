@@ -16,6 +16,7 @@ macro_rules! reg {
 }
 
 pub mod args;
+pub mod characterize;
 mod core;
 pub mod error;
 mod modules;
@@ -23,7 +24,9 @@ mod resolver;
 pub mod session;
 pub mod stage;
 
-pub use self::core::{column_array, stream_seed, Frame, TableHandle};
+pub use self::core::{
+    column_array, from_json_exact, stream_seed, to_json_exact, to_json_plain, Frame, TableHandle,
+};
 pub use error::{ScriptError, ScriptErrorKind};
 pub use modules::modules;
 pub use session::{Session, SessionRef};

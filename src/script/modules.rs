@@ -8,5 +8,6 @@ pub fn modules() -> Vec<Box<dyn ScriptModule>> {
     vec![
         Box::new(super::core::CoreModule),
         Box::new(super::stage::StageModule),
+        Box::new(super::characterize::CharacterizeModule),
     ]
 }

@@ -1,0 +1,442 @@
+//! Script access to velocity characterization and maps: run sweep plans (each operating point a
+//! resumable unit of work, points measured in parallel), fit polynomial maps from a `sweep`
+//! table or Parquet file, save/load map files, evaluate maps, their derivatives and inverses.
+
+use super::args::{self, fail, lib_err, Options, RhaiResult};
+use super::session::SessionRef;
+use super::stage::{derived_seed, parse_axis, parse_direction, StageHandle, StageSpec};
+use super::ScriptModule;
+use crate::axis::{Axis, Direction, VelocityModel};
+use crate::characterize::{run_sweep, PositionProbe, SweepPlan, TruthProbe};
+use crate::plant::PlatformParams;
+use crate::store::parquet;
+use crate::velocity_map::{
+    coefficient_frame, fit_sweep, residual_frame, rows_from_frame, sweep_frame, DegreeSelection,
+    FitSettings, MapFile, MapSet, Provenance, SweepRow,
+};
+use polars::prelude::DataFrame;
+use rayon::prelude::*;
+use rhai::{Array, Dynamic, Engine, Map};
+use std::ops::ControlFlow;
+use std::path::Path;
+use std::rc::Rc;
+use std::sync::Arc;
+
+/// Table kinds written by this module.
+pub const SWEEP: &str = "sweep";
+pub const MAP_RESIDUALS: &str = "map_residuals";
+pub const MAP_COEFFICIENTS: &str = "map_coefficients";
+
+/// How each sweep point measures positions (each point builds its own probe, seeded per unit).
+#[derive(Debug, Clone, Copy)]
+pub enum ProbeSpec {
+    /// The stage's true position sampled at a fixed rate, with optional noise and loss.
+    Truth {
+        rate_hz: f64,
+        noise_um: f64,
+        loss_probability: f64,
+    },
+}
+
+impl ProbeSpec {
+    fn build(&self, seed: u64) -> Result<Box<dyn PositionProbe>, String> {
+        match *self {
+            ProbeSpec::Truth {
+                rate_hz,
+                noise_um,
+                loss_probability,
+            } => Ok(Box::new(
+                TruthProbe::new(rate_hz, noise_um, seed)
+                    .and_then(|p| p.with_loss_probability(loss_probability))
+                    .map_err(|e| e.to_string())?,
+            )),
+        }
+    }
+}
+
+/// Measures one unit of `plan` (by key) on a fresh stage and probe seeded by the unit key: units
+/// are independent of each other, so they run in parallel and a resumed sweep equals an
+/// uninterrupted one.
+fn measure_unit(
+    plan: &SweepPlan,
+    stage: &StageSpec,
+    probe: &ProbeSpec,
+    run_seed: u64,
+    key: &str,
+) -> Result<SweepRow, String> {
+    let mut st = stage
+        .build(derived_seed(run_seed, &format!("{key}/stage")))
+        .map_err(|e| e.to_string())?;
+    let mut pr = probe.build(derived_seed(run_seed, &format!("{key}/probe")))?;
+    let mut row = None;
+    run_sweep(plan, st.as_mut(), pr.as_mut(), &|k| k != key, &mut |done| {
+        row = Some(done.row.clone());
+        ControlFlow::Break(())
+    })
+    .map_err(|e| e.to_string())?;
+    row.ok_or_else(|| format!("unit {key} produced no row"))
+}
+
+const SWEEP_OPTIONS: &[&str] = &[
+    "source",
+    "rate_hz",
+    "noise_um",
+    "loss_probability",
+    "stage",
+    "table",
+];
+
+fn run_sweep_script(session: &SessionRef, plan: Map, opts: Map) -> RhaiResult<i64> {
+    let json = super::to_json_plain(&Dynamic::from_map(plan))
+        .map_err(|t| format!("sweep(): plan: {t}"))?;
+    let plan: SweepPlan =
+        serde_json::from_value(json).map_err(|e| format!("sweep(): plan: {e}"))?;
+    plan.validate().map_err(lib_err("sweep"))?;
+    let o = Options::new(&opts, "sweep", SWEEP_OPTIONS)?;
+    let source = o.text_or("source", "truth")?;
+    let probe = match source.as_str() {
+        "truth" => ProbeSpec::Truth {
+            rate_hz: o.num_or("rate_hz", 10.0, 1e-3, 1e5, "Hz")?,
+            noise_um: o.num_or("noise_um", 0.0, 0.0, 1e3, "µm")?,
+            loss_probability: o.num_or("loss_probability", 0.0, 0.0, 0.99, "")?,
+        },
+        other => {
+            return fail(format!(
+                "sweep(): option `source` = `{other}` is unknown (expected truth)"
+            ))
+        }
+    };
+    let stage = match o.raw("stage") {
+        Some(v) => match v.clone().try_cast::<StageHandle>() {
+            Some(h) => h.spec,
+            None => return fail("sweep(): option `stage` must be a Stage (from stage())"),
+        },
+        None => StageSpec::Physics(Arc::new(PlatformParams::default_platform())),
+    };
+    let table = o.text_or("table", "sweep")?;
+    let units = plan.units().map_err(lib_err("sweep"))?;
+    let (run_seed, threads) = (session.borrow().seed, rayon::current_num_threads().max(1));
+    session.borrow_mut().set_expected_units(units.len() as u64);
+    // Reuse completed units (resume), then measure the rest in parallel batches, committing each
+    // batch's units in plan order.
+    let mut pending = Vec::new();
+    for u in &units {
+        let reused = session
+            .borrow_mut()
+            .reuse_unit(&u.key)
+            .map_err(lib_err("sweep"))?;
+        if reused.is_none() {
+            pending.push(u.key.clone());
+        }
+    }
+    for batch in pending.chunks(2 * threads) {
+        if session.borrow().interrupted() {
+            return fail("sweep(): interrupted");
+        }
+        let rows: Vec<Result<SweepRow, String>> = batch
+            .par_iter()
+            .map(|key| measure_unit(&plan, &stage, &probe, run_seed, key))
+            .collect();
+        for (key, row) in batch.iter().zip(rows) {
+            let row = row.map_err(|e| format!("sweep(): {e}"))?;
+            let df = sweep_frame(std::slice::from_ref(&row)).map_err(lib_err("sweep"))?;
+            let mut s = session.borrow_mut();
+            s.begin_unit(key).map_err(lib_err("sweep"))?;
+            s.append_frame(&table, SWEEP, df)
+                .map_err(lib_err("sweep"))?;
+            s.commit_unit(serde_json::Value::Null)
+                .map_err(lib_err("sweep"))?;
+        }
+    }
+    Ok(units.len() as i64)
+}
+
+/// A fitted or loaded set of velocity maps, as a script value.
+#[derive(Clone)]
+pub struct MapHandle {
+    pub file: Arc<MapFile>,
+    pub maps: Arc<MapSet>,
+}
+
+const FIT_OPTIONS: &[&str] = &["degree", "dead_zone_v", "max_degree", "folds", "cv_seed"];
+
+/// Fit settings from script options: `degree: [a, f]` fixes the degrees; otherwise k-fold
+/// cross-validation up to `max_degree: [a, f]` (default 3 × 3).
+pub fn fit_settings(opts: &Map, func: &str) -> RhaiResult<FitSettings> {
+    let o = Options::new(opts, func, FIT_OPTIONS)?;
+    let mut settings = FitSettings::default();
+    let pair = |key: &str| -> RhaiResult<Option<(usize, usize)>> {
+        match o.nums_opt(key, 0.0, 3.0, "")? {
+            None => Ok(None),
+            Some(v) if v.len() == 2 && v.iter().all(|x| x.fract() == 0.0) => {
+                Ok(Some((v[0] as usize, v[1] as usize)))
+            }
+            Some(_) => fail(format!(
+                "{func}(): option `{key}` must be two integers [degree_a, degree_f] from 0 to 3"
+            )),
+        }
+    };
+    if let Some((a, f)) = pair("degree")? {
+        settings = FitSettings::fixed(a, f);
+    } else if let DegreeSelection::CrossValidation {
+        max_deg_a,
+        max_deg_f,
+        folds,
+        seed,
+    } = settings.degree
+    {
+        let (max_a, max_f) = pair("max_degree")?.unwrap_or((max_deg_a, max_deg_f));
+        settings.degree = DegreeSelection::CrossValidation {
+            max_deg_a: max_a,
+            max_deg_f: max_f,
+            folds: o.count_or("folds", folds, 100)?,
+            seed: o.count_or("cv_seed", seed as usize, i64::MAX)? as u64,
+        };
+    }
+    settings.dead_zone_v = o.num_or("dead_zone_v", settings.dead_zone_v, 0.0, 150.0, "V")?;
+    settings.validate().map_err(lib_err(func))?;
+    Ok(settings)
+}
+
+/// Fits maps to the sweep rows of `df` (read from `file`, whose provenance is recorded).
+pub fn fit_frame(
+    df: &DataFrame,
+    file: &Path,
+    settings: &FitSettings,
+) -> Result<(MapFile, crate::velocity_map::FitOutcome), String> {
+    let rows = rows_from_frame(df).map_err(|e| format!("{}: {e}", file.display()))?;
+    let outcome = fit_sweep(&rows, settings).map_err(|e| format!("{}: {e}", file.display()))?;
+    let run_id = parquet::read_metadata(file)
+        .ok()
+        .and_then(|m| m.get(parquet::keys::RUN_ID).cloned());
+    let provenance = Provenance::from_sweep_file(file, run_id).map_err(|e| e.to_string())?;
+    Ok((MapFile::from_fit(&outcome, provenance), outcome))
+}
+
+fn fit_script(session: &SessionRef, source: &str, opts: Map) -> RhaiResult<MapHandle> {
+    let settings = fit_settings(&opts, "fit_map")?;
+    // A table of this run is saved first, so the map's provenance names a real file and hash.
+    let path = {
+        let mut s = session.borrow_mut();
+        if s.table_ref(source).is_some() {
+            s.save_table(source).map_err(lib_err("fit_map"))?;
+        }
+        match s.run().table_path(source) {
+            Some(p) => p,
+            None => s.resolve_path(source),
+        }
+    };
+    if !path.is_file() {
+        return fail(format!(
+            "fit_map(): `{source}` is neither a table of this run nor a Parquet file ({} not found)",
+            path.display()
+        ));
+    }
+    let df = parquet::read_file(&path).map_err(lib_err("fit_map"))?;
+    let (file, outcome) =
+        fit_frame(&df, &path, &settings).map_err(|e| format!("fit_map(): {e}"))?;
+    let residuals = residual_frame(&outcome.residual_rows()).map_err(lib_err("fit_map"))?;
+    let coefficients =
+        coefficient_frame(&outcome.coefficient_rows()).map_err(lib_err("fit_map"))?;
+    let mut s = session.borrow_mut();
+    s.append_frame("map_residuals", MAP_RESIDUALS, residuals)
+        .map_err(lib_err("fit_map"))?;
+    s.append_frame("map_coefficients", MAP_COEFFICIENTS, coefficients)
+        .map_err(lib_err("fit_map"))?;
+    Ok(MapHandle {
+        maps: Arc::new(outcome.maps),
+        file: Arc::new(file),
+    })
+}
+
+fn sample_map(m: &MapHandle, axis: Axis, dir: Direction, a: f64, f: f64) -> Map {
+    let s = m.maps.sample(axis, dir, a, f);
+    let mut out = Map::new();
+    out.insert("velocity_um_s".into(), s.velocity_um_s.into());
+    out.insert("d_da_um_s_per_v".into(), s.d_da_um_s_per_v.into());
+    out.insert("d_df_um_s_per_hz".into(), s.d_df_um_s_per_hz.into());
+    out
+}
+
+fn map_summary(m: &MapHandle) -> Array {
+    m.file
+        .maps
+        .iter()
+        .map(|r| {
+            let mut x = Map::new();
+            x.insert("axis".into(), r.axis.as_str().into());
+            x.insert("direction".into(), r.direction.as_str().into());
+            x.insert("deg_a".into(), (r.deg_a as i64).into());
+            x.insert("deg_f".into(), (r.deg_f as i64).into());
+            if let Some(fit) = &r.fit {
+                x.insert("rmse_um_s".into(), fit.rmse_um_s.into());
+                x.insert("r2".into(), fit.r2.into());
+                x.insert(
+                    "max_abs_residual_um_s".into(),
+                    fit.max_abs_residual_um_s.into(),
+                );
+                x.insert("n_points".into(), (fit.n_points as i64).into());
+            }
+            Dynamic::from_map(x)
+        })
+        .collect()
+}
+
+pub struct CharacterizeModule;
+
+impl ScriptModule for CharacterizeModule {
+    fn name(&self) -> &'static str {
+        "characterize"
+    }
+
+    fn register(&self, engine: &mut Engine, session: &SessionRef) {
+        engine.register_type_with_name::<MapHandle>("VelocityMaps");
+        let s = Rc::downgrade(session);
+        reg!(
+            engine,
+            "sweep",
+            ["plan: map", "options: map", "int"],
+            move |plan: Map, opts: Map| -> RhaiResult<i64> {
+                run_sweep_script(&s.upgrade().expect("session"), plan, opts)
+            }
+        );
+        let s = Rc::downgrade(session);
+        reg!(
+            engine,
+            "fit_map",
+            ["sweep: string", "options: map", "VelocityMaps"],
+            move |source: &str, opts: Map| -> RhaiResult<MapHandle> {
+                fit_script(&s.upgrade().expect("session"), source, opts)
+            }
+        );
+        let s = Rc::downgrade(session);
+        reg!(
+            engine,
+            "load_map",
+            ["path: string", "VelocityMaps"],
+            move |path: &str| -> RhaiResult<MapHandle> {
+                let sess = s.upgrade().expect("session");
+                let p = sess.borrow().resolve_path(path);
+                let file = MapFile::load(&p).map_err(lib_err("load_map"))?;
+                let maps = file.map_set().map_err(lib_err("load_map"))?;
+                Ok(MapHandle {
+                    file: Arc::new(file),
+                    maps: Arc::new(maps),
+                })
+            }
+        );
+        let s = Rc::downgrade(session);
+        reg!(
+            engine,
+            "save",
+            ["maps: VelocityMaps", "path: string", "()"],
+            move |m: &mut MapHandle, path: &str| -> RhaiResult<()> {
+                let sess = s.upgrade().expect("session");
+                let p = sess.borrow().resolve_path(path);
+                m.file.save(&p).map_err(lib_err("save"))
+            }
+        );
+        let s = Rc::downgrade(session);
+        reg!(
+            engine,
+            "save",
+            ["maps: VelocityMaps", "()"],
+            move |m: &mut MapHandle| -> RhaiResult<()> {
+                let sess = s.upgrade().expect("session");
+                let p = sess.borrow().run().dir().join("maps.json");
+                m.file.save(&p).map_err(lib_err("save"))
+            }
+        );
+        reg!(
+            engine,
+            "velocity",
+            [
+                "maps: VelocityMaps",
+                "axis: string",
+                "direction: string",
+                "amplitude_v: number",
+                "frequency_hz: number",
+                "map"
+            ],
+            |m: &mut MapHandle,
+             axis: Dynamic,
+             dir: &str,
+             a: Dynamic,
+             f: Dynamic|
+             -> RhaiResult<Map> {
+                let axis = parse_axis(&axis, "velocity")?;
+                let dir = parse_direction(dir, "velocity")?;
+                let a = args::num_in(&a, "velocity", "amplitude_v", 0.0, 150.0, "V")?;
+                let f = args::num_in(&f, "velocity", "frequency_hz", 0.0, 1e6, "Hz")?;
+                m.maps.map(axis, dir).map_err(lib_err("velocity"))?;
+                Ok(sample_map(m, axis, dir, a, f))
+            }
+        );
+        reg!(
+            engine,
+            "amplitude_for_speed",
+            [
+                "maps: VelocityMaps",
+                "axis: string",
+                "direction: string",
+                "speed_um_s: number",
+                "frequency_hz: number",
+                "float"
+            ],
+            |m: &mut MapHandle,
+             axis: Dynamic,
+             dir: &str,
+             speed: Dynamic,
+             f: Dynamic|
+             -> RhaiResult<f64> {
+                let axis = parse_axis(&axis, "amplitude_for_speed")?;
+                let dir = parse_direction(dir, "amplitude_for_speed")?;
+                let speed = args::num(&speed, "amplitude_for_speed", "speed_um_s")?;
+                let f = args::num(&f, "amplitude_for_speed", "frequency_hz")?;
+                let map = m
+                    .maps
+                    .map(axis, dir)
+                    .map_err(lib_err("amplitude_for_speed"))?;
+                let d = map.domain();
+                map.amplitude_for_speed(speed, f, (d.amplitude_min_v, d.amplitude_max_v))
+                    .map_err(lib_err("amplitude_for_speed"))
+            }
+        );
+        reg!(
+            engine,
+            "frequency_for_speed",
+            [
+                "maps: VelocityMaps",
+                "axis: string",
+                "direction: string",
+                "speed_um_s: number",
+                "amplitude_v: number",
+                "float"
+            ],
+            |m: &mut MapHandle,
+             axis: Dynamic,
+             dir: &str,
+             speed: Dynamic,
+             a: Dynamic|
+             -> RhaiResult<f64> {
+                let axis = parse_axis(&axis, "frequency_for_speed")?;
+                let dir = parse_direction(dir, "frequency_for_speed")?;
+                let speed = args::num(&speed, "frequency_for_speed", "speed_um_s")?;
+                let a = args::num(&a, "frequency_for_speed", "amplitude_v")?;
+                let map = m
+                    .maps
+                    .map(axis, dir)
+                    .map_err(lib_err("frequency_for_speed"))?;
+                let d = map.domain();
+                map.frequency_for_speed(speed, a, (d.frequency_min_hz, d.frequency_max_hz))
+                    .map_err(lib_err("frequency_for_speed"))
+            }
+        );
+        reg!(
+            engine,
+            "summary",
+            ["maps: VelocityMaps", "array"],
+            |m: &mut MapHandle| -> Array { map_summary(m) }
+        );
+    }
+}
