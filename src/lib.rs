@@ -2,3 +2,5 @@
 
 pub mod axis;
 pub mod plant;
+pub mod geometry;
+pub mod mpc;

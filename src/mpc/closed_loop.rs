@@ -1,0 +1,615 @@
+//! Generic closed-loop core: a [`Stage`], a [`PositionSensor`] and the [`Controller`], run
+//! until the path end, a timeout, a collision or a stall, with per-step records (table `steps`),
+//! a finely sampled true trajectory (table `trace`) and a trial summary (table `trials`).
+//!
+//! The controller only receives sensor readings; the true position is read here for evaluation
+//! (tracking error against the path as a set, clearance ρ sampled every `eval_dt_s`), never fed
+//! back. The trial module of the engine wires a physics stage and the simulated SEM + localizer
+//! through the same traits.
+
+use std::collections::VecDeque;
+use std::path::PathBuf;
+
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+
+use super::controller::{ControlStep, Controller, SensorReading, StepStatus};
+use super::MpcError;
+use crate::axis::{Axis, Direction};
+use crate::geometry::path::{norm, sub, Vec2};
+use crate::plant::{Drive, Stage};
+
+/// Small time tolerance [s] for event alignment.
+const TIME_EPS_S: f64 = 1e-9;
+/// Tolerance when checking applied inputs against (15) [V or Hz].
+const LIMIT_TOL: f64 = 1e-6;
+
+/// A source of timestamped tip positions (an SEM + localizer, or an ideal sensor).
+pub trait PositionSensor {
+    /// The next stage time [s] at which the sensor needs to look at the stage (to capture a
+    /// frame, a scan line, or to publish a result). The loop advances the stage exactly there.
+    fn next_event_s(&self) -> f64;
+    /// Looks at the stage at its current time; returns a reading if one became available.
+    fn poll(&mut self, stage: &dyn Stage) -> Option<SensorReading>;
+}
+
+/// Ideal position sensor: samples the true position every `interval_s` at mid-frame
+/// ((j + ½)·interval), publishes it `latency_s` later with Gaussian noise (σ = `noise_um` per
+/// axis) and an optional loss probability; every draw from a seeded ChaCha8 generator.
+pub struct IdealSensor {
+    interval_s: f64,
+    latency_s: f64,
+    noise: Normal<f64>,
+    loss_probability: f64,
+    rng: ChaCha8Rng,
+    next_capture_s: f64,
+    pending: VecDeque<(f64, SensorReading)>,
+}
+
+impl IdealSensor {
+    /// `interval_s` > 0 (SEM scan mode 1: 1.3 s), `noise_um` ≥ 0; latency defaults to half an
+    /// interval (a mid-frame position available at the end of the frame).
+    pub fn new(interval_s: f64, noise_um: f64, seed: u64) -> Result<IdealSensor, MpcError> {
+        if !interval_s.is_finite() || interval_s <= 0.0 {
+            return Err(MpcError::OutOfRange {
+                field: "interval_s",
+                value: interval_s,
+                allowed: "greater than 0 s".into(),
+            });
+        }
+        if !noise_um.is_finite() || noise_um < 0.0 {
+            return Err(MpcError::OutOfRange {
+                field: "noise_um",
+                value: noise_um,
+                allowed: "≥ 0 µm".into(),
+            });
+        }
+        Ok(IdealSensor {
+            interval_s,
+            latency_s: 0.5 * interval_s,
+            noise: Normal::new(0.0, noise_um).expect("σ validated"),
+            loss_probability: 0.0,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            next_capture_s: 0.5 * interval_s,
+            pending: VecDeque::with_capacity(4),
+        })
+    }
+
+    /// Delay between the instant a position refers to and its publication [s] (≥ 0).
+    pub fn with_latency(mut self, latency_s: f64) -> Result<IdealSensor, MpcError> {
+        if !latency_s.is_finite() || latency_s < 0.0 {
+            return Err(MpcError::OutOfRange {
+                field: "latency_s",
+                value: latency_s,
+                allowed: "≥ 0 s".into(),
+            });
+        }
+        self.latency_s = latency_s;
+        Ok(self)
+    }
+
+    /// Probability in [0, 1) that a frame yields no position.
+    pub fn with_loss_probability(mut self, p: f64) -> Result<IdealSensor, MpcError> {
+        if !(0.0..1.0).contains(&p) {
+            return Err(MpcError::OutOfRange {
+                field: "loss_probability",
+                value: p,
+                allowed: "0 to below 1".into(),
+            });
+        }
+        self.loss_probability = p;
+        Ok(self)
+    }
+}
+
+impl PositionSensor for IdealSensor {
+    fn next_event_s(&self) -> f64 {
+        let publish = self.pending.front().map_or(f64::INFINITY, |p| p.0);
+        self.next_capture_s.min(publish)
+    }
+
+    fn poll(&mut self, stage: &dyn Stage) -> Option<SensorReading> {
+        let t = stage.time_s();
+        while t >= self.next_capture_s - TIME_EPS_S {
+            let tc = self.next_capture_s;
+            let lost = self.loss_probability > 0.0 && self.rng.random::<f64>() < self.loss_probability;
+            let (nx, ny) = (self.noise.sample(&mut self.rng), self.noise.sample(&mut self.rng));
+            let reading = match stage.true_position_um() {
+                Some(p) if !lost => SensorReading::Measured {
+                    position_um: [p[0] + nx, p[1] + ny],
+                    timestamp_s: tc,
+                },
+                _ => SensorReading::Lost { timestamp_s: tc },
+            };
+            self.pending.push_back((tc + self.latency_s, reading));
+            self.next_capture_s += self.interval_s;
+        }
+        let mut out = None;
+        while self
+            .pending
+            .front()
+            .is_some_and(|p| p.0 <= t + TIME_EPS_S)
+        {
+            out = self.pending.pop_front().map(|p| p.1);
+        }
+        out
+    }
+}
+
+/// How a trial ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum TrialOutcome {
+    Completed,
+    Timeout,
+    /// True ρ < r_c for some obstacle.
+    Collision,
+    /// No progress along the path over the stall window.
+    Stalled,
+}
+
+impl TrialOutcome {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            TrialOutcome::Completed => "completed",
+            TrialOutcome::Timeout => "timeout",
+            TrialOutcome::Collision => "collision",
+            TrialOutcome::Stalled => "stalled",
+        }
+    }
+}
+
+/// Parameters of one closed-loop run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ClosedLoopConfig {
+    /// Trial number written in every row.
+    pub trial: u64,
+    /// Seed of the trial (recorded in the summary; the caller seeds sensor and stage with it).
+    pub seed: u64,
+    /// Evaluation sampling of the true trajectory [s].
+    pub eval_dt_s: f64,
+    /// Timeout [s]; None: 3·L/V_d + 60 s.
+    pub max_duration_s: Option<f64>,
+    /// The path counts as completed when the controller's projection reaches L − this [µm].
+    pub end_tolerance_um: f64,
+    /// Stalled when the projection advanced less than `stall_min_progress_um` over
+    /// `stall_window_s`.
+    pub stall_window_s: f64,
+    pub stall_min_progress_um: f64,
+    /// Give up if no measurement arrives within this time at the start [s].
+    pub first_measurement_timeout_s: f64,
+    /// Control steps whose QP is written as Clarabel JSON into `export_dir`.
+    pub export_qp_steps: Vec<u64>,
+    pub export_dir: Option<PathBuf>,
+}
+
+impl Default for ClosedLoopConfig {
+    fn default() -> Self {
+        ClosedLoopConfig {
+            trial: 0,
+            seed: 0,
+            eval_dt_s: 0.1,
+            max_duration_s: None,
+            end_tolerance_um: 2.0,
+            stall_window_s: 60.0,
+            stall_min_progress_um: 2.0,
+            first_measurement_timeout_s: 10.0,
+            export_qp_steps: Vec::new(),
+            export_dir: None,
+        }
+    }
+}
+
+/// One row of table `steps` (one control instant). Column names are the field names; NaN marks
+/// a value that does not exist (no true position on hardware, no obstacle).
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepRecord {
+    pub trial: u64,
+    pub k: u64,
+    pub t_s: f64,
+    /// Controller's estimate [µm].
+    pub x_um: f64,
+    pub y_um: f64,
+    /// True tip (evaluation only) [µm].
+    pub x_true_um: f64,
+    pub y_true_um: f64,
+    /// Controller's projection P_s and its arclength [µm].
+    pub xs_um: f64,
+    pub ys_um: f64,
+    pub s_um: f64,
+    /// Distance from the TRUE tip to the path (global, independent of the controller) [µm].
+    pub err_um: f64,
+    /// Map velocity at the applied inputs [µm/s].
+    pub vx_um_s: f64,
+    pub vy_um_s: f64,
+    pub speed_um_s: f64,
+    pub amplitude_x_v: f64,
+    pub frequency_x_hz: f64,
+    pub amplitude_y_v: f64,
+    pub frequency_y_hz: f64,
+    pub dir_x: Direction,
+    pub dir_y: Direction,
+    pub th_s: f64,
+    /// Upper-layer case 1–3.
+    pub case: u8,
+    /// Controller's ρ to the governing (case 2–3) or nearest obstacle [µm].
+    pub rho_um: f64,
+    /// True ρ to the nearest obstacle [µm].
+    pub rho_true_um: f64,
+    pub qp_status: StepStatus,
+    /// Failure reason (empty when solved).
+    pub qp_detail: String,
+    pub qp_iters: u32,
+    pub solve_us: f64,
+    pub step_us: f64,
+    pub measurement_age_s: f64,
+    /// Axes stopped (safe stop or path end).
+    pub stopped: bool,
+}
+
+/// One row of table `trace`: the true trajectory every `eval_dt_s`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TracePoint {
+    pub trial: u64,
+    pub t_s: f64,
+    pub x_true_um: f64,
+    pub y_true_um: f64,
+    pub err_um: f64,
+    pub rho_true_um: f64,
+}
+
+/// One row of table `trials`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrialSummary {
+    pub trial: u64,
+    pub seed: u64,
+    /// Path kind (`line`, `sinusoid`, `eight`, `polyline`, `smooth`).
+    pub path: String,
+    pub outcome: TrialOutcome,
+    /// Mean / max distance of the true tip to the path over the trace samples [µm].
+    pub mean_error_um: f64,
+    pub max_error_um: f64,
+    /// True path length between control instants / duration [µm/s] (the paper's ‖v‖).
+    pub mean_speed_um_s: f64,
+    /// Time mean of the controller's ‖v‖ (map at the applied inputs) [µm/s].
+    pub mean_model_speed_um_s: f64,
+    /// Arclength progress / duration [µm/s].
+    pub progress_speed_um_s: f64,
+    /// Smallest true ρ over trace samples and control instants [µm] (NaN: no obstacle).
+    pub min_rho_um: f64,
+    pub duration_s: f64,
+    pub steps: u64,
+    /// Steps whose applied (non-stop) input left (15) or whose increment exceeded (13).
+    pub constraint_violations: u64,
+    /// Trace samples with true ρ < r_s.
+    pub clearance_violations: u64,
+    pub safe_stops: u64,
+    /// Steps that needed the shifted plan or the slack retry.
+    pub qp_fallbacks: u64,
+    pub mean_solve_us: f64,
+    pub max_solve_us: f64,
+}
+
+/// Everything a closed-loop run produced.
+#[derive(Debug, Clone)]
+pub struct TrialRun {
+    pub steps: Vec<StepRecord>,
+    pub trace: Vec<TracePoint>,
+    pub summary: TrialSummary,
+}
+
+struct Evaluator {
+    path: std::sync::Arc<crate::geometry::Path>,
+    obstacles: Vec<crate::geometry::Obstacle>,
+    err_sum: f64,
+    err_n: u64,
+    err_max: f64,
+    min_rho: f64,
+    clearance_violations: u64,
+    collided: bool,
+}
+
+impl Evaluator {
+    /// Evaluates a true position: (err, nearest ρ, point). Accumulates statistics when
+    /// `sample` (trace samples); control instants only update min ρ and collision.
+    fn eval(&mut self, p: Option<[f64; 3]>, sample: bool) -> (f64, f64, Vec2) {
+        let Some(p) = p else {
+            return (f64::NAN, f64::NAN, [f64::NAN; 2]);
+        };
+        let q = [p[0], p[1]];
+        let err = self.path.distance_um(q);
+        if sample {
+            self.err_sum += err;
+            self.err_n += 1;
+            self.err_max = self.err_max.max(err);
+        }
+        let mut rho = f64::NAN;
+        for o in &self.obstacles {
+            let r = norm(sub(q, o.center_um()));
+            if rho.is_nan() || r < rho {
+                rho = r;
+            }
+            if sample && r < o.r_s_um() {
+                self.clearance_violations += 1;
+            }
+            if r < o.r_c_um() {
+                self.collided = true;
+            }
+        }
+        if !rho.is_nan() && (self.min_rho.is_nan() || rho < self.min_rho) {
+            self.min_rho = rho;
+        }
+        (err, rho, q)
+    }
+}
+
+fn apply(stage: &mut dyn Stage, step: &ControlStep) -> Result<(), MpcError> {
+    for (h, axis) in [Axis::X, Axis::Y].into_iter().enumerate() {
+        let c = step.command[h];
+        if c.stopped {
+            stage.stop(axis)?;
+        } else {
+            let d = Drive::new(c.amplitude_v, c.frequency_hz, c.direction, stage.max_frequency_hz())?;
+            stage.set_drive(axis, d)?;
+        }
+    }
+    Ok(())
+}
+
+/// Runs one closed-loop trial from the stage's current state (its clock and position). The
+/// stage stays idle until the sensor delivers the first measurement.
+pub fn run_closed_loop(
+    stage: &mut dyn Stage,
+    sensor: &mut dyn PositionSensor,
+    controller: &mut Controller,
+    cfg: &ClosedLoopConfig,
+) -> Result<TrialRun, MpcError> {
+    if !(cfg.eval_dt_s.is_finite() && cfg.eval_dt_s > 0.0) {
+        return Err(MpcError::OutOfRange {
+            field: "eval_dt_s",
+            value: cfg.eval_dt_s,
+            allowed: "greater than 0 s".into(),
+        });
+    }
+    let path = controller.path().clone();
+    let l = path.length_um();
+    let vd = controller.config().desired_speed_um_s;
+    let limits = controller.config().limits;
+    let t0 = stage.time_s();
+    // Wait (stage idle) for the first measurement.
+    let deadline = t0 + cfg.first_measurement_timeout_s;
+    let mut got = false;
+    while stage.time_s() < deadline {
+        let now = stage.time_s();
+        let t_next = sensor.next_event_s().min(deadline).max(now + TIME_EPS_S);
+        stage.advance(t_next - now)?;
+        if let Some(r) = sensor.poll(stage) {
+            let measured = matches!(r, SensorReading::Measured { .. });
+            controller.observe(r);
+            if measured {
+                got = true;
+                break;
+            }
+        }
+    }
+    if !got {
+        return Err(MpcError::NoMeasurement(cfg.first_measurement_timeout_s));
+    }
+    let t_begin = stage.time_s();
+    let max_t = t_begin + cfg.max_duration_s.unwrap_or(3.0 * l / vd + 60.0);
+    let mut ev = Evaluator {
+        path: path.clone(),
+        obstacles: controller.obstacles().iter().map(|o| o.obstacle).collect(),
+        err_sum: 0.0,
+        err_n: 0,
+        err_max: 0.0,
+        min_rho: f64::NAN,
+        clearance_violations: 0,
+        collided: false,
+    };
+    let mut steps: Vec<StepRecord> = Vec::new();
+    let mut trace: Vec<TracePoint> = Vec::new();
+    let mut next_sample_s = t_begin;
+    let outcome;
+    let mut prev_cmd: Option<[f64; 4]> = None;
+    let mut violations = 0u64;
+    let mut safe_stops = 0u64;
+    let mut fallbacks = 0u64;
+    let mut stall_mark = (t_begin, f64::NEG_INFINITY);
+    let mut true_len = 0.0;
+    let mut last_true: Option<Vec2> = None;
+    let mut model_speed_int = 0.0;
+    let mut s_first = f64::NAN;
+    let mut s_last;
+    let mut solve_sum = 0.0;
+    let mut solve_max = 0.0f64;
+    'outer: loop {
+        let now = stage.time_s();
+        let mut step = controller.step(now);
+        let s = step.projection.s_um;
+        if s_first.is_nan() {
+            s_first = s;
+            stall_mark = (now, s);
+        }
+        s_last = s;
+        let completed = s >= l - cfg.end_tolerance_um;
+        if completed {
+            for c in &mut step.command {
+                c.stopped = true;
+            }
+        }
+        apply(stage, &step)?;
+        if cfg.export_qp_steps.contains(&step.k) {
+            if let Some(dir) = &cfg.export_dir {
+                controller.save_last_qp(&dir.join(format!("qp_trial{}_k{}.json", cfg.trial, step.k)))?;
+            }
+        }
+        // Evaluation at the control instant.
+        let (err, rho_true, q) = ev.eval(stage.true_position_um(), false);
+        if let Some(lp) = last_true {
+            if q[0].is_finite() {
+                true_len += norm(sub(q, lp));
+            }
+        }
+        if q[0].is_finite() {
+            last_true = Some(q);
+        }
+        // Input checks against (13) and (15).
+        let stopped = step.command[0].stopped;
+        if step.status == StepStatus::SafeStop {
+            safe_stops += 1;
+        }
+        if matches!(step.status, StepStatus::ShiftedPlan | StepStatus::SlackRetry) {
+            fallbacks += 1;
+        }
+        if !stopped {
+            let cmd = [
+                step.command[0].amplitude_v,
+                step.command[0].frequency_hz,
+                step.command[1].amplitude_v,
+                step.command[1].frequency_hz,
+            ];
+            let mut bad = !(limits.contains(0, cmd[0], cmd[1], LIMIT_TOL)
+                && limits.contains(1, cmd[2], cmd[3], LIMIT_TOL));
+            if let Some(p) = prev_cmd {
+                for c in 0..4 {
+                    let max = if c % 2 == 0 {
+                        limits.max_amplitude_step_v
+                    } else {
+                        limits.max_frequency_step_hz
+                    };
+                    if (cmd[c] - p[c]).abs() > max + LIMIT_TOL {
+                        bad = true;
+                    }
+                }
+            }
+            if bad {
+                violations += 1;
+            }
+            prev_cmd = Some(cmd);
+        } else {
+            prev_cmd = None;
+        }
+        solve_sum += step.solve_us;
+        solve_max = solve_max.max(step.solve_us);
+        let th = step.decision.th_s;
+        let speed = norm(step.velocity_um_s);
+        steps.push(StepRecord {
+            trial: cfg.trial,
+            k: step.k,
+            t_s: now,
+            x_um: step.estimate_um[0],
+            y_um: step.estimate_um[1],
+            x_true_um: q[0],
+            y_true_um: q[1],
+            xs_um: step.projection.point_um[0],
+            ys_um: step.projection.point_um[1],
+            s_um: s,
+            err_um: err,
+            vx_um_s: step.velocity_um_s[0],
+            vy_um_s: step.velocity_um_s[1],
+            speed_um_s: speed,
+            amplitude_x_v: step.command[0].amplitude_v,
+            frequency_x_hz: step.command[0].frequency_hz,
+            amplitude_y_v: step.command[1].amplitude_v,
+            frequency_y_hz: step.command[1].frequency_hz,
+            dir_x: step.command[0].direction,
+            dir_y: step.command[1].direction,
+            th_s: th,
+            case: step.decision.case.number(),
+            rho_um: step.decision.rho_um,
+            rho_true_um: rho_true,
+            qp_status: step.status,
+            qp_detail: std::mem::take(&mut step.detail),
+            qp_iters: step.qp_iters,
+            solve_us: step.solve_us,
+            step_us: step.step_us,
+            measurement_age_s: step.measurement_age_s,
+            stopped,
+        });
+        if ev.collided {
+            outcome = TrialOutcome::Collision;
+            break;
+        }
+        if completed {
+            outcome = TrialOutcome::Completed;
+            break;
+        }
+        if s > stall_mark.1 + cfg.stall_min_progress_um {
+            stall_mark = (now, s);
+        } else if now - stall_mark.0 > cfg.stall_window_s {
+            outcome = TrialOutcome::Stalled;
+            break;
+        }
+        if now >= max_t {
+            outcome = TrialOutcome::Timeout;
+            break;
+        }
+        // Advance one sampling period, sampling the true trajectory finely.
+        let t_target = now + th;
+        while stage.time_s() < t_target - TIME_EPS_S {
+            let t = stage.time_s();
+            let t_next = t_target
+                .min(next_sample_s)
+                .min(sensor.next_event_s())
+                .max(t + TIME_EPS_S);
+            stage.advance(t_next - t)?;
+            if let Some(r) = sensor.poll(stage) {
+                controller.observe(r);
+            }
+            let t = stage.time_s();
+            if t >= next_sample_s - TIME_EPS_S {
+                next_sample_s += cfg.eval_dt_s;
+                let (err, rho, q) = ev.eval(stage.true_position_um(), true);
+                trace.push(TracePoint {
+                    trial: cfg.trial,
+                    t_s: t,
+                    x_true_um: q[0],
+                    y_true_um: q[1],
+                    err_um: err,
+                    rho_true_um: rho,
+                });
+                if ev.collided {
+                    outcome = TrialOutcome::Collision;
+                    break 'outer;
+                }
+            }
+        }
+        model_speed_int += speed * (stage.time_s() - now);
+    }
+    let duration = (stage.time_s() - t_begin).max(TIME_EPS_S);
+    let n_steps = steps.len() as u64;
+    let summary = TrialSummary {
+        trial: cfg.trial,
+        seed: cfg.seed,
+        path: path.spec().kind().to_string(),
+        outcome,
+        mean_error_um: if ev.err_n > 0 {
+            ev.err_sum / ev.err_n as f64
+        } else {
+            f64::NAN
+        },
+        max_error_um: if ev.err_n > 0 { ev.err_max } else { f64::NAN },
+        mean_speed_um_s: true_len / duration,
+        mean_model_speed_um_s: model_speed_int / duration,
+        progress_speed_um_s: (s_last - s_first) / duration,
+        min_rho_um: ev.min_rho,
+        duration_s: duration,
+        steps: n_steps,
+        constraint_violations: violations,
+        clearance_violations: ev.clearance_violations,
+        safe_stops,
+        qp_fallbacks: fallbacks,
+        mean_solve_us: if n_steps > 0 {
+            solve_sum / n_steps as f64
+        } else {
+            0.0
+        },
+        max_solve_us: solve_max,
+    };
+    Ok(TrialRun {
+        steps,
+        trace,
+        summary,
+    })
+}

@@ -1,0 +1,337 @@
+//! Controller parameters: the paper's limits (15), the sampling-period range, the horizon and
+//! the cost weights (which the paper does not give), and the robustness margins this
+//! implementation adds. Every field is validated at construction with an error naming it.
+
+use super::MpcError;
+use serde::{Deserialize, Serialize};
+
+/// How δ is chosen in cases 2–3 of the upper layer (§VI).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AvoidanceSide {
+    /// The paper's literal rule δ = sign(PP_s·j_c): head back towards the path in the obstacle
+    /// frame. With the direction fixed over the horizon this points into an obstacle that sits
+    /// on the path, so the QP becomes infeasible and the controller stops safely (see
+    /// docs/mpc.md); kept for comparison.
+    PaperTowardPath,
+    /// δ = sign((P − C)·j_c): move away from the obstacle centre on the side the tip is on
+    /// (ties: the side opposite C, then +j_c), held while the avoidance lasts. Default.
+    AwayFromObstacle,
+}
+
+/// Input limits of the paper's eq. (13)–(15), per axis `[x, y]`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct InputLimits {
+    /// |Δa| per step [V] (U_1, U_3 of (15)).
+    pub max_amplitude_step_v: f64,
+    /// |Δf| per step [Hz] (U_2, U_4 of (15)).
+    pub max_frequency_step_hz: f64,
+    pub amplitude_min_v: [f64; 2],
+    pub amplitude_max_v: [f64; 2],
+    pub frequency_min_hz: [f64; 2],
+    pub frequency_max_hz: [f64; 2],
+}
+
+impl InputLimits {
+    /// The paper's values (15): |Δa| ≤ 1 V, |Δf| ≤ 5 Hz, a_x ∈ [34, 80] V, a_y ∈ [30, 80] V,
+    /// f ∈ [5, 20] Hz.
+    pub const PAPER: InputLimits = InputLimits {
+        max_amplitude_step_v: 1.0,
+        max_frequency_step_hz: 5.0,
+        amplitude_min_v: [34.0, 30.0],
+        amplitude_max_v: [80.0, 80.0],
+        frequency_min_hz: [5.0, 5.0],
+        frequency_max_hz: [20.0, 20.0],
+    };
+
+    /// True if an applied drive of axis `h` is inside (15) (within `tol`).
+    pub fn contains(&self, h: usize, amplitude_v: f64, frequency_hz: f64, tol: f64) -> bool {
+        amplitude_v >= self.amplitude_min_v[h] - tol
+            && amplitude_v <= self.amplitude_max_v[h] + tol
+            && frequency_hz >= self.frequency_min_hz[h] - tol
+            && frequency_hz <= self.frequency_max_hz[h] + tol
+    }
+}
+
+impl Default for InputLimits {
+    fn default() -> Self {
+        InputLimits::PAPER
+    }
+}
+
+/// All controller parameters. `Default` gives the values justified in docs/mpc.md.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct MpcConfig {
+    /// Desired speed V_d [µm/s] (paper: 3 µm/s).
+    pub desired_speed_um_s: f64,
+    /// Horizon N [steps]. Default 10: with T_h = 2 s it previews 20 s ≈ 60 µm at 3 µm/s, more
+    /// than r_h1 = 54 µm, so an obstacle enters the horizon before the upper layer switches.
+    pub horizon_steps: usize,
+    /// w_1, w_2 of (12): weight of the x and y position error [1/µm²].
+    pub weight_position_per_um2: [f64; 2],
+    /// w_3 of (12): weight of the speed error [1/(µm/s)²]. Default 30 (feasibility study).
+    pub weight_speed: f64,
+    /// Small Tikhonov weights on Δa [1/V²] and Δf [1/Hz²]: the map is nearly bilinear, so many
+    /// (a, f) pairs give the same velocity; this picks the smallest change and makes the QP
+    /// strictly convex. Not in the paper.
+    pub weight_amplitude_step_per_v2: f64,
+    pub weight_frequency_step_per_hz2: f64,
+    /// T_h^min, T_h^max [s] (paper: 2 s, 8 s).
+    pub th_min_s: f64,
+    pub th_max_s: f64,
+    /// Limits (15).
+    pub limits: InputLimits,
+    /// Lower amplitude bound used inside the optimizer [V] per axis; must lie inside (15).
+    /// Default 35 V, the velocity map's dead-zone threshold (feasibility study, DESIGN §8).
+    pub optimizer_amplitude_min_v: [f64; 2],
+    /// Planning radius = r_s + margin, margin = `clearance_margin_um` +
+    /// `clearance_model_error` · V_d · T_h: covers one T_h of relative velocity-model error.
+    pub clearance_margin_um: f64,
+    pub clearance_model_error: f64,
+    /// Clearance half-planes per predicted interval (at fractions 1/M … M/M of the interval);
+    /// 2 bounds the chord cut between samples (at T_h = 8 s the probe moves ≈ 24 µm).
+    pub constraint_points_per_interval: usize,
+    /// When the estimate is already inside the planning radius, the required clearance grows
+    /// from the current ρ at this rate [µm/s] instead of jumping to the planning radius.
+    pub clearance_recovery_um_s: f64,
+    /// Prediction → linearization → solve passes per step (≥ 1).
+    pub relinearizations: usize,
+    /// Exact-penalty weight of the L1 slack retry [cost per unit violation].
+    pub slack_penalty: f64,
+    pub avoidance_side: AvoidanceSide,
+    /// Projection window behind / ahead of the previous projection [µm]; the forward window is
+    /// extended by 3·V_d·T_h.
+    pub projection_back_um: f64,
+    pub projection_forward_um: f64,
+    /// Amplitude commanded by a safe stop [V] (below the ≈ 10 V dead zone).
+    pub safe_stop_amplitude_v: f64,
+    /// Clarabel iteration limit and tolerances.
+    pub solver_max_iter: u32,
+    pub solver_tol: f64,
+}
+
+impl Default for MpcConfig {
+    fn default() -> Self {
+        MpcConfig {
+            desired_speed_um_s: 3.0,
+            horizon_steps: 10,
+            weight_position_per_um2: [1.0, 1.0],
+            weight_speed: 30.0,
+            weight_amplitude_step_per_v2: 1e-3,
+            weight_frequency_step_per_hz2: 1e-4,
+            th_min_s: 2.0,
+            th_max_s: 8.0,
+            limits: InputLimits::PAPER,
+            optimizer_amplitude_min_v: [35.0, 35.0],
+            clearance_margin_um: 0.5,
+            clearance_model_error: 0.1,
+            constraint_points_per_interval: 2,
+            clearance_recovery_um_s: 0.2,
+            relinearizations: 1,
+            slack_penalty: 1e4,
+            avoidance_side: AvoidanceSide::AwayFromObstacle,
+            projection_back_um: 10.0,
+            projection_forward_um: 20.0,
+            safe_stop_amplitude_v: 0.0,
+            solver_max_iter: 100,
+            solver_tol: 1e-7,
+        }
+    }
+}
+
+fn range(field: &'static str, value: f64, ok: bool, allowed: String) -> Result<(), MpcError> {
+    if ok && value.is_finite() {
+        Ok(())
+    } else {
+        Err(MpcError::OutOfRange {
+            field,
+            value,
+            allowed,
+        })
+    }
+}
+
+impl MpcConfig {
+    /// Checks every field; the error names the field and its allowed range.
+    pub fn validate(&self) -> Result<(), MpcError> {
+        let c = self;
+        range(
+            "desired_speed_um_s",
+            c.desired_speed_um_s,
+            c.desired_speed_um_s > 0.0,
+            "greater than 0 µm/s".into(),
+        )?;
+        range(
+            "horizon_steps",
+            c.horizon_steps as f64,
+            (1..=100).contains(&c.horizon_steps),
+            "1 to 100".into(),
+        )?;
+        for w in c.weight_position_per_um2 {
+            range("weight_position_per_um2", w, w >= 0.0, "≥ 0".into())?;
+        }
+        range("weight_speed", c.weight_speed, c.weight_speed >= 0.0, "≥ 0".into())?;
+        range(
+            "weight_amplitude_step_per_v2",
+            c.weight_amplitude_step_per_v2,
+            c.weight_amplitude_step_per_v2 > 0.0,
+            "greater than 0".into(),
+        )?;
+        range(
+            "weight_frequency_step_per_hz2",
+            c.weight_frequency_step_per_hz2,
+            c.weight_frequency_step_per_hz2 > 0.0,
+            "greater than 0".into(),
+        )?;
+        range("th_min_s", c.th_min_s, c.th_min_s > 0.0, "greater than 0 s".into())?;
+        range(
+            "th_max_s",
+            c.th_max_s,
+            c.th_max_s >= c.th_min_s,
+            format!("≥ th_min_s = {} s", c.th_min_s),
+        )?;
+        let l = &c.limits;
+        range(
+            "limits.max_amplitude_step_v",
+            l.max_amplitude_step_v,
+            l.max_amplitude_step_v > 0.0,
+            "greater than 0 V".into(),
+        )?;
+        range(
+            "limits.max_frequency_step_hz",
+            l.max_frequency_step_hz,
+            l.max_frequency_step_hz > 0.0,
+            "greater than 0 Hz".into(),
+        )?;
+        for h in 0..2 {
+            range(
+                "limits.amplitude_min_v",
+                l.amplitude_min_v[h],
+                l.amplitude_min_v[h] > 0.0 && l.amplitude_min_v[h] < l.amplitude_max_v[h],
+                "greater than 0 V and below amplitude_max_v".into(),
+            )?;
+            range(
+                "limits.amplitude_max_v",
+                l.amplitude_max_v[h],
+                l.amplitude_max_v[h] <= crate::plant::MAX_AMPLITUDE_V,
+                format!("at most {} V", crate::plant::MAX_AMPLITUDE_V),
+            )?;
+            range(
+                "limits.frequency_min_hz",
+                l.frequency_min_hz[h],
+                l.frequency_min_hz[h] > 0.0 && l.frequency_min_hz[h] < l.frequency_max_hz[h],
+                "greater than 0 Hz and below frequency_max_hz".into(),
+            )?;
+            range(
+                "limits.frequency_max_hz",
+                l.frequency_max_hz[h],
+                l.frequency_max_hz[h] > 0.0,
+                "greater than 0 Hz".into(),
+            )?;
+            range(
+                "optimizer_amplitude_min_v",
+                c.optimizer_amplitude_min_v[h],
+                c.optimizer_amplitude_min_v[h] >= l.amplitude_min_v[h]
+                    && c.optimizer_amplitude_min_v[h] < l.amplitude_max_v[h],
+                format!(
+                    "inside (15): {} to below {} V",
+                    l.amplitude_min_v[h], l.amplitude_max_v[h]
+                ),
+            )?;
+        }
+        range(
+            "clearance_margin_um",
+            c.clearance_margin_um,
+            c.clearance_margin_um >= 0.0,
+            "≥ 0 µm".into(),
+        )?;
+        range(
+            "clearance_model_error",
+            c.clearance_model_error,
+            (0.0..=1.0).contains(&c.clearance_model_error),
+            "0 to 1".into(),
+        )?;
+        range(
+            "constraint_points_per_interval",
+            c.constraint_points_per_interval as f64,
+            (1..=8).contains(&c.constraint_points_per_interval),
+            "1 to 8".into(),
+        )?;
+        range(
+            "clearance_recovery_um_s",
+            c.clearance_recovery_um_s,
+            c.clearance_recovery_um_s >= 0.0,
+            "≥ 0 µm/s".into(),
+        )?;
+        range(
+            "relinearizations",
+            c.relinearizations as f64,
+            (1..=10).contains(&c.relinearizations),
+            "1 to 10".into(),
+        )?;
+        range(
+            "slack_penalty",
+            c.slack_penalty,
+            c.slack_penalty > 0.0,
+            "greater than 0".into(),
+        )?;
+        range(
+            "projection_back_um",
+            c.projection_back_um,
+            c.projection_back_um >= 0.0,
+            "≥ 0 µm".into(),
+        )?;
+        range(
+            "projection_forward_um",
+            c.projection_forward_um,
+            c.projection_forward_um > 0.0,
+            "greater than 0 µm".into(),
+        )?;
+        range(
+            "safe_stop_amplitude_v",
+            c.safe_stop_amplitude_v,
+            (0.0..10.0).contains(&c.safe_stop_amplitude_v),
+            "0 to below the 10 V dead zone".into(),
+        )?;
+        range(
+            "solver_max_iter",
+            c.solver_max_iter as f64,
+            c.solver_max_iter >= 5,
+            "at least 5".into(),
+        )?;
+        range(
+            "solver_tol",
+            c.solver_tol,
+            c.solver_tol > 0.0 && c.solver_tol < 1e-2,
+            "between 0 and 1e-2".into(),
+        )?;
+        Ok(())
+    }
+
+    /// Planning radius for an obstacle of safety radius r_s at sampling period T_h [µm].
+    pub fn planning_radius_um(&self, r_s_um: f64, th_s: f64) -> f64 {
+        r_s_um + self.clearance_margin_um + self.clearance_model_error * self.desired_speed_um_s * th_s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_is_valid_and_errors_name_fields() {
+        MpcConfig::default().validate().unwrap();
+        let c = MpcConfig {
+            optimizer_amplitude_min_v: [33.0, 35.0],
+            ..MpcConfig::default()
+        };
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("optimizer_amplitude_min_v = 33"), "{e}");
+        let c = MpcConfig {
+            horizon_steps: 0,
+            ..MpcConfig::default()
+        };
+        assert!(c.validate().unwrap_err().to_string().contains("horizon_steps"));
+    }
+}

@@ -1,0 +1,651 @@
+//! The two-layer MPC controller (paper §V–VI): state estimation from timestamped position
+//! measurements, the upper layer (direction d, period T_h), the lower layer (LTV prediction,
+//! condensed QP solved by Clarabel) and the failure chain (shifted previous plan → L1-slack
+//! retry → safe stop). It never sees the true position: only measurements and its own model.
+//!
+//! Timing convention (documented deviation from the letter of eq. 5): the increment U_k computed
+//! at instant k is applied at once, so the velocity held over [kT_h, (k+1)T_h] is
+//! v_k = v_{k−1} + B_k U_k and p_{k+1} = p_k + T_h v_k. In the paper's matrices this is
+//! X_{k+1} = A (X_k + B_k U_k); it removes a dead interval of T_h (2–8 s) between a decision
+//! and its effect. The velocity before the first increment, v_init = F^d(a_k, f_k), is the map
+//! at the applied inputs in the direction chosen by the upper layer (the paper's v^{d_h}|_k).
+
+use std::collections::VecDeque;
+use std::sync::Arc;
+
+use super::config::MpcConfig;
+use super::qp::{LtvQp, QpData, SolveInfo};
+use super::upper::{self, AvoidanceMemory, UpperDecision};
+use super::MpcError;
+use crate::axis::{Axis, Direction, VelocityModel};
+use crate::geometry::path::{add, norm, scale, sub, Projection, Vec2};
+use crate::geometry::{Obstacle, ObstacleFrame, Path};
+
+/// Tolerance on constraint rows when accepting a candidate plan [row units: V, Hz, µm].
+const ACCEPT_TOL: f64 = 1e-5;
+/// Search window forward from s = 0 for the very first projection [µm].
+const INITIAL_SEARCH_UM: f64 = 100.0;
+
+/// A position measurement of the tip with the time it refers to.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SensorReading {
+    Measured { position_um: Vec2, timestamp_s: f64 },
+    /// A frame was acquired but the localizer lost the probe.
+    Lost { timestamp_s: f64 },
+}
+
+/// What the controller asks of one axis.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AxisCommand {
+    pub amplitude_v: f64,
+    pub frequency_hz: f64,
+    pub direction: Direction,
+    /// Safe stop: drive below the dead zone (the loop stops the axis).
+    pub stopped: bool,
+}
+
+/// How the applied input of a step was obtained.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum StepStatus {
+    Solved,
+    AlmostSolved,
+    /// Primary QP failed; the previous plan, shifted by one step, still satisfied all current
+    /// constraints and was applied.
+    ShiftedPlan,
+    /// Primary QP failed; the exact-penalty (L1 slack) retry on non-safety constraints solved.
+    SlackRetry,
+    /// Everything failed (or no measurement yet): amplitudes below the dead zone.
+    SafeStop,
+}
+
+impl StepStatus {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            StepStatus::Solved => "solved",
+            StepStatus::AlmostSolved => "almost_solved",
+            StepStatus::ShiftedPlan => "shifted_plan",
+            StepStatus::SlackRetry => "slack_retry",
+            StepStatus::SafeStop => "safe_stop",
+        }
+    }
+}
+
+/// Everything the controller decided at one control instant.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ControlStep {
+    pub k: u64,
+    pub t_s: f64,
+    /// Estimated tip position at t_s (latest measurement propagated with the model) [µm].
+    pub estimate_um: Vec2,
+    /// Age of the measurement the estimate is based on [s] (NaN: none).
+    pub measurement_age_s: f64,
+    /// Controller's projection P_s of the estimate.
+    pub projection: Projection,
+    /// Map velocity at the applied inputs [µm/s].
+    pub velocity_um_s: Vec2,
+    pub command: [AxisCommand; 2],
+    pub decision: UpperDecision,
+    pub status: StepStatus,
+    /// Failure reason (empty when the primary QP solved).
+    pub detail: String,
+    pub qp_iters: u32,
+    /// Wall time of all QP assemblies + solves of this step [µs].
+    pub solve_us: f64,
+    /// Wall time of the whole step (upper layer, prediction, assembly, solves) [µs].
+    pub step_us: f64,
+}
+
+/// The MPC controller for one path and a set of obstacles.
+pub struct Controller {
+    cfg: MpcConfig,
+    path: Arc<Path>,
+    obstacles: Vec<ObstacleFrame>,
+    model: Arc<dyn VelocityModel>,
+    qp: LtvQp,
+    qp_soft: LtvQp,
+    data: QpData,
+    last_solver_soft: bool,
+    /// Inputs in effect [a_x, f_x, a_y, f_y] and directions.
+    applied: [f64; 4],
+    directions: [Direction; 2],
+    stopped: bool,
+    plan: Vec<f64>,
+    plan_age: usize,
+    plan_valid: bool,
+    nominal: Vec<f64>,
+    shifted: Vec<f64>,
+    s_prev: Option<f64>,
+    last_meas: Option<(f64, Vec2)>,
+    /// Per axis: (time from which, velocity) of the commanded drives.
+    segments: [VecDeque<(f64, f64)>; 2],
+    memory: AvoidanceMemory,
+    k: u64,
+    v_reach_um_s: f64,
+    nom_state: Vec<[f64; 4]>,
+    nom_vel: Vec<Vec2>,
+    rho0: Vec<f64>,
+}
+
+const PLANE: [Axis; 2] = [Axis::X, Axis::Y];
+
+impl Controller {
+    pub fn new(
+        cfg: MpcConfig,
+        path: Arc<Path>,
+        obstacles: &[Obstacle],
+        model: Arc<dyn VelocityModel>,
+    ) -> Result<Controller, MpcError> {
+        cfg.validate()?;
+        let n = cfg.horizon_steps;
+        let m_pts = cfg.constraint_points_per_interval;
+        let frames: Vec<ObstacleFrame> = obstacles.iter().map(|o| o.relative_to(&path)).collect();
+        let no = frames.len();
+        let l = cfg.limits;
+        let applied = [
+            cfg.optimizer_amplitude_min_v[0],
+            l.frequency_min_hz[0],
+            cfg.optimizer_amplitude_min_v[1],
+            l.frequency_min_hz[1],
+        ];
+        // Fastest speed the model allows inside the limits: bounds how far the horizon reaches.
+        let mut v_reach = 0.0f64;
+        for (h, axis) in PLANE.iter().enumerate() {
+            let mut m = 0.0f64;
+            for d in Direction::BOTH {
+                m = m.max(
+                    model
+                        .velocity_um_s(*axis, d, l.amplitude_max_v[h], l.frequency_max_hz[h])
+                        .abs(),
+                );
+            }
+            v_reach += m * m;
+        }
+        let v_reach = v_reach.sqrt().max(cfg.desired_speed_um_s);
+        let mut data = QpData::new(n, no, m_pts);
+        data.inc_max = [
+            l.max_amplitude_step_v,
+            l.max_frequency_step_hz,
+            l.max_amplitude_step_v,
+            l.max_frequency_step_hz,
+        ];
+        data.state_min = applied;
+        data.state_max = [
+            l.amplitude_max_v[0],
+            l.frequency_max_hz[0],
+            l.amplitude_max_v[1],
+            l.frequency_max_hz[1],
+        ];
+        data.w_pos = cfg.weight_position_per_um2;
+        data.w_speed = cfg.weight_speed;
+        data.r_amp = cfg.weight_amplitude_step_per_v2;
+        data.r_freq = cfg.weight_frequency_step_per_hz2;
+        data.desired_speed_um_s = cfg.desired_speed_um_s;
+        data.slack_penalty = cfg.slack_penalty;
+        for k in 0..no * n * m_pts {
+            data.clear_c[k] = frames[k / (n * m_pts)].obstacle.center_um();
+        }
+        Ok(Controller {
+            qp: LtvQp::new(n, no, m_pts, false, cfg.solver_max_iter, cfg.solver_tol),
+            qp_soft: LtvQp::new(n, no, m_pts, true, cfg.solver_max_iter, cfg.solver_tol),
+            data,
+            last_solver_soft: false,
+            applied,
+            directions: [Direction::Forward; 2],
+            stopped: true,
+            plan: vec![0.0; 4 * n],
+            plan_age: 0,
+            plan_valid: false,
+            nominal: vec![0.0; 4 * n],
+            shifted: vec![0.0; 4 * n],
+            s_prev: None,
+            last_meas: None,
+            segments: [VecDeque::with_capacity(16), VecDeque::with_capacity(16)],
+            memory: AvoidanceMemory::default(),
+            k: 0,
+            v_reach_um_s: v_reach,
+            nom_state: vec![[0.0; 4]; n + 1],
+            nom_vel: vec![[0.0; 2]; n],
+            rho0: vec![0.0; no],
+            cfg,
+            path,
+            obstacles: frames,
+            model,
+        })
+    }
+
+    pub fn config(&self) -> &MpcConfig {
+        &self.cfg
+    }
+    pub fn path(&self) -> &Arc<Path> {
+        &self.path
+    }
+    pub fn obstacles(&self) -> &[ObstacleFrame] {
+        &self.obstacles
+    }
+
+    /// Feeds a sensor reading (newer measurements replace older ones; a lost frame keeps the
+    /// prediction from the last good one).
+    pub fn observe(&mut self, reading: SensorReading) {
+        if let SensorReading::Measured {
+            position_um,
+            timestamp_s,
+        } = reading
+        {
+            if self.last_meas.is_none_or(|(t, _)| timestamp_s >= t)
+                && position_um[0].is_finite()
+                && position_um[1].is_finite()
+            {
+                self.last_meas = Some((timestamp_s, position_um));
+                // Drop velocity segments that ended before the measurement.
+                for seg in &mut self.segments {
+                    while seg.len() >= 2 && seg[1].0 <= timestamp_s {
+                        seg.pop_front();
+                    }
+                }
+            }
+        }
+    }
+
+    /// Position estimate at `now_s`: the latest measurement propagated with the map velocity of
+    /// the drives commanded since (latency compensation). None before the first measurement.
+    pub fn estimate_um(&self, now_s: f64) -> Option<(Vec2, f64)> {
+        let (tm, pm) = self.last_meas?;
+        let mut p = pm;
+        for (h, seg) in self.segments.iter().enumerate() {
+            for (i, &(t_from, v)) in seg.iter().enumerate() {
+                let t_to = seg.get(i + 1).map_or(f64::INFINITY, |s| s.0);
+                let a = t_from.max(tm);
+                let b = t_to.min(now_s);
+                if b > a {
+                    p[h] += v * (b - a);
+                }
+            }
+        }
+        Some((p, now_s - tm))
+    }
+
+    fn sample(&self, h: usize, d: Direction, a: f64, f: f64) -> crate::axis::VelocitySample {
+        self.model.sample(PLANE[h], d, a, f)
+    }
+
+    /// Predicts the nominal trajectory of `self.nominal` (nonlinear map) and fills the QP data
+    /// (B_j along the prediction, speed directions, clearance normals).
+    fn linearize(&mut self, p0: Vec2, dec: &UpperDecision, rho0: &[f64]) {
+        let n = self.cfg.horizon_steps;
+        let m_pts = self.cfg.constraint_points_per_interval;
+        let th = dec.th_s;
+        let d = &mut self.data;
+        let dirs = dec.directions;
+        let clamp = |c: usize, v: f64| v.clamp(d.state_min[c], d.state_max[c]);
+        self.nom_state[0] = d.prev_inputs;
+        for j in 0..n {
+            let s = self.nom_state[j];
+            let mut next = [0.0; 4];
+            for c in 0..4 {
+                next[c] = clamp(c, s[c] + self.nominal[4 * j + c]);
+            }
+            self.nom_state[j + 1] = next;
+        }
+        for j in 0..n {
+            let s = self.nom_state[j];
+            let dr = self.nom_state[j + 1];
+            let mut bj = [0.0; 4];
+            let mut vj = [0.0; 2];
+            for h in 0..2 {
+                // B_{k+j}: derivatives at the predicted state before the increment (eq. 7).
+                let smp = self.model.sample(PLANE[h], dirs[h], s[2 * h], s[2 * h + 1]);
+                bj[2 * h] = smp.d_da_um_s_per_v;
+                bj[2 * h + 1] = smp.d_df_um_s_per_hz;
+                vj[h] = self
+                    .model
+                    .velocity_um_s(PLANE[h], dirs[h], dr[2 * h], dr[2 * h + 1]);
+            }
+            d.b[j] = bj;
+            self.nom_vel[j] = vj;
+            let sp = norm(vj);
+            d.speed_dir[j] = if sp > 1e-9 {
+                scale(vj, 1.0 / sp)
+            } else {
+                let dv = dec.direction_vector;
+                scale(dv, 1.0 / norm(dv))
+            };
+        }
+        // Clearance rows: tangent half-plane at the nominal point of each constraint instant.
+        let no = self.obstacles.len();
+        for o in 0..no {
+            let ob = &self.obstacles[o];
+            let c = ob.obstacle.center_um();
+            let r_plan = self.cfg.planning_radius_um(ob.obstacle.r_s_um(), th);
+            let active = rho0[o] - r_plan <= n as f64 * th * self.v_reach_um_s;
+            let mut p = p0;
+            for j in 0..n {
+                for t in 0..m_pts {
+                    let theta = (t + 1) as f64 / m_pts as f64;
+                    let q = add(p, scale(self.nom_vel[j], theta * th));
+                    let k = (o * n + j) * m_pts + t;
+                    let mut nv = sub(q, c);
+                    let l = norm(nv);
+                    if l > 1e-6 {
+                        nv = scale(nv, 1.0 / l);
+                    } else {
+                        let l0 = norm(sub(p0, c));
+                        nv = if l0 > 1e-6 {
+                            scale(sub(p0, c), 1.0 / l0)
+                        } else {
+                            ob.frame_c.normal
+                        };
+                    }
+                    let t_ahead = (j as f64 + theta) * th;
+                    let r_eff = if rho0[o] < r_plan {
+                        r_plan.min(rho0[o] + self.cfg.clearance_recovery_um_s * t_ahead)
+                    } else {
+                        r_plan
+                    };
+                    d.clear_n[k] = nv;
+                    d.clear_r_um[k] = r_eff;
+                    d.clear_active[k] = active;
+                }
+                p = add(p, scale(self.nom_vel[j], th));
+            }
+        }
+    }
+
+    /// One control step at stage time `now_s`: estimate, decide, optimize, commit. The caller
+    /// applies `command` to the stage and calls again after `decision.th_s`.
+    pub fn step(&mut self, now_s: f64) -> ControlStep {
+        let t_start = std::time::Instant::now();
+        let k = self.k;
+        self.k += 1;
+        let Some((p0, age)) = self.estimate_um(now_s) else {
+            let proj = self.path.project_near(self.path.start_um(), 0.0, 0.0, 1.0);
+            let frame = self.path.frame_at(0.0);
+            let dec = upper::decide(&self.cfg, proj.point_um, &frame, &[], &mut self.memory);
+            return self.safe_stop(k, now_s, proj.point_um, f64::NAN, proj, dec, "no measurement yet".into(), 0, 0.0, t_start);
+        };
+        let l = self.path.length_um();
+        let proj = match self.s_prev {
+            Some(s) => {
+                let fwd = self.cfg.projection_forward_um
+                    + 3.0 * self.cfg.desired_speed_um_s * self.cfg.th_max_s;
+                self.path.project_near(p0, s, self.cfg.projection_back_um, fwd)
+            }
+            None => self.path.project_near(p0, 0.0, 0.0, INITIAL_SEARCH_UM.min(l)),
+        };
+        self.s_prev = Some(proj.s_um);
+        let frame = self.path.frame_at(proj.s_um);
+        let dec = upper::decide(&self.cfg, p0, &frame, &self.obstacles, &mut self.memory);
+        let th = dec.th_s;
+        let n = self.cfg.horizon_steps;
+
+        // Previous inputs (restart from the optimizer minimum after a stop).
+        if self.stopped {
+            self.applied = self.data.state_min;
+            self.plan_valid = false;
+        }
+        for c in 0..4 {
+            self.applied[c] = self.applied[c].clamp(self.data.state_min[c], self.data.state_max[c]);
+        }
+        // Shifted previous plan as the nominal (eq. 9 predicted with the previous solution).
+        self.shifted.iter_mut().for_each(|v| *v = 0.0);
+        if self.plan_valid {
+            self.shifted[..4 * (n - 1)].copy_from_slice(&self.plan[4..]);
+        }
+        self.nominal.copy_from_slice(&self.shifted);
+
+        let dirs = dec.directions;
+        {
+            let d = &mut self.data;
+            d.th_s = th;
+            d.p0_um = p0;
+            d.prev_inputs = self.applied;
+        }
+        let mut v_init = [0.0; 2];
+        for h in 0..2 {
+            v_init[h] = self
+                .sample(h, dirs[h], self.applied[2 * h], self.applied[2 * h + 1])
+                .velocity_um_s;
+        }
+        self.data.v_init_um_s = v_init;
+        for m in 1..=n {
+            let s = (proj.s_um + m as f64 * th * self.cfg.desired_speed_um_s).min(l);
+            self.data.refs_um[m - 1] = self.path.point_at(s);
+        }
+        let mut rho0 = std::mem::take(&mut self.rho0);
+        for (o, ob) in self.obstacles.iter().enumerate() {
+            rho0[o] = ob.obstacle.rho_um(p0);
+        }
+        let out = self.finish_step(now_s, k, p0, age, proj, dec, &rho0, t_start);
+        self.rho0 = rho0;
+        out
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn finish_step(
+        &mut self,
+        now_s: f64,
+        k: u64,
+        p0: Vec2,
+        age: f64,
+        proj: Projection,
+        dec: UpperDecision,
+        rho0: &[f64],
+        t_start: std::time::Instant,
+    ) -> ControlStep {
+        let n = self.cfg.horizon_steps;
+        let mut iters = 0u32;
+        let mut solve_us = 0.0;
+        let mut solved: Option<SolveInfo> = None;
+        let mut failure: Option<String> = None;
+        for _ in 0..self.cfg.relinearizations {
+            self.linearize(p0, &dec, rho0);
+            self.qp.assemble(&self.data);
+            match self.qp.solve() {
+                Ok(info) => {
+                    iters += info.iterations;
+                    solve_us += info.solve_us;
+                    if info.is_solved() && self.qp.max_violation(&self.qp.solution()[..4 * n]) <= ACCEPT_TOL.max(self.cfg.solver_tol * 100.0) {
+                        solved = Some(info);
+                        let (nom, sol) = (&mut self.nominal, self.qp.solution());
+                        nom.copy_from_slice(&sol[..4 * n]);
+                    } else {
+                        failure = Some(format!("primary QP {:?}", info.status));
+                        break;
+                    }
+                }
+                Err(e) => {
+                    failure = Some(format!("primary QP error: {e}"));
+                    break;
+                }
+            }
+        }
+        let (status, detail) = match (solved, failure) {
+            (Some(info), None) => {
+                self.last_solver_soft = false;
+                let st = if matches!(info.status, clarabel::solver::SolverStatus::Solved) {
+                    StepStatus::Solved
+                } else {
+                    StepStatus::AlmostSolved
+                };
+                self.plan.copy_from_slice(&self.nominal);
+                self.plan_age = 0;
+                (st, String::new())
+            }
+            (Some(info), Some(f)) => {
+                // A later re-linearization failed: keep the last good solution.
+                self.last_solver_soft = false;
+                self.plan.copy_from_slice(&self.nominal);
+                self.plan_age = 0;
+                let st = if matches!(info.status, clarabel::solver::SolverStatus::Solved) {
+                    StepStatus::Solved
+                } else {
+                    StepStatus::AlmostSolved
+                };
+                (st, format!("{f} at re-linearization; kept previous pass"))
+            }
+            (None, f) => {
+                let f = f.unwrap_or_else(|| "primary QP not solved".into());
+                // 1. Shifted previous plan, if it satisfies every current constraint.
+                if self.plan_valid
+                    && self.plan_age + 1 < n
+                    && self.qp.max_violation(&self.shifted) <= ACCEPT_TOL
+                {
+                    self.plan.copy_from_slice(&self.shifted);
+                    self.plan_age += 1;
+                    (StepStatus::ShiftedPlan, format!("{f}; applied shifted previous plan"))
+                } else {
+                    // 2. Exact-penalty retry: L1 slack on (13)/(14) of steps ≥ 1, clearance hard.
+                    self.qp_soft.assemble(&self.data);
+                    match self.qp_soft.solve() {
+                        Ok(info) => {
+                            iters += info.iterations;
+                            solve_us += info.solve_us;
+                            let u = &self.qp_soft.solution()[..4 * n];
+                            if info.is_solved()
+                                && self.qp_soft.max_clearance_violation(u) <= ACCEPT_TOL
+                            {
+                                self.plan.copy_from_slice(u);
+                                self.plan_age = 0;
+                                self.last_solver_soft = true;
+                                (StepStatus::SlackRetry, format!("{f}; L1 slack retry solved"))
+                            } else {
+                                let reason = format!("{f}; slack retry {:?}", info.status);
+                                return self.safe_stop(k, now_s, p0, age, proj, dec, reason, iters, solve_us, t_start);
+                            }
+                        }
+                        Err(e) => {
+                            let reason = format!("{f}; slack retry error: {e}");
+                            return self.safe_stop(k, now_s, p0, age, proj, dec, reason, iters, solve_us, t_start);
+                        }
+                    }
+                }
+            }
+        };
+        // Apply the first increment of the plan.
+        let mut new_inputs = [0.0; 4];
+        for c in 0..4 {
+            let inc = self.plan[c].clamp(-self.data.inc_max[c], self.data.inc_max[c]);
+            new_inputs[c] = (self.applied[c] + inc).clamp(self.data.state_min[c], self.data.state_max[c]);
+        }
+        self.plan_valid = true;
+        self.commit(now_s, new_inputs, dec.directions, false);
+        let mut command = [AxisCommand {
+            amplitude_v: 0.0,
+            frequency_hz: 0.0,
+            direction: Direction::Forward,
+            stopped: false,
+        }; 2];
+        let mut vel = [0.0; 2];
+        for h in 0..2 {
+            command[h] = AxisCommand {
+                amplitude_v: new_inputs[2 * h],
+                frequency_hz: new_inputs[2 * h + 1],
+                direction: dec.directions[h],
+                stopped: false,
+            };
+            vel[h] = self
+                .sample(h, dec.directions[h], new_inputs[2 * h], new_inputs[2 * h + 1])
+                .velocity_um_s;
+        }
+        ControlStep {
+            k,
+            t_s: now_s,
+            estimate_um: p0,
+            measurement_age_s: age,
+            projection: proj,
+            velocity_um_s: vel,
+            command,
+            decision: dec,
+            status,
+            detail,
+            qp_iters: iters,
+            solve_us,
+            step_us: t_start.elapsed().as_secs_f64() * 1e6,
+        }
+    }
+
+    /// Records the new drive: inputs, and the velocity segment used by the estimator. A new
+    /// drive takes effect at the next period boundary, on average half a period later.
+    fn commit(&mut self, now_s: f64, inputs: [f64; 4], dirs: [Direction; 2], stopped: bool) {
+        for h in 0..2 {
+            let latency = if self.stopped {
+                0.0
+            } else {
+                0.5 / self.applied[2 * h + 1].max(1e-3)
+            };
+            let v = if stopped {
+                0.0
+            } else {
+                self.sample(h, dirs[h], inputs[2 * h], inputs[2 * h + 1]).velocity_um_s
+            };
+            let t_from = now_s + latency;
+            let seg = &mut self.segments[h];
+            while seg.back().is_some_and(|s| s.0 >= t_from) {
+                seg.pop_back();
+            }
+            seg.push_back((t_from, v));
+        }
+        self.applied = inputs;
+        self.directions = dirs;
+        self.stopped = stopped;
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn safe_stop(
+        &mut self,
+        k: u64,
+        now_s: f64,
+        p0: Vec2,
+        age: f64,
+        proj: Projection,
+        dec: UpperDecision,
+        reason: String,
+        iters: u32,
+        solve_us: f64,
+        t_start: std::time::Instant,
+    ) -> ControlStep {
+        let a = self.cfg.safe_stop_amplitude_v;
+        let f = self.cfg.limits.frequency_min_hz;
+        self.plan_valid = false;
+        let dirs = self.directions;
+        self.commit(now_s, [a, f[0], a, f[1]], dirs, true);
+        self.memory = AvoidanceMemory::default();
+        let command = [0, 1].map(|h| AxisCommand {
+            amplitude_v: a,
+            frequency_hz: f[h],
+            direction: dirs[h],
+            stopped: true,
+        });
+        ControlStep {
+            k,
+            t_s: now_s,
+            estimate_um: p0,
+            measurement_age_s: age,
+            projection: proj,
+            velocity_um_s: [0.0; 2],
+            command,
+            decision: UpperDecision {
+                th_s: self.cfg.th_min_s,
+                ..dec
+            },
+            status: StepStatus::SafeStop,
+            detail: reason,
+            qp_iters: iters,
+            solve_us,
+            step_us: t_start.elapsed().as_secs_f64() * 1e6,
+        }
+    }
+
+    /// Writes the QP solved last (primary or slack retry) as Clarabel JSON.
+    pub fn save_last_qp(&self, path: &std::path::Path) -> Result<(), MpcError> {
+        if self.last_solver_soft {
+            self.qp_soft.save_json(path)
+        } else {
+            self.qp.save_json(path)
+        }
+    }
+
+    /// Sizes of the primary QP: (variables, constraints).
+    pub fn qp_size(&self) -> (usize, usize) {
+        (self.qp.n_variables(), self.qp.n_constraints())
+    }
+}

@@ -1,0 +1,39 @@
+//! Model predictive path following with obstacle avoidance (paper §IV–VI): configuration
+//! ([`config`]), the upper layer choosing direction and sampling period ([`upper`]), the
+//! condensed LTV QP on Clarabel ([`qp`]), the controller with state estimation and failure
+//! handling ([`controller`]), a generic closed-loop core with metrics ([`closed_loop`]) and test
+//! doubles ([`testing`]).
+
+pub mod closed_loop;
+pub mod config;
+pub mod controller;
+pub mod qp;
+pub mod testing;
+pub mod upper;
+
+pub use closed_loop::{
+    run_closed_loop, ClosedLoopConfig, IdealSensor, PositionSensor, StepRecord, TracePoint,
+    TrialOutcome, TrialRun, TrialSummary,
+};
+pub use config::{AvoidanceSide, InputLimits, MpcConfig};
+pub use controller::{AxisCommand, ControlStep, Controller, SensorReading, StepStatus};
+pub use upper::{Case, UpperDecision};
+
+/// Errors of the controller layer.
+#[derive(Debug, thiserror::Error)]
+pub enum MpcError {
+    #[error("{field} = {value} is out of range: allowed {allowed}")]
+    OutOfRange {
+        field: &'static str,
+        value: f64,
+        allowed: String,
+    },
+    #[error("QP solver: {0}")]
+    Solver(String),
+    #[error("QP export: {0}")]
+    Export(String),
+    #[error("no position measurement within {0} s")]
+    NoMeasurement(f64),
+    #[error(transparent)]
+    Plant(#[from] crate::plant::PlantError),
+}

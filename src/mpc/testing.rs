@@ -1,0 +1,274 @@
+//! Test doubles for the controller: an analytic velocity model and an ideal kinematic stage.
+//! They exist so that the controller, its tests and its benchmarks do not depend on the fitted
+//! maps or on the physics stage; they are not models of the real platform.
+//!
+//! The analytic model is the feasibility study's idealized plant (DESIGN §8): v = sign·f·g·(a − a₀)
+//! above a dead zone a₀ = 10 V, zero below, with one gain g per axis and direction chosen so that
+//! the maxima at (90 V, 20 Hz) match the paper's Y axis (+17.23 µm/s, −22.96 µm/s).
+
+use crate::axis::{Axis, Direction, VelocitySample, VelocityModel};
+use crate::plant::{Drive, PlantError, Stage};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// v = sign·f·g·(a − a₀) for a > a₀, else 0 (bilinear map with a dead zone).
+#[derive(Debug, Clone, PartialEq)]
+pub struct AnalyticVelocityModel {
+    /// g [µm per V per period], index [axis][direction] (axis x, y, z; forward, backward).
+    pub gain_um_per_v: [[f64; 2]; 3],
+    /// Dead-zone threshold a₀ [V].
+    pub dead_zone_v: f64,
+}
+
+impl AnalyticVelocityModel {
+    /// Gains that put the (90 V, 20 Hz) velocities at the paper's Y maxima; X slightly
+    /// asymmetric as well.
+    pub fn paper_like() -> Self {
+        let span = 20.0 * (90.0 - 10.0);
+        AnalyticVelocityModel {
+            gain_um_per_v: [
+                [19.0 / span, 20.5 / span],
+                [17.23 / span, 22.96 / span],
+                [15.0 / span, 15.0 / span],
+            ],
+            dead_zone_v: 10.0,
+        }
+    }
+
+    fn gain(&self, axis: Axis, direction: Direction) -> f64 {
+        let d = match direction {
+            Direction::Forward => 0,
+            Direction::Backward => 1,
+        };
+        self.gain_um_per_v[axis.index()][d]
+    }
+}
+
+impl VelocityModel for AnalyticVelocityModel {
+    fn sample(
+        &self,
+        axis: Axis,
+        direction: Direction,
+        amplitude_v: f64,
+        frequency_hz: f64,
+    ) -> VelocitySample {
+        let g = self.gain(axis, direction) * direction.sign();
+        if amplitude_v <= self.dead_zone_v {
+            return VelocitySample::default();
+        }
+        VelocitySample {
+            velocity_um_s: g * frequency_hz * (amplitude_v - self.dead_zone_v),
+            d_da_um_s_per_v: g * frequency_hz,
+            d_df_um_s_per_hz: g * (amplitude_v - self.dead_zone_v),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct AxisState {
+    active: Option<Drive>,
+    /// Drive requested for the next period boundary: Some(Some(d)) new drive, Some(None) stop.
+    pending: Option<Option<Drive>>,
+    /// Time of the next period boundary of the active drive [s].
+    next_boundary_s: f64,
+    /// Multiplicative step-size factor of the current period.
+    factor: f64,
+}
+
+/// Ideal kinematic X–Y stage: each axis moves at the model velocity of its active drive; new
+/// drives take effect at the next period boundary (idle axes start at once). Optional seeded
+/// per-period step-size variation (relative σ) imitates model error.
+pub struct KinematicStage<M: VelocityModel> {
+    model: M,
+    position_um: [f64; 3],
+    axes: [AxisState; 2],
+    time_s: f64,
+    step_variation: f64,
+    rng: ChaCha8Rng,
+    max_frequency_hz: f64,
+}
+
+const PLANE: [Axis; 2] = [Axis::X, Axis::Y];
+
+impl<M: VelocityModel> KinematicStage<M> {
+    pub fn new(model: M, start_um: [f64; 2]) -> Self {
+        KinematicStage {
+            model,
+            position_um: [start_um[0], start_um[1], 0.0],
+            axes: [AxisState {
+                active: None,
+                pending: None,
+                next_boundary_s: 0.0,
+                factor: 1.0,
+            }; 2],
+            time_s: 0.0,
+            step_variation: 0.0,
+            rng: ChaCha8Rng::seed_from_u64(0),
+            max_frequency_hz: 1000.0,
+        }
+    }
+
+    /// Per-period uniform relative step-size variation in [−v, v], seeded.
+    pub fn with_step_variation(mut self, relative: f64, seed: u64) -> Self {
+        self.step_variation = relative;
+        self.rng = ChaCha8Rng::seed_from_u64(seed);
+        self
+    }
+
+    fn axis_index(axis: Axis) -> Result<usize, PlantError> {
+        match axis {
+            Axis::X => Ok(0),
+            Axis::Y => Ok(1),
+            Axis::Z => Err(PlantError::NoSuchAxis(Axis::Z)),
+        }
+    }
+
+    fn draw_factor(&mut self) -> f64 {
+        if self.step_variation > 0.0 {
+            1.0 + self.rng.random_range(-self.step_variation..=self.step_variation)
+        } else {
+            1.0
+        }
+    }
+
+    fn velocity(&self, h: usize) -> f64 {
+        match self.axes[h].active {
+            Some(d) => {
+                self.axes[h].factor
+                    * self
+                        .model
+                        .velocity_um_s(PLANE[h], d.direction(), d.amplitude_v(), d.frequency_hz())
+            }
+            None => 0.0,
+        }
+    }
+}
+
+impl<M: VelocityModel> Stage for KinematicStage<M> {
+    fn axes(&self) -> &[Axis] {
+        &PLANE
+    }
+
+    fn set_drive(&mut self, axis: Axis, drive: Drive) -> Result<(), PlantError> {
+        let h = Self::axis_index(axis)?;
+        if self.axes[h].active.is_none() {
+            self.axes[h].active = Some(drive);
+            self.axes[h].pending = None;
+            self.axes[h].next_boundary_s = self.time_s + drive.period_s();
+            self.axes[h].factor = self.draw_factor();
+        } else {
+            self.axes[h].pending = Some(Some(drive));
+        }
+        Ok(())
+    }
+
+    fn stop(&mut self, axis: Axis) -> Result<(), PlantError> {
+        let h = Self::axis_index(axis)?;
+        if self.axes[h].active.is_some() {
+            self.axes[h].pending = Some(None);
+        }
+        Ok(())
+    }
+
+    fn drive(&self, axis: Axis) -> Option<Drive> {
+        let h = Self::axis_index(axis).ok()?;
+        match self.axes[h].pending {
+            Some(p) => p,
+            None => self.axes[h].active,
+        }
+    }
+
+    fn advance(&mut self, dt_s: f64) -> Result<(), PlantError> {
+        if !dt_s.is_finite() || dt_s < 0.0 {
+            return Err(PlantError::OutOfRange {
+                field: "dt_s",
+                value: dt_s,
+                allowed: "≥ 0 s".into(),
+            });
+        }
+        let t_end = self.time_s + dt_s;
+        while self.time_s < t_end {
+            // Next event: the earliest period boundary of an active axis, or the end.
+            let mut t_next = t_end;
+            for a in &self.axes {
+                if a.active.is_some() && a.next_boundary_s < t_next {
+                    t_next = a.next_boundary_s;
+                }
+            }
+            let dt = t_next - self.time_s;
+            for h in 0..2 {
+                self.position_um[h] += self.velocity(h) * dt;
+            }
+            self.time_s = t_next;
+            for h in 0..2 {
+                let a = self.axes[h];
+                if a.active.is_some() && a.next_boundary_s <= self.time_s {
+                    let next = match a.pending {
+                        Some(p) => p,
+                        None => a.active,
+                    };
+                    self.axes[h].pending = None;
+                    self.axes[h].active = next;
+                    if let Some(d) = next {
+                        self.axes[h].next_boundary_s = self.time_s + d.period_s();
+                        self.axes[h].factor = self.draw_factor();
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn time_s(&self) -> f64 {
+        self.time_s
+    }
+
+    fn true_position_um(&self) -> Option<[f64; 3]> {
+        Some(self.position_um)
+    }
+
+    fn max_frequency_hz(&self) -> f64 {
+        self.max_frequency_hz
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn analytic_model_matches_paper_maxima_and_derivatives() {
+        let m = AnalyticVelocityModel::paper_like();
+        let f = m.velocity_um_s(Axis::Y, Direction::Forward, 90.0, 20.0);
+        let b = m.velocity_um_s(Axis::Y, Direction::Backward, 90.0, 20.0);
+        assert!((f - 17.23).abs() < 1e-9 && (b + 22.96).abs() < 1e-9);
+        assert_eq!(m.velocity_um_s(Axis::X, Direction::Forward, 9.0, 20.0), 0.0);
+        let s = m.sample(Axis::X, Direction::Backward, 50.0, 10.0);
+        let h = 1e-6;
+        let da = (m.velocity_um_s(Axis::X, Direction::Backward, 50.0 + h, 10.0) - s.velocity_um_s) / h;
+        assert!((da - s.d_da_um_s_per_v).abs() < 1e-5);
+    }
+
+    #[test]
+    fn kinematic_stage_switches_at_period_boundaries() {
+        let m = AnalyticVelocityModel::paper_like();
+        let mut st = KinematicStage::new(m.clone(), [0.0, 0.0]);
+        let d1 = Drive::new(50.0, 10.0, Direction::Forward, 1000.0).unwrap();
+        st.set_drive(Axis::X, d1).unwrap();
+        st.advance(0.25).unwrap();
+        let v1 = m.velocity_um_s(Axis::X, Direction::Forward, 50.0, 10.0);
+        assert!((st.true_position_um().unwrap()[0] - 0.25 * v1).abs() < 1e-12);
+        // New drive requested at 0.25 s takes effect at the boundary 0.3 s.
+        let d2 = Drive::new(50.0, 10.0, Direction::Backward, 1000.0).unwrap();
+        st.set_drive(Axis::X, d2).unwrap();
+        st.advance(0.25).unwrap();
+        let v2 = m.velocity_um_s(Axis::X, Direction::Backward, 50.0, 10.0);
+        let expect = 0.3 * v1 + 0.2 * v2;
+        assert!((st.true_position_um().unwrap()[0] - expect).abs() < 1e-9);
+        st.stop(Axis::X).unwrap();
+        st.advance(1.0).unwrap();
+        let expect = 0.3 * v1 + 0.3 * v2;
+        assert!((st.true_position_um().unwrap()[0] - expect).abs() < 1e-9);
+        assert!(st.set_drive(Axis::Z, d1).is_err());
+    }
+}

@@ -1,0 +1,218 @@
+//! Upper layer of the two-layer scheme (paper §VI): from the tip position, its Frenet frame on
+//! the path and the obstacles, choose the motion direction d = (d_x, d_y) (which velocity maps
+//! the lower layer uses) and the sampling period T_h.
+//!
+//! Several obstacles: the governing obstacle is the one in case 2/3 (ρ ≤ r_h1 and γ·v_b > 0)
+//! with the smallest ρ; the chosen avoidance side is remembered while any obstacle keeps the
+//! tip in case 2/3, so that overlapping safety discs are bypassed on one side instead of
+//! being weaved between (which the paper excludes and which could deadlock).
+
+use super::config::{AvoidanceSide, MpcConfig};
+use crate::axis::Direction;
+use crate::geometry::path::{add, dot, norm, scale, sub, Frame, Vec2};
+use crate::geometry::ObstacleFrame;
+
+/// Which of the paper's three cases applied.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Case {
+    /// Low collision risk: follow the path frame (v_s, j_s), T_h = T_h^min.
+    One = 1,
+    /// r_h2 < ρ ≤ r_h1 before l_border: obstacle frame (v_c, j_c), T_h interpolated.
+    Two = 2,
+    /// ρ ≤ r_h2 before l_border: obstacle frame, T_h = T_h^max.
+    Three = 3,
+}
+
+impl Case {
+    pub fn number(self) -> u8 {
+        self as u8
+    }
+}
+
+/// Output of the upper layer.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct UpperDecision {
+    pub case: Case,
+    /// (d_x, d_y).
+    pub directions: [Direction; 2],
+    /// The vector v + δ j whose component signs gave d.
+    pub direction_vector: Vec2,
+    pub delta: f64,
+    pub th_s: f64,
+    /// Index of the governing obstacle (cases 2–3).
+    pub obstacle: Option<usize>,
+    /// ρ to the governing obstacle, or to the nearest obstacle in case 1 [µm]; NaN without
+    /// obstacles.
+    pub rho_um: f64,
+}
+
+/// Avoidance side remembered across control steps.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct AvoidanceMemory {
+    /// (δ, j_c it refers to) while an avoidance is in progress.
+    side: Option<(f64, Vec2)>,
+}
+
+/// sign with sign(0) = +1 (the paper's sign is only used to pick a side).
+fn sgn(v: f64) -> f64 {
+    if v < 0.0 {
+        -1.0
+    } else {
+        1.0
+    }
+}
+
+/// The paper's cases 1–3. `p` is the (estimated) tip, `frame_s` the Frenet frame at its
+/// projection P_s.
+pub fn decide(
+    cfg: &MpcConfig,
+    p_um: Vec2,
+    frame_s: &Frame,
+    obstacles: &[ObstacleFrame],
+    memory: &mut AvoidanceMemory,
+) -> UpperDecision {
+    let pp_s = sub(frame_s.origin_um, p_um);
+    let mut nearest = f64::NAN;
+    let mut governing: Option<(usize, f64)> = None;
+    for (i, o) in obstacles.iter().enumerate() {
+        let rho = o.obstacle.rho_um(p_um);
+        if nearest.is_nan() || rho < nearest {
+            nearest = rho;
+        }
+        // Case 2/3 condition: ρ ≤ r_h1 and γ·v_b > 0.
+        if rho <= o.obstacle.r_h1_um()
+            && o.gamma_dot_vb_um(p_um) > 0.0
+            && governing.is_none_or(|(_, r)| rho < r)
+        {
+            governing = Some((i, rho));
+        }
+    }
+    let Some((oi, rho)) = governing else {
+        // Case 1: δ = sign(PP_s·j_s), d from v_s + δ j_s, T_h = T_h^min.
+        memory.side = None;
+        let delta = sgn(dot(pp_s, frame_s.normal));
+        let dv = add(frame_s.tangent, scale(frame_s.normal, delta));
+        return UpperDecision {
+            case: Case::One,
+            directions: [Direction::from_sign(dv[0]), Direction::from_sign(dv[1])],
+            direction_vector: dv,
+            delta,
+            th_s: cfg.th_min_s,
+            obstacle: None,
+            rho_um: nearest,
+        };
+    };
+    let o = &obstacles[oi];
+    let (v_c, j_c) = (o.frame_c.tangent, o.frame_c.normal);
+    let (r1, r2) = (o.obstacle.r_h1_um(), o.obstacle.r_h2_um());
+    let delta = match cfg.avoidance_side {
+        AvoidanceSide::PaperTowardPath => sgn(dot(pp_s, j_c)),
+        AvoidanceSide::AwayFromObstacle => match memory.side {
+            // Keep the side chosen at the start of this avoidance (re-expressed in this j_c).
+            Some((d, j_prev)) => d * sgn(dot(j_prev, j_c)),
+            None => {
+                let c = o.obstacle.center_um();
+                let lateral = dot(sub(p_um, c), j_c);
+                let d = if lateral.abs() > 1e-9 {
+                    sgn(lateral)
+                } else {
+                    // Tip exactly in line with C: go to the side of the path opposite C.
+                    -sgn(dot(sub(c, o.frame_c.origin_um), j_c) - 1e-12)
+                };
+                memory.side = Some((d, j_c));
+                d
+            }
+        },
+    };
+    let dv = add(v_c, scale(j_c, delta));
+    let (case, th_s) = if rho > r2 {
+        // Case 2: T_h = T_min + (T_max − T_min)/(r_h1 − r_h2)·(r_h1 − ρ).
+        (
+            Case::Two,
+            cfg.th_min_s + (cfg.th_max_s - cfg.th_min_s) / (r1 - r2) * (r1 - rho),
+        )
+    } else {
+        (Case::Three, cfg.th_max_s)
+    };
+    debug_assert!(norm(dv) > 0.0);
+    UpperDecision {
+        case,
+        directions: [Direction::from_sign(dv[0]), Direction::from_sign(dv[1])],
+        direction_vector: dv,
+        delta,
+        th_s,
+        obstacle: Some(oi),
+        rho_um: rho,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::{Obstacle, Path};
+
+    fn setup() -> (Path, Vec<ObstacleFrame>) {
+        let path = Path::line([0.0, 0.0], [400.0, 0.0]).unwrap();
+        let o = Obstacle::new([200.0, 0.0], 18.0, 20.0).unwrap();
+        let f = o.relative_to(&path);
+        (path, vec![f])
+    }
+
+    #[test]
+    fn case_one_steers_towards_path() {
+        let (path, obs) = setup();
+        let cfg = MpcConfig::default();
+        let mut mem = AvoidanceMemory::default();
+        let p = [50.0, 3.0];
+        let fr = path.frame_at(path.project(p).s_um);
+        let d = decide(&cfg, p, &fr, &obs, &mut mem);
+        assert_eq!(d.case, Case::One);
+        assert_eq!(d.directions, [Direction::Forward, Direction::Backward]);
+        assert_eq!(d.th_s, 2.0);
+        assert!((d.rho_um - 150.03).abs() < 0.01);
+    }
+
+    #[test]
+    fn cases_two_and_three_and_border() {
+        let (path, obs) = setup();
+        let cfg = MpcConfig::default();
+        let mut mem = AvoidanceMemory::default();
+        // ρ = 45: case 2, T_h = 2 + 6/18·(54 − 45) = 5 s; tip above the line → away = +y.
+        let p = [155.0, 1.0];
+        let rho = obs[0].obstacle.rho_um(p);
+        let fr = path.frame_at(path.project(p).s_um);
+        let d = decide(&cfg, p, &fr, &obs, &mut mem);
+        assert_eq!(d.case, Case::Two);
+        let expect = 2.0 + 6.0 / 18.0 * (54.0 - rho);
+        assert!((d.th_s - expect).abs() < 1e-12);
+        assert_eq!(d.directions, [Direction::Forward, Direction::Forward]);
+        // Side is remembered even if the tip crosses below the centre line.
+        let p = [175.0, -0.5];
+        let fr = path.frame_at(path.project(p).s_um);
+        let d = decide(&cfg, p, &fr, &obs, &mut mem);
+        assert_eq!(d.case, Case::Three);
+        assert_eq!(d.th_s, 8.0);
+        assert_eq!(d.directions[1], Direction::Forward);
+        // Past l_border (x > 220): case 1 again even though ρ ≤ r_h1.
+        let p = [221.0, 25.0];
+        let fr = path.frame_at(path.project(p).s_um);
+        let d = decide(&cfg, p, &fr, &obs, &mut mem);
+        assert_eq!(d.case, Case::One);
+        assert_eq!(d.directions, [Direction::Forward, Direction::Backward]);
+    }
+
+    #[test]
+    fn paper_rule_heads_back_to_path() {
+        let (path, obs) = setup();
+        let cfg = MpcConfig {
+            avoidance_side: AvoidanceSide::PaperTowardPath,
+            ..MpcConfig::default()
+        };
+        let mut mem = AvoidanceMemory::default();
+        let p = [170.0, 2.0];
+        let fr = path.frame_at(path.project(p).s_um);
+        let d = decide(&cfg, p, &fr, &obs, &mut mem);
+        assert_eq!(d.case, Case::Three);
+        assert_eq!(d.directions, [Direction::Forward, Direction::Backward]);
+    }
+}

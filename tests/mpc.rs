@@ -1,0 +1,222 @@
+//! Closed-loop acceptance of the MPC controller on the ideal kinematic stage with an ideal
+//! sensor (SEM scan mode 1: a position every 1.3 s, mid-frame timestamp, 0.1 µm noise), with
+//! the analytic bilinear velocity model as both plant and prediction model (DESIGN §8).
+
+use std::sync::Arc;
+
+use nanompc::geometry::{Obstacle, Path};
+use nanompc::mpc::testing::{AnalyticVelocityModel, KinematicStage};
+use nanompc::mpc::{
+    run_closed_loop, AvoidanceSide, ClosedLoopConfig, Controller, IdealSensor, MpcConfig,
+    StepStatus, TrialOutcome, TrialRun,
+};
+
+/// SEM scan mode 1 frame interval [s].
+const FRAME_INTERVAL_S: f64 = 1.3;
+/// Localization noise σ [µm] used by the feasibility study.
+const NOISE_UM: f64 = 0.1;
+
+fn run(
+    path: Path,
+    obstacles: &[Obstacle],
+    cfg: MpcConfig,
+    seed: u64,
+    start: [f64; 2],
+    step_variation: f64,
+    loss: f64,
+) -> TrialRun {
+    let model = AnalyticVelocityModel::paper_like();
+    let mut stage =
+        KinematicStage::new(model.clone(), start).with_step_variation(step_variation, seed ^ 0x5eed);
+    let mut sensor = IdealSensor::new(FRAME_INTERVAL_S, NOISE_UM, seed)
+        .unwrap()
+        .with_loss_probability(loss)
+        .unwrap();
+    let mut ctl = Controller::new(cfg, Arc::new(path), obstacles, Arc::new(model)).unwrap();
+    let lc = ClosedLoopConfig {
+        trial: seed,
+        seed,
+        ..ClosedLoopConfig::default()
+    };
+    run_closed_loop(&mut stage, &mut sensor, &mut ctl, &lc).unwrap()
+}
+
+fn assert_inputs_in_limits(run: &TrialRun) {
+    assert_eq!(run.summary.constraint_violations, 0, "{:?}", run.summary);
+    for s in &run.steps {
+        if !s.stopped {
+            assert!((34.0..=80.0).contains(&s.amplitude_x_v), "k {}: a_x {}", s.k, s.amplitude_x_v);
+            assert!((30.0..=80.0).contains(&s.amplitude_y_v), "k {}: a_y {}", s.k, s.amplitude_y_v);
+            assert!((5.0..=20.0).contains(&s.frequency_x_hz));
+            assert!((5.0..=20.0).contains(&s.frequency_y_hz));
+        }
+    }
+}
+
+#[test]
+fn eight_shape_tracking_meets_paper_accuracy() {
+    let path = Path::eight([0.0, 0.0], 300.0, 150.0).unwrap();
+    for seed in 0..3 {
+        let r = run(path.clone(), &[], MpcConfig::default(), seed, [0.0, 0.0], 0.0, 0.0);
+        let s = &r.summary;
+        assert_eq!(s.outcome, TrialOutcome::Completed, "{s:?}");
+        // Paper §VII-A: mean error 2.5 px, worst < 10 px, velocity around 3 µm/s.
+        assert!(s.mean_error_um <= 2.5, "{s:?}");
+        assert!(s.max_error_um < 10.0, "{s:?}");
+        assert!((s.mean_speed_um_s - 3.0).abs() <= 0.3, "{s:?}");
+        assert!(s.progress_speed_um_s < s.mean_speed_um_s);
+        assert_inputs_in_limits(&r);
+        // Latency compensation: the estimate at control instants stays close to the truth.
+        let est_err: f64 = r
+            .steps
+            .iter()
+            .map(|x| (x.x_um - x.x_true_um).hypot(x.y_um - x.y_true_um))
+            .sum::<f64>()
+            / r.steps.len() as f64;
+        assert!(est_err < 0.5, "mean estimate error {est_err}");
+    }
+}
+
+#[test]
+fn line_with_one_obstacle_keeps_clearance_and_completes() {
+    let path = Path::line([0.0, 0.0], [300.0, 0.0]).unwrap();
+    let obs = [Obstacle::new([150.0, 0.0], 18.0, 20.0).unwrap()];
+    for seed in 0..4 {
+        let r = run(path.clone(), &obs, MpcConfig::default(), seed, [0.0, 0.0], 0.0, 0.0);
+        let s = &r.summary;
+        assert_eq!(s.outcome, TrialOutcome::Completed, "{s:?}");
+        assert!(s.min_rho_um >= 20.0, "{s:?}");
+        assert_eq!(s.clearance_violations, 0);
+        assert!(r.steps.iter().any(|x| x.case == 3), "avoidance never reached case 3");
+        assert_inputs_in_limits(&r);
+    }
+}
+
+#[test]
+fn line_with_obstacle_tolerates_model_error() {
+    // 10 % per-period step-size variation (feasibility study: the unprotected controller came
+    // to 18.5 µm in 2 of 10 trials).
+    let path = Path::line([0.0, 0.0], [300.0, 0.0]).unwrap();
+    let obs = [Obstacle::new([150.0, 0.0], 18.0, 20.0).unwrap()];
+    for seed in 10..14 {
+        let r = run(path.clone(), &obs, MpcConfig::default(), seed, [0.0, 0.0], 0.1, 0.0);
+        let s = &r.summary;
+        assert_eq!(s.outcome, TrialOutcome::Completed, "{s:?}");
+        assert!(s.min_rho_um >= 20.0, "{s:?}");
+    }
+}
+
+#[test]
+fn sinusoid_with_one_obstacle_keeps_clearance_and_completes() {
+    let path = Path::sinusoid([0.0, 0.0], 400.0, 30.0, 200.0).unwrap();
+    // On the path at a crest: x = 250 µm, y = 30 sin(2.5π) = 30 µm.
+    let obs = [Obstacle::new([250.0, 30.0], 18.0, 20.0).unwrap()];
+    for seed in 0..4 {
+        let r = run(path.clone(), &obs, MpcConfig::default(), seed, [0.0, 0.0], 0.0, 0.0);
+        let s = &r.summary;
+        assert_eq!(s.outcome, TrialOutcome::Completed, "{s:?}");
+        assert!(s.min_rho_um >= 20.0, "{s:?}");
+        assert_inputs_in_limits(&r);
+    }
+}
+
+#[test]
+fn step_of_100_um_takes_about_33_s() {
+    let path = Path::line([0.0, 0.0], [100.0, 0.0]).unwrap();
+    let r = run(path, &[], MpcConfig::default(), 7, [0.0, 0.0], 0.0, 0.0);
+    let s = &r.summary;
+    assert_eq!(s.outcome, TrialOutcome::Completed, "{s:?}");
+    // Paper §VII-B: 100 µm at 3 µm/s → 33 s; ±5 s.
+    assert!((s.duration_s - 33.0).abs() <= 5.0, "{s:?}");
+}
+
+#[test]
+fn two_overlapping_obstacles_no_collision_no_deadlock() {
+    let path = Path::line([0.0, 0.0], [400.0, 0.0]).unwrap();
+    let a = Obstacle::new([180.0, 0.0], 18.0, 20.0).unwrap();
+    let b = Obstacle::new([210.0, 8.0], 18.0, 20.0).unwrap();
+    assert!(a.safety_overlaps(&b));
+    for seed in 0..3 {
+        let r = run(path.clone(), &[a, b], MpcConfig::default(), seed, [0.0, 0.0], 0.0, 0.0);
+        let s = &r.summary;
+        assert_eq!(s.outcome, TrialOutcome::Completed, "{s:?}");
+        assert!(s.min_rho_um >= 20.0, "{s:?}");
+    }
+}
+
+#[test]
+fn paper_literal_side_rule_never_collides() {
+    // δ = sign(PP_s·j_c) points back into an on-path obstacle; the clearance constraint is never
+    // relaxed, so the controller may stop but must not collide, and every stop has a reason.
+    let path = Path::line([0.0, 0.0], [300.0, 0.0]).unwrap();
+    let obs = [Obstacle::new([150.0, 0.0], 18.0, 20.0).unwrap()];
+    let cfg = MpcConfig {
+        avoidance_side: AvoidanceSide::PaperTowardPath,
+        ..MpcConfig::default()
+    };
+    let r = run(path, &obs, cfg, 3, [0.0, 0.0], 0.0, 0.0);
+    assert_ne!(r.summary.outcome, TrialOutcome::Collision, "{:?}", r.summary);
+    assert!(r.summary.min_rho_um >= 20.0, "{:?}", r.summary);
+    for s in &r.steps {
+        if s.qp_status == StepStatus::SafeStop {
+            assert!(!s.qp_detail.is_empty());
+            assert!(s.stopped);
+        }
+        if s.qp_status != StepStatus::Solved && s.qp_status != StepStatus::AlmostSolved {
+            assert!(!s.qp_detail.is_empty(), "k {}: {:?}", s.k, s.qp_status);
+        }
+    }
+}
+
+#[test]
+fn lost_frames_hold_the_prediction() {
+    let path = Path::eight([0.0, 0.0], 300.0, 150.0).unwrap();
+    let r = run(path, &[], MpcConfig::default(), 5, [0.0, 0.0], 0.0, 0.3);
+    let s = &r.summary;
+    assert_eq!(s.outcome, TrialOutcome::Completed, "{s:?}");
+    // With the analytic model as plant the prediction is exact, so losing 30 % of the frames
+    // must not degrade tracking beyond the paper's bound.
+    assert!(s.mean_error_um <= 2.5, "{s:?}");
+    assert!(r.steps.iter().any(|x| x.measurement_age_s > 2.0 * FRAME_INTERVAL_S));
+}
+
+#[test]
+fn same_seed_same_records() {
+    let path = Path::line([0.0, 0.0], [200.0, 0.0]).unwrap();
+    let obs = [Obstacle::new([100.0, 2.0], 18.0, 20.0).unwrap()];
+    let a = run(path.clone(), &obs, MpcConfig::default(), 11, [0.0, 1.0], 0.05, 0.1);
+    let b = run(path, &obs, MpcConfig::default(), 11, [0.0, 1.0], 0.05, 0.1);
+    assert_eq!(a.trace, b.trace);
+    assert_eq!(a.steps.len(), b.steps.len());
+    for (x, y) in a.steps.iter().zip(&b.steps) {
+        assert_eq!(
+            (x.x_um, x.y_um, x.amplitude_x_v, x.frequency_y_hz, x.case),
+            (y.x_um, y.y_um, y.amplitude_x_v, y.frequency_y_hz, y.case)
+        );
+    }
+}
+
+#[test]
+fn qp_of_a_step_exports_as_clarabel_json() {
+    use clarabel::solver::{DefaultSolver, IPSolver, SolverJSONReadWrite, SolverStatus};
+    let dir = tempfile::tempdir().unwrap();
+    let path = Path::line([0.0, 0.0], [60.0, 0.0]).unwrap();
+    let obs = [Obstacle::new([40.0, 3.0], 5.0, 6.0).unwrap()];
+    let model = AnalyticVelocityModel::paper_like();
+    let mut stage = KinematicStage::new(model.clone(), [0.0, 0.0]);
+    let mut sensor = IdealSensor::new(FRAME_INTERVAL_S, NOISE_UM, 1).unwrap();
+    let mut ctl =
+        Controller::new(MpcConfig::default(), Arc::new(path), &obs, Arc::new(model)).unwrap();
+    let lc = ClosedLoopConfig {
+        export_qp_steps: vec![3],
+        export_dir: Some(dir.path().to_path_buf()),
+        ..ClosedLoopConfig::default()
+    };
+    run_closed_loop(&mut stage, &mut sensor, &mut ctl, &lc).unwrap();
+    let f = dir.path().join("qp_trial0_k3.json");
+    let mut file = std::fs::File::open(&f).unwrap();
+    let mut s = DefaultSolver::<f64>::load_from_file(&mut file, None).unwrap();
+    s.solve();
+    assert_eq!(s.solution.status, SolverStatus::Solved);
+    assert_eq!(s.solution.x.len(), 40);
+}
