@@ -26,8 +26,8 @@ fn run(
     loss: f64,
 ) -> TrialRun {
     let model = AnalyticVelocityModel::paper_like();
-    let mut stage =
-        KinematicStage::new(model.clone(), start).with_step_variation(step_variation, seed ^ 0x5eed);
+    let mut stage = KinematicStage::new(model.clone(), start)
+        .with_step_variation(step_variation, seed ^ 0x5eed);
     let mut sensor = IdealSensor::new(FRAME_INTERVAL_S, NOISE_UM, seed)
         .unwrap()
         .with_loss_probability(loss)
@@ -45,8 +45,18 @@ fn assert_inputs_in_limits(run: &TrialRun) {
     assert_eq!(run.summary.constraint_violations, 0, "{:?}", run.summary);
     for s in &run.steps {
         if !s.stopped {
-            assert!((34.0..=80.0).contains(&s.amplitude_x_v), "k {}: a_x {}", s.k, s.amplitude_x_v);
-            assert!((30.0..=80.0).contains(&s.amplitude_y_v), "k {}: a_y {}", s.k, s.amplitude_y_v);
+            assert!(
+                (34.0..=80.0).contains(&s.amplitude_x_v),
+                "k {}: a_x {}",
+                s.k,
+                s.amplitude_x_v
+            );
+            assert!(
+                (30.0..=80.0).contains(&s.amplitude_y_v),
+                "k {}: a_y {}",
+                s.k,
+                s.amplitude_y_v
+            );
             assert!((5.0..=20.0).contains(&s.frequency_x_hz));
             assert!((5.0..=20.0).contains(&s.frequency_y_hz));
         }
@@ -57,7 +67,15 @@ fn assert_inputs_in_limits(run: &TrialRun) {
 fn eight_shape_tracking_meets_paper_accuracy() {
     let path = Path::eight([0.0, 0.0], 300.0, 150.0).unwrap();
     for seed in 0..3 {
-        let r = run(path.clone(), &[], MpcConfig::default(), seed, [0.0, 0.0], 0.0, 0.0);
+        let r = run(
+            path.clone(),
+            &[],
+            MpcConfig::default(),
+            seed,
+            [0.0, 0.0],
+            0.0,
+            0.0,
+        );
         let s = &r.summary;
         assert_eq!(s.outcome, TrialOutcome::Completed, "{s:?}");
         // Paper §VII-A: mean error 2.5 px, worst < 10 px, velocity around 3 µm/s.
@@ -82,12 +100,23 @@ fn line_with_one_obstacle_keeps_clearance_and_completes() {
     let path = Path::line([0.0, 0.0], [300.0, 0.0]).unwrap();
     let obs = [Obstacle::new([150.0, 0.0], 18.0, 20.0).unwrap()];
     for seed in 0..4 {
-        let r = run(path.clone(), &obs, MpcConfig::default(), seed, [0.0, 0.0], 0.0, 0.0);
+        let r = run(
+            path.clone(),
+            &obs,
+            MpcConfig::default(),
+            seed,
+            [0.0, 0.0],
+            0.0,
+            0.0,
+        );
         let s = &r.summary;
         assert_eq!(s.outcome, TrialOutcome::Completed, "{s:?}");
         assert!(s.min_rho_um >= 20.0, "{s:?}");
         assert_eq!(s.clearance_violations, 0);
-        assert!(r.steps.iter().any(|x| x.case == 3), "avoidance never reached case 3");
+        assert!(
+            r.steps.iter().any(|x| x.case == 3),
+            "avoidance never reached case 3"
+        );
         assert_inputs_in_limits(&r);
     }
 }
@@ -99,7 +128,15 @@ fn line_with_obstacle_tolerates_model_error() {
     let path = Path::line([0.0, 0.0], [300.0, 0.0]).unwrap();
     let obs = [Obstacle::new([150.0, 0.0], 18.0, 20.0).unwrap()];
     for seed in 10..14 {
-        let r = run(path.clone(), &obs, MpcConfig::default(), seed, [0.0, 0.0], 0.1, 0.0);
+        let r = run(
+            path.clone(),
+            &obs,
+            MpcConfig::default(),
+            seed,
+            [0.0, 0.0],
+            0.1,
+            0.0,
+        );
         let s = &r.summary;
         assert_eq!(s.outcome, TrialOutcome::Completed, "{s:?}");
         assert!(s.min_rho_um >= 20.0, "{s:?}");
@@ -112,7 +149,15 @@ fn sinusoid_with_one_obstacle_keeps_clearance_and_completes() {
     // On the path at a crest: x = 250 µm, y = 30 sin(2.5π) = 30 µm.
     let obs = [Obstacle::new([250.0, 30.0], 18.0, 20.0).unwrap()];
     for seed in 0..4 {
-        let r = run(path.clone(), &obs, MpcConfig::default(), seed, [0.0, 0.0], 0.0, 0.0);
+        let r = run(
+            path.clone(),
+            &obs,
+            MpcConfig::default(),
+            seed,
+            [0.0, 0.0],
+            0.0,
+            0.0,
+        );
         let s = &r.summary;
         assert_eq!(s.outcome, TrialOutcome::Completed, "{s:?}");
         assert!(s.min_rho_um >= 20.0, "{s:?}");
@@ -137,7 +182,15 @@ fn two_overlapping_obstacles_no_collision_no_deadlock() {
     let b = Obstacle::new([210.0, 8.0], 18.0, 20.0).unwrap();
     assert!(a.safety_overlaps(&b));
     for seed in 0..3 {
-        let r = run(path.clone(), &[a, b], MpcConfig::default(), seed, [0.0, 0.0], 0.0, 0.0);
+        let r = run(
+            path.clone(),
+            &[a, b],
+            MpcConfig::default(),
+            seed,
+            [0.0, 0.0],
+            0.0,
+            0.0,
+        );
         let s = &r.summary;
         assert_eq!(s.outcome, TrialOutcome::Completed, "{s:?}");
         assert!(s.min_rho_um >= 20.0, "{s:?}");
@@ -155,7 +208,12 @@ fn paper_literal_side_rule_never_collides() {
         ..MpcConfig::default()
     };
     let r = run(path, &obs, cfg, 3, [0.0, 0.0], 0.0, 0.0);
-    assert_ne!(r.summary.outcome, TrialOutcome::Collision, "{:?}", r.summary);
+    assert_ne!(
+        r.summary.outcome,
+        TrialOutcome::Collision,
+        "{:?}",
+        r.summary
+    );
     assert!(r.summary.min_rho_um >= 20.0, "{:?}", r.summary);
     for s in &r.steps {
         if s.qp_status == StepStatus::SafeStop {
@@ -177,14 +235,25 @@ fn lost_frames_hold_the_prediction() {
     // With the analytic model as plant the prediction is exact, so losing 30 % of the frames
     // must not degrade tracking beyond the paper's bound.
     assert!(s.mean_error_um <= 2.5, "{s:?}");
-    assert!(r.steps.iter().any(|x| x.measurement_age_s > 2.0 * FRAME_INTERVAL_S));
+    assert!(r
+        .steps
+        .iter()
+        .any(|x| x.measurement_age_s > 2.0 * FRAME_INTERVAL_S));
 }
 
 #[test]
 fn same_seed_same_records() {
     let path = Path::line([0.0, 0.0], [200.0, 0.0]).unwrap();
     let obs = [Obstacle::new([100.0, 2.0], 18.0, 20.0).unwrap()];
-    let a = run(path.clone(), &obs, MpcConfig::default(), 11, [0.0, 1.0], 0.05, 0.1);
+    let a = run(
+        path.clone(),
+        &obs,
+        MpcConfig::default(),
+        11,
+        [0.0, 1.0],
+        0.05,
+        0.1,
+    );
     let b = run(path, &obs, MpcConfig::default(), 11, [0.0, 1.0], 0.05, 0.1);
     assert_eq!(a.trace, b.trace);
     assert_eq!(a.steps.len(), b.steps.len());

@@ -86,9 +86,12 @@ impl Obstacle {
         // l_border: {q : (q − P_c)·v_c = r_s}, because (C − P_c) ⟂ v_c at an interior projection.
         // Use the exact offset (C − P_c)·v_c as well, which is nonzero only when C projects on
         // an end point of the path.
-        let border_offset_um = self.r_s_um + dot(sub(self.center_um, frame_c.origin_um), frame_c.tangent);
+        let border_offset_um =
+            self.r_s_um + dot(sub(self.center_um, frame_c.origin_um), frame_c.tangent);
         // P_b: first crossing of l_border by Γ after P_c.
-        let crossing = |s: f64| dot(sub(path.point_at(s), frame_c.origin_um), frame_c.tangent) - border_offset_um;
+        let crossing = |s: f64| {
+            dot(sub(path.point_at(s), frame_c.origin_um), frame_c.tangent) - border_offset_um
+        };
         let step = path.step_um();
         let mut s_b = None;
         let mut s = pr.s_um;
@@ -159,7 +162,9 @@ mod tests {
 
     #[test]
     fn validation_names_fields() {
-        let e = Obstacle::new([0.0, 0.0], 18.0, 17.0).unwrap_err().to_string();
+        let e = Obstacle::new([0.0, 0.0], 18.0, 17.0)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("r_s_um") && e.contains("r_c_um = 18"), "{e}");
         assert!(Obstacle::new([0.0, 0.0], 0.0, 1.0).is_err());
         assert!(Obstacle::new([f64::NAN, 0.0], 1.0, 2.0).is_err());

@@ -244,7 +244,9 @@ impl Path {
                     check_finite("line endpoint", v)?;
                 }
                 if norm(sub(*end_um, *start_um)) <= 0.0 {
-                    return Err(GeometryError::Degenerate("line start and end coincide".into()));
+                    return Err(GeometryError::Degenerate(
+                        "line start and end coincide".into(),
+                    ));
                 }
                 vec![*start_um, *end_um]
             }
@@ -267,17 +269,19 @@ impl Path {
                 check_positive("length_um", *length_um)?;
                 check_finite("amplitude_um", *amplitude_um)?;
                 check_positive("wavelength_um", *wavelength_um)?;
-                let (x0, y0, len, a, wl) =
-                    (start_um[0], start_um[1], *length_um, *amplitude_um, *wavelength_um);
+                let (x0, y0, len, a, wl) = (
+                    start_um[0],
+                    start_um[1],
+                    *length_um,
+                    *amplitude_um,
+                    *wavelength_um,
+                );
                 let arc_guess = len * (1.0 + (2.0 * std::f64::consts::PI * a / wl).powi(2));
                 let n = ((arc_guess / step_um).ceil() as usize).max(2) * PARAM_OVERSAMPLING;
                 (0..=n)
                     .map(|i| {
                         let x = len * i as f64 / n as f64;
-                        [
-                            x0 + x,
-                            y0 + a * (2.0 * std::f64::consts::PI * x / wl).sin(),
-                        ]
+                        [x0 + x, y0 + a * (2.0 * std::f64::consts::PI * x / wl).sin()]
                     })
                     .collect()
             }
@@ -290,7 +294,8 @@ impl Path {
                 check_finite("center_um", center_um[1])?;
                 check_positive("width_um", *width_um)?;
                 check_positive("height_um", *height_um)?;
-                let (cx, cy, hw, hh) = (center_um[0], center_um[1], width_um / 2.0, height_um / 2.0);
+                let (cx, cy, hw, hh) =
+                    (center_um[0], center_um[1], width_um / 2.0, height_um / 2.0);
                 let arc_guess = 4.0 * (width_um + height_um);
                 let n = ((arc_guess / step_um).ceil() as usize).max(8) * PARAM_OVERSAMPLING;
                 (0..=n)

@@ -113,8 +113,12 @@ impl PositionSensor for IdealSensor {
         let t = stage.time_s();
         while t >= self.next_capture_s - TIME_EPS_S {
             let tc = self.next_capture_s;
-            let lost = self.loss_probability > 0.0 && self.rng.random::<f64>() < self.loss_probability;
-            let (nx, ny) = (self.noise.sample(&mut self.rng), self.noise.sample(&mut self.rng));
+            let lost =
+                self.loss_probability > 0.0 && self.rng.random::<f64>() < self.loss_probability;
+            let (nx, ny) = (
+                self.noise.sample(&mut self.rng),
+                self.noise.sample(&mut self.rng),
+            );
             let reading = match stage.true_position_um() {
                 Some(p) if !lost => SensorReading::Measured {
                     position_um: [p[0] + nx, p[1] + ny],
@@ -126,11 +130,7 @@ impl PositionSensor for IdealSensor {
             self.next_capture_s += self.interval_s;
         }
         let mut out = None;
-        while self
-            .pending
-            .front()
-            .is_some_and(|p| p.0 <= t + TIME_EPS_S)
-        {
+        while self.pending.front().is_some_and(|p| p.0 <= t + TIME_EPS_S) {
             out = self.pending.pop_front().map(|p| p.1);
         }
         out
@@ -349,7 +349,12 @@ fn apply(stage: &mut dyn Stage, step: &ControlStep) -> Result<(), MpcError> {
         if c.stopped {
             stage.stop(axis)?;
         } else {
-            let d = Drive::new(c.amplitude_v, c.frequency_hz, c.direction, stage.max_frequency_hz())?;
+            let d = Drive::new(
+                c.amplitude_v,
+                c.frequency_hz,
+                c.direction,
+                stage.max_frequency_hz(),
+            )?;
             stage.set_drive(axis, d)?;
         }
     }
@@ -441,7 +446,8 @@ pub fn run_closed_loop(
         apply(stage, &step)?;
         if cfg.export_qp_steps.contains(&step.k) {
             if let Some(dir) = &cfg.export_dir {
-                controller.save_last_qp(&dir.join(format!("qp_trial{}_k{}.json", cfg.trial, step.k)))?;
+                controller
+                    .save_last_qp(&dir.join(format!("qp_trial{}_k{}.json", cfg.trial, step.k)))?;
             }
         }
         // Evaluation at the control instant.
@@ -459,7 +465,10 @@ pub fn run_closed_loop(
         if step.status == StepStatus::SafeStop {
             safe_stops += 1;
         }
-        if matches!(step.status, StepStatus::ShiftedPlan | StepStatus::SlackRetry) {
+        if matches!(
+            step.status,
+            StepStatus::ShiftedPlan | StepStatus::SlackRetry
+        ) {
             fallbacks += 1;
         }
         if !stopped {

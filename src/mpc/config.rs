@@ -171,7 +171,12 @@ impl MpcConfig {
         for w in c.weight_position_per_um2 {
             range("weight_position_per_um2", w, w >= 0.0, "≥ 0".into())?;
         }
-        range("weight_speed", c.weight_speed, c.weight_speed >= 0.0, "≥ 0".into())?;
+        range(
+            "weight_speed",
+            c.weight_speed,
+            c.weight_speed >= 0.0,
+            "≥ 0".into(),
+        )?;
         range(
             "weight_amplitude_step_per_v2",
             c.weight_amplitude_step_per_v2,
@@ -184,7 +189,12 @@ impl MpcConfig {
             c.weight_frequency_step_per_hz2 > 0.0,
             "greater than 0".into(),
         )?;
-        range("th_min_s", c.th_min_s, c.th_min_s > 0.0, "greater than 0 s".into())?;
+        range(
+            "th_min_s",
+            c.th_min_s,
+            c.th_min_s > 0.0,
+            "greater than 0 s".into(),
+        )?;
         range(
             "th_max_s",
             c.th_max_s,
@@ -311,7 +321,9 @@ impl MpcConfig {
 
     /// Planning radius for an obstacle of safety radius r_s at sampling period T_h [µm].
     pub fn planning_radius_um(&self, r_s_um: f64, th_s: f64) -> f64 {
-        r_s_um + self.clearance_margin_um + self.clearance_model_error * self.desired_speed_um_s * th_s
+        r_s_um
+            + self.clearance_margin_um
+            + self.clearance_model_error * self.desired_speed_um_s * th_s
     }
 }
 
@@ -332,6 +344,10 @@ mod tests {
             horizon_steps: 0,
             ..MpcConfig::default()
         };
-        assert!(c.validate().unwrap_err().to_string().contains("horizon_steps"));
+        assert!(c
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("horizon_steps"));
     }
 }

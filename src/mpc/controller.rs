@@ -29,9 +29,14 @@ const INITIAL_SEARCH_UM: f64 = 100.0;
 /// A position measurement of the tip with the time it refers to.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum SensorReading {
-    Measured { position_um: Vec2, timestamp_s: f64 },
+    Measured {
+        position_um: Vec2,
+        timestamp_s: f64,
+    },
     /// A frame was acquired but the localizer lost the probe.
-    Lost { timestamp_s: f64 },
+    Lost {
+        timestamp_s: f64,
+    },
 }
 
 /// What the controller asks of one axis.
@@ -360,16 +365,30 @@ impl Controller {
             let proj = self.path.project_near(self.path.start_um(), 0.0, 0.0, 1.0);
             let frame = self.path.frame_at(0.0);
             let dec = upper::decide(&self.cfg, proj.point_um, &frame, &[], &mut self.memory);
-            return self.safe_stop(k, now_s, proj.point_um, f64::NAN, proj, dec, "no measurement yet".into(), 0, 0.0, t_start);
+            return self.safe_stop(
+                k,
+                now_s,
+                proj.point_um,
+                f64::NAN,
+                proj,
+                dec,
+                "no measurement yet".into(),
+                0,
+                0.0,
+                t_start,
+            );
         };
         let l = self.path.length_um();
         let proj = match self.s_prev {
             Some(s) => {
                 let fwd = self.cfg.projection_forward_um
                     + 3.0 * self.cfg.desired_speed_um_s * self.cfg.th_max_s;
-                self.path.project_near(p0, s, self.cfg.projection_back_um, fwd)
+                self.path
+                    .project_near(p0, s, self.cfg.projection_back_um, fwd)
             }
-            None => self.path.project_near(p0, 0.0, 0.0, INITIAL_SEARCH_UM.min(l)),
+            None => self
+                .path
+                .project_near(p0, 0.0, 0.0, INITIAL_SEARCH_UM.min(l)),
         };
         self.s_prev = Some(proj.s_um);
         let frame = self.path.frame_at(proj.s_um);
@@ -406,9 +425,18 @@ impl Controller {
                 .velocity_um_s;
         }
         self.data.v_init_um_s = v_init;
+        // p_s|k+m: where a tip moving along Γ at V_d from the current projection would be
+        // (the projection of the predicted position when tracking is perfect). Beyond the end
+        // the reference continues along the final tangent, so the speed does not sag before
+        // the end is reached.
+        let end_frame = self.path.frame_at(l);
         for m in 1..=n {
-            let s = (proj.s_um + m as f64 * th * self.cfg.desired_speed_um_s).min(l);
-            self.data.refs_um[m - 1] = self.path.point_at(s);
+            let s = proj.s_um + m as f64 * th * self.cfg.desired_speed_um_s;
+            self.data.refs_um[m - 1] = if s <= l {
+                self.path.point_at(s)
+            } else {
+                add(end_frame.origin_um, scale(end_frame.tangent, s - l))
+            };
         }
         let mut rho0 = std::mem::take(&mut self.rho0);
         for (o, ob) in self.obstacles.iter().enumerate() {
@@ -443,7 +471,10 @@ impl Controller {
                 Ok(info) => {
                     iters += info.iterations;
                     solve_us += info.solve_us;
-                    if info.is_solved() && self.qp.max_violation(&self.qp.solution()[..4 * n]) <= ACCEPT_TOL.max(self.cfg.solver_tol * 100.0) {
+                    if info.is_solved()
+                        && self.qp.max_violation(&self.qp.solution()[..4 * n])
+                            <= ACCEPT_TOL.max(self.cfg.solver_tol * 100.0)
+                    {
                         solved = Some(info);
                         let (nom, sol) = (&mut self.nominal, self.qp.solution());
                         nom.copy_from_slice(&sol[..4 * n]);
@@ -491,7 +522,10 @@ impl Controller {
                 {
                     self.plan.copy_from_slice(&self.shifted);
                     self.plan_age += 1;
-                    (StepStatus::ShiftedPlan, format!("{f}; applied shifted previous plan"))
+                    (
+                        StepStatus::ShiftedPlan,
+                        format!("{f}; applied shifted previous plan"),
+                    )
                 } else {
                     // 2. Exact-penalty retry: L1 slack on (13)/(14) of steps ≥ 1, clearance hard.
                     self.qp_soft.assemble(&self.data);
@@ -506,15 +540,22 @@ impl Controller {
                                 self.plan.copy_from_slice(u);
                                 self.plan_age = 0;
                                 self.last_solver_soft = true;
-                                (StepStatus::SlackRetry, format!("{f}; L1 slack retry solved"))
+                                (
+                                    StepStatus::SlackRetry,
+                                    format!("{f}; L1 slack retry solved"),
+                                )
                             } else {
                                 let reason = format!("{f}; slack retry {:?}", info.status);
-                                return self.safe_stop(k, now_s, p0, age, proj, dec, reason, iters, solve_us, t_start);
+                                return self.safe_stop(
+                                    k, now_s, p0, age, proj, dec, reason, iters, solve_us, t_start,
+                                );
                             }
                         }
                         Err(e) => {
                             let reason = format!("{f}; slack retry error: {e}");
-                            return self.safe_stop(k, now_s, p0, age, proj, dec, reason, iters, solve_us, t_start);
+                            return self.safe_stop(
+                                k, now_s, p0, age, proj, dec, reason, iters, solve_us, t_start,
+                            );
                         }
                     }
                 }
@@ -524,7 +565,8 @@ impl Controller {
         let mut new_inputs = [0.0; 4];
         for c in 0..4 {
             let inc = self.plan[c].clamp(-self.data.inc_max[c], self.data.inc_max[c]);
-            new_inputs[c] = (self.applied[c] + inc).clamp(self.data.state_min[c], self.data.state_max[c]);
+            new_inputs[c] =
+                (self.applied[c] + inc).clamp(self.data.state_min[c], self.data.state_max[c]);
         }
         self.plan_valid = true;
         self.commit(now_s, new_inputs, dec.directions, false);
@@ -543,7 +585,12 @@ impl Controller {
                 stopped: false,
             };
             vel[h] = self
-                .sample(h, dec.directions[h], new_inputs[2 * h], new_inputs[2 * h + 1])
+                .sample(
+                    h,
+                    dec.directions[h],
+                    new_inputs[2 * h],
+                    new_inputs[2 * h + 1],
+                )
                 .velocity_um_s;
         }
         ControlStep {
@@ -575,7 +622,8 @@ impl Controller {
             let v = if stopped {
                 0.0
             } else {
-                self.sample(h, dirs[h], inputs[2 * h], inputs[2 * h + 1]).velocity_um_s
+                self.sample(h, dirs[h], inputs[2 * h], inputs[2 * h + 1])
+                    .velocity_um_s
             };
             let t_from = now_s + latency;
             let seg = &mut self.segments[h];

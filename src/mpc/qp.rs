@@ -115,7 +115,10 @@ pub struct SolveInfo {
 
 impl SolveInfo {
     pub fn is_solved(&self) -> bool {
-        matches!(self.status, SolverStatus::Solved | SolverStatus::AlmostSolved)
+        matches!(
+            self.status,
+            SolverStatus::Solved | SolverStatus::AlmostSolved
+        )
     }
 }
 
@@ -162,18 +165,24 @@ impl LtvQp {
         let mut rows = Vec::new();
         let mut row_slack = Vec::new();
         let mut ns = 0usize;
-        let mut push_soft = |rows: &mut Vec<RowKind>, row_slack: &mut Vec<Option<usize>>, k, step: usize| {
-            rows.push(k);
-            if soft && step >= 1 {
-                row_slack.push(Some(ns));
-                ns += 1;
-            } else {
-                row_slack.push(None);
-            }
-        };
+        let mut push_soft =
+            |rows: &mut Vec<RowKind>, row_slack: &mut Vec<Option<usize>>, k, step: usize| {
+                rows.push(k);
+                if soft && step >= 1 {
+                    row_slack.push(Some(ns));
+                    ns += 1;
+                } else {
+                    row_slack.push(None);
+                }
+            };
         for col in 0..nu {
             for _ in 0..2 {
-                push_soft(&mut rows, &mut row_slack, RowKind::Increment { col }, col / 4);
+                push_soft(
+                    &mut rows,
+                    &mut row_slack,
+                    RowKind::Increment { col },
+                    col / 4,
+                );
             }
         }
         for step in 0..n_steps {
@@ -378,7 +387,8 @@ impl LtvQp {
                         d.p0_um[0] + tt * d.v_init_um_s[0],
                         d.p0_um[1] + tt * d.v_init_um_s[1],
                     ];
-                    let mut rhs = nv[0] * (pc[0] - cen[0]) + nv[1] * (pc[1] - cen[1]) - d.clear_r_um[k];
+                    let mut rhs =
+                        nv[0] * (pc[0] - cen[0]) + nv[1] * (pc[1] - cen[1]) - d.clear_r_um[k];
                     if !d.clear_active[k] {
                         rhs += INACTIVE_ROW_OFFSET_UM;
                     }
@@ -416,10 +426,14 @@ impl LtvQp {
         let t0 = std::time::Instant::now();
         match self.solver.as_mut() {
             Some(s) => {
-                s.update_P(&self.p_nz).map_err(|e| MpcError::Solver(e.to_string()))?;
-                s.update_q(&self.q).map_err(|e| MpcError::Solver(e.to_string()))?;
-                s.update_A(&self.a_nz).map_err(|e| MpcError::Solver(e.to_string()))?;
-                s.update_b(&self.b).map_err(|e| MpcError::Solver(e.to_string()))?;
+                s.update_P(&self.p_nz)
+                    .map_err(|e| MpcError::Solver(e.to_string()))?;
+                s.update_q(&self.q)
+                    .map_err(|e| MpcError::Solver(e.to_string()))?;
+                s.update_A(&self.a_nz)
+                    .map_err(|e| MpcError::Solver(e.to_string()))?;
+                s.update_b(&self.b)
+                    .map_err(|e| MpcError::Solver(e.to_string()))?;
             }
             None => {
                 let p = CscMatrix::new(
@@ -447,7 +461,11 @@ impl LtvQp {
         let status = s.solution.status;
         let finite = s.solution.x.iter().all(|v| v.is_finite());
         self.solution.copy_from_slice(&s.solution.x);
-        let status = if finite { status } else { SolverStatus::NumericalError };
+        let status = if finite {
+            status
+        } else {
+            SolverStatus::NumericalError
+        };
         Ok(SolveInfo {
             status,
             iterations: s.solution.iterations,

@@ -6,7 +6,7 @@
 //! above a dead zone a₀ = 10 V, zero below, with one gain g per axis and direction chosen so that
 //! the maxima at (90 V, 20 Hz) match the paper's Y axis (+17.23 µm/s, −22.96 µm/s).
 
-use crate::axis::{Axis, Direction, VelocitySample, VelocityModel};
+use crate::axis::{Axis, Direction, VelocityModel, VelocitySample};
 use crate::plant::{Drive, PlantError, Stage};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -125,7 +125,9 @@ impl<M: VelocityModel> KinematicStage<M> {
 
     fn draw_factor(&mut self) -> f64 {
         if self.step_variation > 0.0 {
-            1.0 + self.rng.random_range(-self.step_variation..=self.step_variation)
+            1.0 + self
+                .rng
+                .random_range(-self.step_variation..=self.step_variation)
         } else {
             1.0
         }
@@ -135,9 +137,12 @@ impl<M: VelocityModel> KinematicStage<M> {
         match self.axes[h].active {
             Some(d) => {
                 self.axes[h].factor
-                    * self
-                        .model
-                        .velocity_um_s(PLANE[h], d.direction(), d.amplitude_v(), d.frequency_hz())
+                    * self.model.velocity_um_s(
+                        PLANE[h],
+                        d.direction(),
+                        d.amplitude_v(),
+                        d.frequency_hz(),
+                    )
             }
             None => 0.0,
         }
@@ -245,7 +250,8 @@ mod tests {
         assert_eq!(m.velocity_um_s(Axis::X, Direction::Forward, 9.0, 20.0), 0.0);
         let s = m.sample(Axis::X, Direction::Backward, 50.0, 10.0);
         let h = 1e-6;
-        let da = (m.velocity_um_s(Axis::X, Direction::Backward, 50.0 + h, 10.0) - s.velocity_um_s) / h;
+        let da =
+            (m.velocity_um_s(Axis::X, Direction::Backward, 50.0 + h, 10.0) - s.velocity_um_s) / h;
         assert!((da - s.d_da_um_s_per_v).abs() < 1e-5);
     }
 
