@@ -34,6 +34,9 @@ fn main() {
     if let Some(t) = args.iter().find_map(|a| a.strip_prefix("tol=")) {
         cfg.solver_tol = t.parse().unwrap();
     }
+    if let Some(t) = args.iter().find_map(|a| a.strip_prefix("n=")) {
+        cfg.horizon_steps = t.parse().unwrap();
+    }
     if args.iter().any(|a| a == "a30") {
         cfg.optimizer_amplitude_min_v = [34.0, 30.0];
     }

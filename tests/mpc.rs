@@ -287,5 +287,6 @@ fn qp_of_a_step_exports_as_clarabel_json() {
     let mut s = DefaultSolver::<f64>::load_from_file(&mut file, None).unwrap();
     s.solve();
     assert_eq!(s.solution.status, SolverStatus::Solved);
-    assert_eq!(s.solution.x.len(), 40);
+    // Sparse form: 12 variables per predicted interval, N = 10.
+    assert_eq!(s.solution.x.len(), 120);
 }

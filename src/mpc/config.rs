@@ -109,6 +109,10 @@ pub struct MpcConfig {
     /// Clarabel iteration limit and tolerances.
     pub solver_max_iter: u32,
     pub solver_tol: f64,
+    /// Clarabel's iterative refinement of each KKT solve. Off by default: on these small,
+    /// regularized problems it doubled the solve time without changing the trajectories
+    /// (docs/mpc.md); every accepted solution is still checked against the constraints.
+    pub solver_iterative_refinement: bool,
 }
 
 impl Default for MpcConfig {
@@ -136,6 +140,7 @@ impl Default for MpcConfig {
             safe_stop_amplitude_v: 0.0,
             solver_max_iter: 100,
             solver_tol: 1e-7,
+            solver_iterative_refinement: false,
         }
     }
 }

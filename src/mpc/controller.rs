@@ -190,8 +190,24 @@ impl Controller {
             data.clear_c[k] = frames[k / (n * m_pts)].obstacle.center_um();
         }
         Ok(Controller {
-            qp: LtvQp::new(n, no, m_pts, false, cfg.solver_max_iter, cfg.solver_tol),
-            qp_soft: LtvQp::new(n, no, m_pts, true, cfg.solver_max_iter, cfg.solver_tol),
+            qp: LtvQp::new(
+                n,
+                no,
+                m_pts,
+                false,
+                cfg.solver_max_iter,
+                cfg.solver_tol,
+                cfg.solver_iterative_refinement,
+            ),
+            qp_soft: LtvQp::new(
+                n,
+                no,
+                m_pts,
+                true,
+                cfg.solver_max_iter,
+                cfg.solver_tol,
+                cfg.solver_iterative_refinement,
+            ),
             data,
             last_solver_soft: false,
             applied,
@@ -472,12 +488,10 @@ impl Controller {
                     iters += info.iterations;
                     solve_us += info.solve_us;
                     if info.is_solved()
-                        && self.qp.max_violation(&self.qp.solution()[..4 * n])
-                            <= ACCEPT_TOL.max(self.cfg.solver_tol * 100.0)
+                        && self.qp.violation(None).0 <= ACCEPT_TOL.max(self.cfg.solver_tol * 100.0)
                     {
                         solved = Some(info);
-                        let (nom, sol) = (&mut self.nominal, self.qp.solution());
-                        nom.copy_from_slice(&sol[..4 * n]);
+                        self.nominal.copy_from_slice(self.qp.inputs());
                     } else {
                         failure = Some(format!("primary QP {:?}", info.status));
                         break;
@@ -518,7 +532,7 @@ impl Controller {
                 // 1. Shifted previous plan, if it satisfies every current constraint.
                 if self.plan_valid
                     && self.plan_age + 1 < n
-                    && self.qp.max_violation(&self.shifted) <= ACCEPT_TOL
+                    && self.qp.violation(Some(&self.shifted)).0 <= ACCEPT_TOL
                 {
                     self.plan.copy_from_slice(&self.shifted);
                     self.plan_age += 1;
@@ -533,11 +547,8 @@ impl Controller {
                         Ok(info) => {
                             iters += info.iterations;
                             solve_us += info.solve_us;
-                            let u = &self.qp_soft.solution()[..4 * n];
-                            if info.is_solved()
-                                && self.qp_soft.max_clearance_violation(u) <= ACCEPT_TOL
-                            {
-                                self.plan.copy_from_slice(u);
+                            if info.is_solved() && self.qp_soft.violation(None).1 <= ACCEPT_TOL {
+                                self.plan.copy_from_slice(self.qp_soft.inputs());
                                 self.plan_age = 0;
                                 self.last_solver_soft = true;
                                 (

@@ -1,18 +1,24 @@
-//! Condensed QP of the lower layer (paper §V, eqs. 9–14) and its Clarabel workspace.
+//! Sparse QP of the lower layer (paper §V, eqs. 5–14) and its Clarabel workspace.
 //!
-//! Decision vector z = [U_k … U_{k+N−1}] (4N values, U = [Δa_x, Δf_x, Δa_y, Δf_y]), optionally
-//! followed by L1 slack variables. The predictions (9) are written in condensed form:
+//! Decision vector, per predicted interval i = 0 … N−1, the block
+//! z_i = [U_i (4) | X_i (4) | v_i (2) | p_i (2)]: the input increments U = [Δa_x, Δf_x, Δa_y, Δf_y],
+//! the inputs after the increment X = [a_x, f_x, a_y, f_y] (held over the interval), the velocity
+//! held over the interval and the position at its end; optionally followed by L1 slacks.
+//! The LTV model (5)–(7) enters as equality rows:
 //!
-//! * velocity held over interval i: v_i = v_init + Σ_{j ≤ i} B_j U_j   (eq. 4, B_j re-linearized
-//!   at the predicted state X_{k+j}),
-//! * position at time (i + θ)·T_h: p = p_0 + (i + θ) T_h v_init + Σ_{j ≤ i} T_h (i − j + θ) B_j U_j
-//!   (eq. 3).
+//! * X_i = X_{i−1} + U_i                       (input part of (5)),
+//! * v_i = v_{i−1} + B_i U_i                   (eq. 4, B_i re-linearized at the predicted X_{i−1}),
+//! * p_i = p_{i−1} + T_h v_i                   (eq. 3),
 //!
-//! Cost (12): Σ_m w_1 (p_x,m − p_s,x,m)² + w_2 (p_y,m − p_s,y,m)² + w_3 (n̄_i·v_i − V_d)² plus a small
+//! with X_{−1}, v_{−1} = F^d(X_{−1}) and p_{−1} = p_0 the current state. Stacking them is exactly
+//! the prediction (9); keeping them as constraints (instead of condensing) makes P block
+//! diagonal and the KKT system banded, so a solve costs O(N) instead of the dense O(N³).
+//!
+//! Cost (12): Σ_i w_1 (p_x,i − p_s,x,i)² + w_2 (p_y,i − p_s,y,i)² + w_3 (n̄_i·v_i − V_d)² plus a small
 //! Tikhonov term on U, where n̄_i = v̄_i/‖v̄_i‖ is the unit predicted velocity (first-order
-//! expansion of ‖v‖ about v̄: ‖v‖ ≈ n̄·v). Constraints: (13) increment bounds, (14) amplitude and
-//! frequency bounds on the cumulative sums, and one tangent half-plane n·(p − c) ≥ r per
-//! obstacle and constraint point (convex inner approximation of ρ ≥ r).
+//! expansion of ‖v‖ about v̄: ‖v‖ ≈ n̄·v). Inequalities: (13) on U, (14) on X, and one tangent
+//! half-plane n·(p − c) ≥ r per obstacle and constraint point inside each interval (a convex
+//! inner approximation of ρ ≥ r).
 //!
 //! The sparsity pattern depends only on (N, obstacle count, points per interval, soft or not),
 //! so the Clarabel solver is built once and then updated in place with `update_P/q/A/b`
@@ -21,25 +27,33 @@
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
     DefaultSettings, DefaultSolver, IPSolver, NonnegativeConeT, SolverJSONReadWrite, SolverStatus,
+    ZeroConeT,
 };
 
 use super::MpcError;
-use crate::geometry::path::{dot, Vec2};
+use crate::geometry::path::Vec2;
 
 /// b offset that makes an inactive clearance row non-binding [µm].
 const INACTIVE_ROW_OFFSET_UM: f64 = 1e4;
+/// Variables per predicted interval.
+const BLOCK: usize = 12;
+const OFF_U: usize = 0;
+const OFF_X: usize = 4;
+const OFF_V: usize = 8;
+const OFF_P: usize = 10;
 
-/// Kind of each constraint row (used to build the fixed sparsity pattern).
+/// Kind of each inequality row.
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum RowKind {
-    /// ±U_col ≤ bound (13).
-    Increment { col: usize },
-    /// ± Σ_{j≤step} U_{4j+c} ≤ bound (14).
-    Bound { step: usize, c: usize },
-    /// Clearance half-plane on the position inside interval `step`.
-    Clearance { step: usize },
-    /// −σ_s ≤ 0.
-    SlackNonneg { slack: usize },
+    Equality,
+    /// ±U ≤ bound (13).
+    Increment,
+    /// ±X ≤ bound (14).
+    Bound,
+    /// Clearance half-plane.
+    Clearance,
+    /// −σ ≤ 0.
+    SlackNonneg,
 }
 
 /// Per-step linearization and references, filled by the controller before `assemble`.
@@ -109,7 +123,7 @@ impl QpData {
 pub struct SolveInfo {
     pub status: SolverStatus,
     pub iterations: u32,
-    /// Wall time of assembly + solve [µs].
+    /// Wall time of the data update + solve [µs].
     pub solve_us: f64,
 }
 
@@ -122,7 +136,7 @@ impl SolveInfo {
     }
 }
 
-/// A condensed LTV-MPC QP with a reusable Clarabel solver.
+/// The LTV-MPC QP with a reusable Clarabel solver.
 pub struct LtvQp {
     n_steps: usize,
     n_obs: usize,
@@ -131,24 +145,236 @@ pub struct LtvQp {
     nu: usize,
     nz: usize,
     m: usize,
-    rows: Vec<RowKind>,
-    /// Slack column (offset from nu) of each soft row.
-    row_slack: Vec<Option<usize>>,
-    a_pattern: Vec<(usize, usize)>,
+    n_eq: usize,
+    kinds: Vec<RowKind>,
+    /// Position in `a_nz` of the t-th emitted triplet.
+    a_slot: Vec<usize>,
+    a_trip_val: Vec<f64>,
     a_colptr: Vec<usize>,
     a_rowval: Vec<usize>,
+    a_nz: Vec<f64>,
+    p_slot: Vec<usize>,
+    p_trip_val: Vec<f64>,
     p_colptr: Vec<usize>,
     p_rowval: Vec<usize>,
-    a_dense: Vec<f64>,
-    p_dense: Vec<f64>,
-    a_nz: Vec<f64>,
     p_nz: Vec<f64>,
     q: Vec<f64>,
     b: Vec<f64>,
-    row_buf: Vec<(usize, f64)>,
     solution: Vec<f64>,
+    inputs: Vec<f64>,
+    z_buf: Vec<f64>,
+    r_buf: Vec<f64>,
+    /// Copy of the dynamics data of the last assembly (to expand candidate inputs).
+    last: Dyn,
     settings: DefaultSettings<f64>,
     solver: Option<DefaultSolver<f64>>,
+}
+
+#[derive(Debug, Clone, Default)]
+struct Dyn {
+    th_s: f64,
+    p0: Vec2,
+    v_init: Vec2,
+    prev: [f64; 4],
+    b: Vec<[f64; 4]>,
+}
+
+/// Emits the triplets of A (row, col, value) and b in a fixed order; used both to build the
+/// pattern (values ignored) and to refill the values.
+struct Emit<'a> {
+    rows: usize,
+    trip: &'a mut dyn FnMut(usize, usize, f64),
+    b: &'a mut dyn FnMut(usize, f64, RowKind),
+}
+
+impl Emit<'_> {
+    fn row(&mut self, rhs: f64, kind: RowKind) -> usize {
+        let r = self.rows;
+        (self.b)(r, rhs, kind);
+        self.rows += 1;
+        r
+    }
+}
+
+fn emit_constraints(
+    n: usize,
+    n_obs: usize,
+    m_pts: usize,
+    soft: bool,
+    d: Option<&QpData>,
+    e: &mut Emit,
+) {
+    let nu = BLOCK * n;
+    let col = |i: usize, off: usize| BLOCK * i + off;
+    let th = d.map_or(1.0, |d| d.th_s);
+    let bj = |i: usize| d.map_or([1.0; 4], |d| d.b[i]);
+    // Equalities (ZeroCone): dynamics of X, v, p.
+    for i in 0..n {
+        for c in 0..4 {
+            let rhs = if i == 0 {
+                d.map_or(0.0, |d| d.prev_inputs[c])
+            } else {
+                0.0
+            };
+            let r = e.row(rhs, RowKind::Equality);
+            (e.trip)(r, col(i, OFF_X + c), 1.0);
+            if i > 0 {
+                (e.trip)(r, col(i - 1, OFF_X + c), -1.0);
+            }
+            (e.trip)(r, col(i, OFF_U + c), -1.0);
+        }
+        for h in 0..2 {
+            let rhs = if i == 0 {
+                d.map_or(0.0, |d| d.v_init_um_s[h])
+            } else {
+                0.0
+            };
+            let r = e.row(rhs, RowKind::Equality);
+            (e.trip)(r, col(i, OFF_V + h), 1.0);
+            if i > 0 {
+                (e.trip)(r, col(i - 1, OFF_V + h), -1.0);
+            }
+            let b = bj(i);
+            (e.trip)(r, col(i, OFF_U + 2 * h), -b[2 * h]);
+            (e.trip)(r, col(i, OFF_U + 2 * h + 1), -b[2 * h + 1]);
+        }
+        for h in 0..2 {
+            let rhs = if i == 0 {
+                d.map_or(0.0, |d| d.p0_um[h])
+            } else {
+                0.0
+            };
+            let r = e.row(rhs, RowKind::Equality);
+            (e.trip)(r, col(i, OFF_P + h), 1.0);
+            if i > 0 {
+                (e.trip)(r, col(i - 1, OFF_P + h), -1.0);
+            }
+            (e.trip)(r, col(i, OFF_V + h), -th);
+        }
+    }
+    // Inequalities (Nonnegative cone). Slacks of steps ≥ 1 in the soft variant.
+    let mut slack = 0usize;
+    for i in 0..n {
+        for c in 0..4 {
+            let lim = d.map_or(1.0, |d| d.inc_max[c]);
+            for sgn in [1.0, -1.0] {
+                let r = e.row(lim, RowKind::Increment);
+                (e.trip)(r, col(i, OFF_U + c), sgn);
+                if soft && i >= 1 {
+                    (e.trip)(r, nu + slack, -1.0);
+                    slack += 1;
+                }
+            }
+            let (lo, hi) = d.map_or((0.0, 1.0), |d| (d.state_min[c], d.state_max[c]));
+            for (sgn, rhs) in [(1.0, hi), (-1.0, -lo)] {
+                let r = e.row(rhs, RowKind::Bound);
+                (e.trip)(r, col(i, OFF_X + c), sgn);
+                if soft && i >= 1 {
+                    (e.trip)(r, nu + slack, -1.0);
+                    slack += 1;
+                }
+            }
+        }
+    }
+    // Clearance: −n·(p_{i−1} + θ T_h v_i) ≤ −n·c − r  (p_{−1} = p_0 goes to the right side).
+    for o in 0..n_obs {
+        for i in 0..n {
+            for t in 0..m_pts {
+                let k = (o * n + i) * m_pts + t;
+                let theta = (t + 1) as f64 / m_pts as f64;
+                let (nv, rhs) = match d {
+                    Some(d) => {
+                        let nv = d.clear_n[k];
+                        let c = d.clear_c[k];
+                        let mut rhs = -(nv[0] * c[0] + nv[1] * c[1]) - d.clear_r_um[k];
+                        if i == 0 {
+                            rhs += nv[0] * d.p0_um[0] + nv[1] * d.p0_um[1];
+                        }
+                        if !d.clear_active[k] {
+                            rhs += INACTIVE_ROW_OFFSET_UM;
+                        }
+                        (nv, rhs)
+                    }
+                    None => ([1.0, 1.0], 0.0),
+                };
+                let r = e.row(rhs, RowKind::Clearance);
+                if i > 0 {
+                    for h in 0..2 {
+                        (e.trip)(r, col(i - 1, OFF_P + h), -nv[h]);
+                    }
+                }
+                for h in 0..2 {
+                    (e.trip)(r, col(i, OFF_V + h), -nv[h] * theta * th);
+                }
+            }
+        }
+    }
+    for s in 0..slack {
+        let r = e.row(0.0, RowKind::SlackNonneg);
+        (e.trip)(r, nu + s, -1.0);
+    }
+}
+
+/// Triplets of the upper triangle of P and q, in a fixed order.
+fn emit_cost(
+    n: usize,
+    nu: usize,
+    nz: usize,
+    d: Option<&QpData>,
+    trip: &mut dyn FnMut(usize, usize, f64),
+    q: &mut dyn FnMut(usize, f64),
+) {
+    let col = |i: usize, off: usize| BLOCK * i + off;
+    for i in 0..n {
+        for c in 0..4 {
+            let r = d.map_or(1.0, |d| if c % 2 == 0 { d.r_amp } else { d.r_freq });
+            trip(col(i, OFF_U + c), col(i, OFF_U + c), 2.0 * r);
+        }
+        // Speed residual n̄·v − V_d (eq. 12, w_3, linearized ‖v‖).
+        let (nd, ws, vd) = d.map_or(([1.0, 1.0], 1.0, 1.0), |d| {
+            (d.speed_dir[i], d.w_speed, d.desired_speed_um_s)
+        });
+        let (v0, v1) = (col(i, OFF_V), col(i, OFF_V + 1));
+        trip(v0, v0, 2.0 * ws * nd[0] * nd[0]);
+        trip(v0, v1, 2.0 * ws * nd[0] * nd[1]);
+        trip(v1, v1, 2.0 * ws * nd[1] * nd[1]);
+        q(v0, -2.0 * ws * vd * nd[0]);
+        q(v1, -2.0 * ws * vd * nd[1]);
+        // Position residual p_i − p_s,i (eq. 12, w_1, w_2).
+        for h in 0..2 {
+            let (w, rf) = d.map_or((1.0, 0.0), |d| (d.w_pos[h], d.refs_um[i][h]));
+            let pc = col(i, OFF_P + h);
+            trip(pc, pc, 2.0 * w);
+            q(pc, -2.0 * w * rf);
+        }
+    }
+    let mu = d.map_or(1.0, |d| d.slack_penalty);
+    for c in nu..nz {
+        q(c, mu);
+    }
+}
+
+/// Builds a CSC pattern from triplet coordinates; returns (colptr, rowval, slot per triplet).
+fn csc_pattern(ncols: usize, coords: &[(usize, usize)]) -> (Vec<usize>, Vec<usize>, Vec<usize>) {
+    let mut order: Vec<usize> = (0..coords.len()).collect();
+    order.sort_by_key(|&t| (coords[t].1, coords[t].0));
+    let mut colptr = vec![0usize; ncols + 1];
+    let mut rowval = Vec::with_capacity(coords.len());
+    let mut slot = vec![0usize; coords.len()];
+    let mut last: Option<(usize, usize)> = None;
+    for &t in &order {
+        let (r, c) = coords[t];
+        if last != Some((r, c)) {
+            rowval.push(r);
+            colptr[c + 1] += 1;
+            last = Some((r, c));
+        }
+        slot[t] = rowval.len() - 1;
+    }
+    for c in 0..ncols {
+        colptr[c + 1] += colptr[c];
+    }
+    (colptr, rowval, slot)
 }
 
 impl LtvQp {
@@ -160,85 +386,39 @@ impl LtvQp {
         soft: bool,
         max_iter: u32,
         tol: f64,
+        iterative_refinement: bool,
     ) -> LtvQp {
-        let nu = 4 * n_steps;
-        let mut rows = Vec::new();
-        let mut row_slack = Vec::new();
-        let mut ns = 0usize;
-        let mut push_soft =
-            |rows: &mut Vec<RowKind>, row_slack: &mut Vec<Option<usize>>, k, step: usize| {
-                rows.push(k);
-                if soft && step >= 1 {
-                    row_slack.push(Some(ns));
-                    ns += 1;
-                } else {
-                    row_slack.push(None);
-                }
+        let nu = BLOCK * n_steps;
+        let mut coords: Vec<(usize, usize)> = Vec::new();
+        let mut kinds: Vec<RowKind> = Vec::new();
+        let mut max_col = nu;
+        {
+            let mut trip = |r: usize, c: usize, _v: f64| {
+                coords.push((r, c));
+                max_col = max_col.max(c + 1);
             };
-        for col in 0..nu {
-            for _ in 0..2 {
-                push_soft(
-                    &mut rows,
-                    &mut row_slack,
-                    RowKind::Increment { col },
-                    col / 4,
-                );
-            }
+            let mut bf = |_r: usize, _v: f64, k: RowKind| kinds.push(k);
+            let mut e = Emit {
+                rows: 0,
+                trip: &mut trip,
+                b: &mut bf,
+            };
+            emit_constraints(n_steps, n_obs, m_pts, soft, None, &mut e);
         }
-        for step in 0..n_steps {
-            for c in 0..4 {
-                for _ in 0..2 {
-                    push_soft(&mut rows, &mut row_slack, RowKind::Bound { step, c }, step);
-                }
-            }
-        }
-        for _o in 0..n_obs {
-            for step in 0..n_steps {
-                for _t in 0..m_pts {
-                    rows.push(RowKind::Clearance { step });
-                    row_slack.push(None);
-                }
-            }
-        }
-        for slack in 0..ns {
-            rows.push(RowKind::SlackNonneg { slack });
-            row_slack.push(None);
-        }
-        let nz = nu + ns;
-        let m = rows.len();
-        // Structural pattern of A, column-major.
-        let structural = |r: usize, col: usize| -> bool {
-            if col >= nu {
-                let s = col - nu;
-                return row_slack[r] == Some(s) || rows[r] == RowKind::SlackNonneg { slack: s };
-            }
-            match rows[r] {
-                RowKind::Increment { col: c } => c == col,
-                RowKind::Bound { step, c } => col % 4 == c && col / 4 <= step,
-                RowKind::Clearance { step } => col / 4 <= step,
-                RowKind::SlackNonneg { .. } => false,
-            }
-        };
-        let mut a_pattern = Vec::new();
-        let mut a_colptr = vec![0usize];
-        let mut a_rowval = Vec::new();
-        for col in 0..nz {
-            for r in 0..m {
-                if structural(r, col) {
-                    a_pattern.push((r, col));
-                    a_rowval.push(r);
-                }
-            }
-            a_colptr.push(a_rowval.len());
-        }
-        let mut p_colptr = vec![0usize];
-        let mut p_rowval = Vec::new();
-        for col in 0..nz {
-            if col < nu {
-                p_rowval.extend(0..=col);
-            }
-            p_colptr.push(p_rowval.len());
-        }
+        let nz = max_col;
+        let m = kinds.len();
+        let n_eq = kinds.iter().filter(|k| **k == RowKind::Equality).count();
+        let (a_colptr, a_rowval, a_slot) = csc_pattern(nz, &coords);
+        let mut pcoords: Vec<(usize, usize)> = Vec::new();
+        emit_cost(
+            n_steps,
+            nu,
+            nz,
+            None,
+            &mut |r, c, _| pcoords.push((r, c)),
+            &mut |_, _| {},
+        );
+        let (p_colptr, p_rowval, p_slot) = csc_pattern(nz, &pcoords);
         let mut settings = DefaultSettings::<f64>::default();
         settings.verbose = false;
         settings.presolve_enable = false;
@@ -247,7 +427,8 @@ impl LtvQp {
         settings.tol_gap_abs = tol;
         settings.tol_gap_rel = tol;
         settings.tol_feas = tol;
-        let a_nnz = a_pattern.len();
+        settings.iterative_refinement_enable = iterative_refinement;
+        let a_nnz = a_rowval.len();
         let p_nnz = p_rowval.len();
         LtvQp {
             n_steps,
@@ -257,29 +438,33 @@ impl LtvQp {
             nu,
             nz,
             m,
-            rows,
-            row_slack,
-            a_pattern,
+            n_eq,
+            kinds,
+            a_trip_val: vec![0.0; coords.len()],
+            a_slot,
             a_colptr,
             a_rowval,
+            a_nz: vec![0.0; a_nnz],
+            p_trip_val: vec![0.0; pcoords.len()],
+            p_slot,
             p_colptr,
             p_rowval,
-            a_dense: vec![0.0; m * nz],
-            p_dense: vec![0.0; nu * nu],
-            a_nz: vec![0.0; a_nnz],
             p_nz: vec![0.0; p_nnz],
             q: vec![0.0; nz],
             b: vec![0.0; m],
-            row_buf: Vec::with_capacity(nu),
             solution: vec![0.0; nz],
+            inputs: vec![0.0; 4 * n_steps],
+            z_buf: vec![0.0; nz],
+            r_buf: vec![0.0; m],
+            last: Dyn {
+                b: vec![[0.0; 4]; n_steps],
+                ..Dyn::default()
+            },
             settings,
             solver: None,
         }
     }
 
-    pub fn n_inputs(&self) -> usize {
-        self.nu
-    }
     pub fn n_variables(&self) -> usize {
         self.nz
     }
@@ -290,138 +475,59 @@ impl LtvQp {
         self.soft
     }
 
-    /// Accumulates w·rowᵀrow into P (upper part kept in full dense form) and 2w·c·row into q.
-    fn add_residual(&mut self, w: f64, constant: f64) {
-        if w == 0.0 {
-            return;
-        }
-        let nu = self.nu;
-        for &(ci, vi) in &self.row_buf {
-            self.q[ci] += 2.0 * w * constant * vi;
-            for &(cj, vj) in &self.row_buf {
-                self.p_dense[ci * nu + cj] += 2.0 * w * vi * vj;
-            }
-        }
-    }
-
     /// Fills P, q, A, b from `d` (allocation-free).
     pub fn assemble(&mut self, d: &QpData) {
         let (n, nu, nz) = (self.n_steps, self.nu, self.nz);
-        let th = d.th_s;
-        self.p_dense.iter_mut().for_each(|v| *v = 0.0);
-        self.q.iter_mut().for_each(|v| *v = 0.0);
-        // Position residuals at steps m = 1..N (eq. 12, w_1, w_2).
-        for m in 1..=n {
-            for h in 0..2 {
-                self.row_buf.clear();
-                for j in 0..m {
-                    for c in [2 * h, 2 * h + 1] {
-                        self.row_buf
-                            .push((4 * j + c, th * (m - j) as f64 * d.b[j][c]));
-                    }
-                }
-                let constant = d.p0_um[h] + m as f64 * th * d.v_init_um_s[h] - d.refs_um[m - 1][h];
-                self.add_residual(d.w_pos[h], constant);
-            }
+        {
+            let tv = &mut self.a_trip_val;
+            let bv = &mut self.b;
+            let mut t = 0usize;
+            let mut trip = |_r: usize, _c: usize, v: f64| {
+                tv[t] = v;
+                t += 1;
+            };
+            let mut bf = |r: usize, v: f64, _k: RowKind| bv[r] = v;
+            let mut e = Emit {
+                rows: 0,
+                trip: &mut trip,
+                b: &mut bf,
+            };
+            emit_constraints(n, self.n_obs, self.m_pts, self.soft, Some(d), &mut e);
         }
-        // Speed residuals n̄_i·v_i − V_d for intervals i = 0..N−1 (eq. 12, w_3, linearized).
-        for i in 0..n {
-            self.row_buf.clear();
-            let nd = d.speed_dir[i];
-            for j in 0..=i {
-                for c in 0..4 {
-                    self.row_buf.push((4 * j + c, nd[c / 2] * d.b[j][c]));
-                }
-            }
-            let constant = dot(nd, d.v_init_um_s) - d.desired_speed_um_s;
-            self.add_residual(d.w_speed, constant);
+        self.a_nz.iter_mut().for_each(|v| *v = 0.0);
+        for (t, &s) in self.a_slot.iter().enumerate() {
+            self.a_nz[s] += self.a_trip_val[t];
         }
-        for col in 0..nu {
-            let r = if col % 2 == 0 { d.r_amp } else { d.r_freq };
-            self.p_dense[col * nu + col] += 2.0 * r;
+        {
+            let tv = &mut self.p_trip_val;
+            let qv = &mut self.q;
+            qv.iter_mut().for_each(|v| *v = 0.0);
+            let mut t = 0usize;
+            emit_cost(
+                n,
+                nu,
+                nz,
+                Some(d),
+                &mut |_, _, v| {
+                    tv[t] = v;
+                    t += 1;
+                },
+                &mut |c, v| qv[c] += v,
+            );
         }
-        for col in nu..nz {
-            self.q[col] = d.slack_penalty;
+        self.p_nz.iter_mut().for_each(|v| *v = 0.0);
+        for (t, &s) in self.p_slot.iter().enumerate() {
+            self.p_nz[s] += self.p_trip_val[t];
         }
-        // Constraints.
-        self.a_dense.iter_mut().for_each(|v| *v = 0.0);
-        let mut clear_idx = 0usize;
-        let mut r = 0usize;
-        while r < self.m {
-            match self.rows[r] {
-                RowKind::Increment { col } => {
-                    // Rows come in pairs: +U ≤ max, −U ≤ max (13).
-                    let c = col % 4;
-                    self.a_dense[r * nz + col] = 1.0;
-                    self.b[r] = d.inc_max[c];
-                    self.a_dense[(r + 1) * nz + col] = -1.0;
-                    self.b[r + 1] = d.inc_max[c];
-                    r += 2;
-                }
-                RowKind::Bound { step, c } => {
-                    // prev + Σ U ≤ max ; −(prev + Σ U) ≤ −min (14).
-                    for j in 0..=step {
-                        self.a_dense[r * nz + 4 * j + c] = 1.0;
-                        self.a_dense[(r + 1) * nz + 4 * j + c] = -1.0;
-                    }
-                    self.b[r] = d.state_max[c] - d.prev_inputs[c];
-                    self.b[r + 1] = d.prev_inputs[c] - d.state_min[c];
-                    r += 2;
-                }
-                RowKind::Clearance { step } => {
-                    let k = clear_idx;
-                    clear_idx += 1;
-                    let t = k % self.m_pts;
-                    let theta = (t + 1) as f64 / self.m_pts as f64;
-                    let nv = d.clear_n[k];
-                    let cen = d.clear_c[k];
-                    // −n·(Σ coef U) ≤ n·(p_const − c) − r.
-                    for j in 0..=step {
-                        let w = th * ((step - j) as f64 + theta);
-                        for c in 0..4 {
-                            self.a_dense[r * nz + 4 * j + c] = -nv[c / 2] * w * d.b[j][c];
-                        }
-                    }
-                    let tt = (step as f64 + theta) * th;
-                    let pc = [
-                        d.p0_um[0] + tt * d.v_init_um_s[0],
-                        d.p0_um[1] + tt * d.v_init_um_s[1],
-                    ];
-                    let mut rhs =
-                        nv[0] * (pc[0] - cen[0]) + nv[1] * (pc[1] - cen[1]) - d.clear_r_um[k];
-                    if !d.clear_active[k] {
-                        rhs += INACTIVE_ROW_OFFSET_UM;
-                    }
-                    self.b[r] = rhs;
-                    r += 1;
-                }
-                RowKind::SlackNonneg { slack } => {
-                    self.a_dense[r * nz + nu + slack] = -1.0;
-                    self.b[r] = 0.0;
-                    r += 1;
-                }
-            }
-        }
-        for (row, s) in self.row_slack.iter().enumerate() {
-            if let Some(s) = s {
-                self.a_dense[row * nz + nu + s] = -1.0;
-            }
-        }
-        // Scatter into the CSC value arrays.
-        for (k, &(row, col)) in self.a_pattern.iter().enumerate() {
-            self.a_nz[k] = self.a_dense[row * nz + col];
-        }
-        let mut k = 0;
-        for col in 0..nu {
-            for row in 0..=col {
-                self.p_nz[k] = self.p_dense[row * nu + col];
-                k += 1;
-            }
-        }
+        self.last.th_s = d.th_s;
+        self.last.p0 = d.p0_um;
+        self.last.v_init = d.v_init_um_s;
+        self.last.prev = d.prev_inputs;
+        self.last.b.copy_from_slice(&d.b);
     }
 
     /// Solves the assembled problem, building the solver on first use and updating it in place
-    /// afterwards. On success the solution is in [`LtvQp::solution`].
+    /// afterwards. On success the increments are in [`LtvQp::inputs`].
     pub fn solve(&mut self) -> Result<SolveInfo, MpcError> {
         let t0 = std::time::Instant::now();
         match self.solver.as_mut() {
@@ -450,7 +556,7 @@ impl LtvQp {
                     self.a_rowval.clone(),
                     self.a_nz.clone(),
                 );
-                let cones = [NonnegativeConeT(self.m)];
+                let cones = [ZeroConeT(self.n_eq), NonnegativeConeT(self.m - self.n_eq)];
                 let s = DefaultSolver::new(&p, &self.q, &a, &self.b, &cones, self.settings.clone())
                     .map_err(|e| MpcError::Solver(e.to_string()))?;
                 self.solver = Some(s);
@@ -461,6 +567,11 @@ impl LtvQp {
         let status = s.solution.status;
         let finite = s.solution.x.iter().all(|v| v.is_finite());
         self.solution.copy_from_slice(&s.solution.x);
+        for i in 0..self.n_steps {
+            for c in 0..4 {
+                self.inputs[4 * i + c] = self.solution[BLOCK * i + OFF_U + c];
+            }
+        }
         let status = if finite {
             status
         } else {
@@ -473,40 +584,65 @@ impl LtvQp {
         })
     }
 
-    /// The last solution z (inputs first, then slacks).
-    pub fn solution(&self) -> &[f64] {
-        &self.solution
+    /// The increments U of the last solution, [U_0 … U_{N−1}] (4N values).
+    pub fn inputs(&self) -> &[f64] {
+        &self.inputs
     }
 
-    /// Largest violation max_r (A z − b)_r of the assembled constraints for inputs `u`
-    /// (slacks taken as zero) [row units].
-    pub fn max_violation(&self, u: &[f64]) -> f64 {
-        let nz = self.nz;
-        let mut worst = f64::NEG_INFINITY;
-        for r in 0..self.m {
-            if matches!(self.rows[r], RowKind::SlackNonneg { .. }) {
+    /// Largest violation of the assembled inequality rows by the inputs `u` (the states follow
+    /// from the model; slacks zero): (all rows, clearance rows only) [row units: V, Hz, µm].
+    pub fn violation(&mut self, u: Option<&[f64]>) -> (f64, f64) {
+        let n = self.n_steps;
+        let z = &mut self.z_buf;
+        z.iter_mut().for_each(|v| *v = 0.0);
+        let l = &self.last;
+        let (mut x, mut v, mut p) = (l.prev, l.v_init, l.p0);
+        for i in 0..n {
+            let ui: [f64; 4] = match u {
+                Some(u) => [u[4 * i], u[4 * i + 1], u[4 * i + 2], u[4 * i + 3]],
+                None => [
+                    self.inputs[4 * i],
+                    self.inputs[4 * i + 1],
+                    self.inputs[4 * i + 2],
+                    self.inputs[4 * i + 3],
+                ],
+            };
+            for c in 0..4 {
+                x[c] += ui[c];
+                z[BLOCK * i + OFF_U + c] = ui[c];
+                z[BLOCK * i + OFF_X + c] = x[c];
+            }
+            for h in 0..2 {
+                v[h] += l.b[i][2 * h] * ui[2 * h] + l.b[i][2 * h + 1] * ui[2 * h + 1];
+                p[h] += l.th_s * v[h];
+                z[BLOCK * i + OFF_V + h] = v[h];
+                z[BLOCK * i + OFF_P + h] = p[h];
+            }
+        }
+        let r = &mut self.r_buf;
+        r.iter_mut().for_each(|v| *v = 0.0);
+        for col in 0..self.nz {
+            let zc = z[col];
+            if zc == 0.0 {
                 continue;
             }
-            let row = &self.a_dense[r * nz..r * nz + self.nu];
-            let lhs: f64 = row.iter().zip(u).map(|(a, x)| a * x).sum();
-            worst = worst.max(lhs - self.b[r]);
-        }
-        worst
-    }
-
-    /// Largest clearance-row violation for the last solution [µm].
-    pub fn max_clearance_violation(&self, u: &[f64]) -> f64 {
-        let nz = self.nz;
-        let mut worst = f64::NEG_INFINITY;
-        for r in 0..self.m {
-            if !matches!(self.rows[r], RowKind::Clearance { .. }) {
-                continue;
+            for k in self.a_colptr[col]..self.a_colptr[col + 1] {
+                r[self.a_rowval[k]] += self.a_nz[k] * zc;
             }
-            let row = &self.a_dense[r * nz..r * nz + self.nu];
-            let lhs: f64 = row.iter().zip(u).map(|(a, x)| a * x).sum();
-            worst = worst.max(lhs - self.b[r]);
         }
-        worst
+        let (mut all, mut clear) = (f64::NEG_INFINITY, f64::NEG_INFINITY);
+        for row in self.n_eq..self.m {
+            let viol = r[row] - self.b[row];
+            match self.kinds[row] {
+                RowKind::SlackNonneg | RowKind::Equality => {}
+                RowKind::Clearance => {
+                    clear = clear.max(viol);
+                    all = all.max(viol);
+                }
+                _ => all = all.max(viol),
+            }
+        }
+        (all, clear)
     }
 
     /// Writes the last solved QP as Clarabel JSON (`save_to_file`); loadable with
@@ -520,14 +656,6 @@ impl LtvQp {
             .map_err(|e| MpcError::Export(format!("{}: {e}", path.display())))?;
         s.save_to_file(&mut f)
             .map_err(|e| MpcError::Export(format!("{}: {e}", path.display())))
-    }
-
-    /// Number of clearance rows per obstacle (N·M).
-    pub fn clearance_rows_per_obstacle(&self) -> usize {
-        self.n_steps * self.m_pts
-    }
-    pub fn n_obstacles(&self) -> usize {
-        self.n_obs
     }
 }
 
@@ -557,12 +685,12 @@ mod tests {
     #[test]
     fn speed_only_problem_reaches_desired_speed_within_increment_limits() {
         let n = 5;
-        let mut qp = LtvQp::new(n, 0, 1, false, 100, 1e-8);
+        let mut qp = LtvQp::new(n, 0, 1, false, 100, 1e-8, false);
         let d = data(n);
         qp.assemble(&d);
         let info = qp.solve().unwrap();
         assert!(info.is_solved(), "{info:?}");
-        let u = qp.solution().to_vec();
+        let u = qp.inputs().to_vec();
         for (c, v) in u.iter().enumerate() {
             let lim = d.inc_max[c % 4];
             assert!(v.abs() <= lim + TOL, "U[{c}] = {v}");
@@ -573,15 +701,15 @@ mod tests {
             v[0] += d.b[j][0] * u[4 * j] + d.b[j][1] * u[4 * j + 1];
             v[1] += d.b[j][2] * u[4 * j + 2] + d.b[j][3] * u[4 * j + 3];
         }
-        let speed = dot(d.speed_dir[n - 1], v);
+        let speed = d.speed_dir[n - 1][0] * v[0] + d.speed_dir[n - 1][1] * v[1];
         assert!((speed - 3.0).abs() < 1e-3, "{speed}");
         // Reuse with data update gives the same answer.
         qp.assemble(&d);
         qp.solve().unwrap();
-        for (a, b) in u.iter().zip(qp.solution()) {
+        for (a, b) in u.iter().zip(qp.inputs()) {
             assert!((a - b).abs() < 1e-6);
         }
-        assert!(qp.max_violation(&u) < TOL);
+        assert!(qp.violation(Some(&u)).0 < TOL);
     }
 
     #[test]
@@ -600,11 +728,11 @@ mod tests {
         d.v_init_um_s = [0.5, 0.0];
         d.speed_dir = vec![[1.0, 0.0]; n];
         d.b = vec![[0.1, 0.5, 0.0, 0.0]; n];
-        let mut qp = LtvQp::new(n, 1, 2, false, 100, 1e-8);
+        let mut qp = LtvQp::new(n, 1, 2, false, 100, 1e-8, false);
         qp.assemble(&d);
         let info = qp.solve().unwrap();
         assert!(info.is_solved(), "{info:?}");
-        let u = qp.solution().to_vec();
+        let u = qp.inputs().to_vec();
         let mut p = 0.0;
         let mut v = d.v_init_um_s[0];
         for j in 0..n {
@@ -612,14 +740,14 @@ mod tests {
             p += d.th_s * v;
             assert!(p <= 10.0 + TOL, "step {j}: {p}");
         }
-        assert!(qp.max_clearance_violation(&u) < TOL);
+        assert!(qp.violation(None).1 < TOL);
     }
 
     #[test]
     fn soft_problem_has_slacks_and_json_export_round_trips() {
         let n = 4;
-        let mut qp = LtvQp::new(n, 0, 1, true, 100, 1e-8);
-        assert_eq!(qp.n_variables(), 4 * n + 16 * (n - 1));
+        let mut qp = LtvQp::new(n, 0, 1, true, 100, 1e-8, false);
+        assert_eq!(qp.n_variables(), 12 * n + 16 * (n - 1));
         let d = data(n);
         qp.assemble(&d);
         assert!(qp.solve().unwrap().is_solved());
@@ -630,7 +758,7 @@ mod tests {
         let mut s2 = DefaultSolver::<f64>::load_from_file(&mut file, None).unwrap();
         s2.solve();
         assert!(matches!(s2.solution.status, SolverStatus::Solved));
-        for (a, b) in s2.solution.x.iter().zip(qp.solution()) {
+        for (a, b) in s2.solution.x.iter().zip(&qp.solution) {
             assert!((a - b).abs() < 1e-5);
         }
     }
