@@ -708,3 +708,58 @@ impl Controller {
         (self.qp.n_variables(), self.qp.n_constraints())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mpc::testing::AnalyticVelocityModel;
+
+    /// Pure floating-point tolerance of the propagated estimate [µm].
+    const EST_TOL_UM: f64 = 1e-9;
+
+    fn controller(obstacles: &[Obstacle]) -> Controller {
+        let path = Arc::new(Path::line([0.0, 0.0], [200.0, 0.0]).unwrap());
+        let model: Arc<dyn VelocityModel> = Arc::new(AnalyticVelocityModel::paper_like());
+        Controller::new(MpcConfig::default(), path, obstacles, model).unwrap()
+    }
+
+    #[test]
+    fn estimate_propagates_latest_measurement_with_commanded_velocity() {
+        let mut c = controller(&[]);
+        assert!(c.estimate_um(0.0).is_none());
+        let out = c.step(0.0);
+        assert_eq!(out.status, StepStatus::SafeStop, "no measurement yet");
+        c.observe(SensorReading::Measured {
+            position_um: [1.0, 2.0],
+            timestamp_s: 0.5,
+        });
+        let out = c.step(1.0);
+        assert!(matches!(
+            out.status,
+            StepStatus::Solved | StepStatus::AlmostSolved
+        ));
+        // Restart after a stop: the new drive applies at once (no period to finish).
+        let v = out.velocity_um_s;
+        let (p, age) = c.estimate_um(3.0).unwrap();
+        assert!((age - 2.5).abs() < EST_TOL_UM);
+        assert!(
+            (p[0] - (1.0 + 2.0 * v[0])).abs() < EST_TOL_UM,
+            "{p:?} {v:?}"
+        );
+        assert!((p[1] - (2.0 + 2.0 * v[1])).abs() < EST_TOL_UM);
+        // A lost frame keeps the prediction; an older measurement is ignored.
+        c.observe(SensorReading::Lost { timestamp_s: 2.0 });
+        c.observe(SensorReading::Measured {
+            position_um: [50.0, 50.0],
+            timestamp_s: 0.1,
+        });
+        let (p2, _) = c.estimate_um(3.0).unwrap();
+        assert_eq!(p, p2);
+        // Inputs stay inside the optimizer bounds and (15).
+        for h in 0..2 {
+            let cmd = out.command[h];
+            assert!(cmd.amplitude_v >= 35.0 && cmd.amplitude_v <= 80.0);
+            assert!(cmd.frequency_hz >= 5.0 && cmd.frequency_hz <= 20.0);
+        }
+    }
+}
