@@ -189,6 +189,35 @@ mod tests {
         assert!((q[0] - 170.0).abs() < 1e-9 && (q[1] - 3.0).abs() < 1e-12);
     }
 
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(48))]
+        #[test]
+        fn border_elements_are_consistent_on_a_sinusoid(
+            cx in 60.0f64..300.0, cy in -40.0f64..40.0, px in 0.0f64..400.0, py in -60.0f64..60.0
+        ) {
+            let path = Path::sinusoid([0.0, 0.0], 400.0, 30.0, 200.0).unwrap();
+            let o = Obstacle::new([cx, cy], 10.0, 12.0).unwrap();
+            let f = o.relative_to(&path);
+            let (v, j) = (f.frame_c.tangent, f.frame_c.normal);
+            // P_c is the closest point of Γ to C.
+            proptest::prop_assert!((norm(sub(o.center_um(), f.frame_c.origin_um))
+                - path.distance_um(o.center_um())).abs() < 1e-9);
+            // γ is parallel to v_c and P + γ lies on l_border, which is tangent to the r_s circle.
+            let p = [px, py];
+            let g = f.gamma_um(p);
+            proptest::prop_assert!(dot(g, j).abs() < 1e-9);
+            let q = f.border_projection_um(p);
+            proptest::prop_assert!((dot(sub(q, f.frame_c.origin_um), v) - f.border_offset_um).abs() < 1e-9);
+            proptest::prop_assert!((dot(sub(q, o.center_um()), v) - o.r_s_um()).abs() < 1e-6);
+            // P_b, when it exists, is on Γ and on l_border.
+            if let (Some(sb), Some(pb)) = (f.s_b_um, f.p_b_um) {
+                proptest::prop_assert!(sb >= f.frame_c.s_um);
+                proptest::prop_assert!(path.distance_um(pb) < 1e-6);
+                proptest::prop_assert!((dot(sub(pb, f.frame_c.origin_um), v) - f.border_offset_um).abs() < 1e-3);
+            }
+        }
+    }
+
     #[test]
     fn overlap_detection() {
         let a = Obstacle::new([0.0, 0.0], 18.0, 20.0).unwrap();
