@@ -290,3 +290,66 @@ fn qp_of_a_step_exports_as_clarabel_json() {
     // Sparse form: 12 variables per predicted interval, N = 10.
     assert_eq!(s.solution.x.len(), 120);
 }
+
+#[test]
+fn clicked_curves_are_followed() {
+    // A smooth curve through user clicks and the polyline through the same clicks (with sharp
+    // corners, which the controller cuts).
+    let clicks = vec![[0.0, 0.0], [80.0, 40.0], [160.0, 0.0], [240.0, 60.0]];
+    let smooth = run(
+        Path::smooth(clicks.clone()).unwrap(),
+        &[],
+        MpcConfig::default(),
+        2,
+        [0.0, 0.0],
+        0.0,
+        0.0,
+    );
+    assert_eq!(
+        smooth.summary.outcome,
+        TrialOutcome::Completed,
+        "{:?}",
+        smooth.summary
+    );
+    assert!(smooth.summary.mean_error_um <= 2.5, "{:?}", smooth.summary);
+    assert!(smooth.summary.max_error_um < 10.0, "{:?}", smooth.summary);
+    let poly = run(
+        Path::polyline(clicks).unwrap(),
+        &[],
+        MpcConfig::default(),
+        2,
+        [0.0, 0.0],
+        0.0,
+        0.0,
+    );
+    assert_eq!(
+        poly.summary.outcome,
+        TrialOutcome::Completed,
+        "{:?}",
+        poly.summary
+    );
+    assert!(poly.summary.max_error_um < 10.0, "{:?}", poly.summary);
+}
+
+#[test]
+fn timeout_is_reported() {
+    let model = AnalyticVelocityModel::paper_like();
+    let mut stage = KinematicStage::new(model.clone(), [0.0, 0.0]);
+    let mut sensor = IdealSensor::new(FRAME_INTERVAL_S, NOISE_UM, 1).unwrap();
+    let path = Arc::new(Path::line([0.0, 0.0], [300.0, 0.0]).unwrap());
+    let mut ctl = Controller::new(MpcConfig::default(), path, &[], Arc::new(model)).unwrap();
+    let lc = ClosedLoopConfig {
+        max_duration_s: Some(20.0),
+        ..ClosedLoopConfig::default()
+    };
+    let r = run_closed_loop(&mut stage, &mut sensor, &mut ctl, &lc).unwrap();
+    assert_eq!(r.summary.outcome, TrialOutcome::Timeout);
+    assert!(
+        r.summary.duration_s >= 20.0 && r.summary.duration_s < 25.0,
+        "{:?}",
+        r.summary
+    );
+    // The trace samples the true trajectory every 0.1 s.
+    let dt = r.trace[1].t_s - r.trace[0].t_s;
+    assert!((dt - 0.1).abs() < 1e-9, "{dt}");
+}
