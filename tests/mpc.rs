@@ -353,3 +353,35 @@ fn timeout_is_reported() {
     let dt = r.trace[1].t_s - r.trace[0].t_s;
     assert!((dt - 0.1).abs() < 1e-9, "{dt}");
 }
+
+#[test]
+fn parallel_trials_equal_sequential_trials() {
+    use nanompc::mpc::{run_trials, TrialSetup};
+    let make = |seed: u64| {
+        let model = AnalyticVelocityModel::paper_like();
+        let path = Arc::new(Path::line([0.0, 0.0], [80.0, 0.0]).unwrap());
+        let obs = [Obstacle::new([40.0, 2.0], 8.0, 10.0).unwrap()];
+        Ok(TrialSetup {
+            stage: Box::new(
+                KinematicStage::new(model.clone(), [0.0, 0.0]).with_step_variation(0.05, seed),
+            ),
+            sensor: Box::new(IdealSensor::new(FRAME_INTERVAL_S, NOISE_UM, seed)?),
+            controller: Controller::new(MpcConfig::default(), path, &obs, Arc::new(model))?,
+            config: ClosedLoopConfig {
+                trial: seed,
+                seed,
+                ..ClosedLoopConfig::default()
+            },
+        })
+    };
+    let seeds = [3, 1, 4, 1, 5];
+    let par = run_trials(&seeds, true, make);
+    let seq = run_trials(&seeds, false, make);
+    for ((p, s), seed) in par.iter().zip(&seq).zip(seeds) {
+        let (p, s) = (p.as_ref().unwrap(), s.as_ref().unwrap());
+        assert_eq!(p.summary.seed, seed);
+        assert_eq!(p.trace, s.trace);
+        assert_eq!(p.summary.min_rho_um, s.summary.min_rho_um);
+        assert_eq!(p.steps.len(), s.steps.len());
+    }
+}

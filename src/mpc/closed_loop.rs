@@ -622,3 +622,35 @@ pub fn run_closed_loop(
         summary,
     })
 }
+
+/// Everything one trial needs, built per seed by the caller's factory.
+pub struct TrialSetup {
+    pub stage: Box<dyn Stage + Send>,
+    pub sensor: Box<dyn PositionSensor + Send>,
+    pub controller: Controller,
+    pub config: ClosedLoopConfig,
+}
+
+/// Runs one trial per seed, in parallel (rayon) when `parallel`, returning results in seed
+/// order. Each trial is built by `make(seed)` inside its worker, so results are identical to a
+/// sequential run.
+pub fn run_trials<F>(seeds: &[u64], parallel: bool, make: F) -> Vec<Result<TrialRun, MpcError>>
+where
+    F: Fn(u64) -> Result<TrialSetup, MpcError> + Sync,
+{
+    use rayon::prelude::*;
+    let one = |&seed: &u64| -> Result<TrialRun, MpcError> {
+        let mut t = make(seed)?;
+        run_closed_loop(
+            t.stage.as_mut(),
+            t.sensor.as_mut(),
+            &mut t.controller,
+            &t.config,
+        )
+    };
+    if parallel {
+        seeds.par_iter().map(one).collect()
+    } else {
+        seeds.iter().map(one).collect()
+    }
+}

@@ -12,8 +12,8 @@ pub mod testing;
 pub mod upper;
 
 pub use closed_loop::{
-    run_closed_loop, ClosedLoopConfig, IdealSensor, PositionSensor, StepRecord, TracePoint,
-    TrialOutcome, TrialRun, TrialSummary,
+    run_closed_loop, run_trials, ClosedLoopConfig, IdealSensor, PositionSensor, StepRecord,
+    TracePoint, TrialOutcome, TrialRun, TrialSetup, TrialSummary,
 };
 pub use config::{AvoidanceSide, InputLimits, MpcConfig};
 pub use controller::{AxisCommand, ControlStep, Controller, SensorReading, StepStatus};
