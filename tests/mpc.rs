@@ -385,3 +385,39 @@ fn parallel_trials_equal_sequential_trials() {
         assert_eq!(p.steps.len(), s.steps.len());
     }
 }
+
+#[test]
+fn obstacle_clearance_survives_a_biased_map() {
+    // The plant differs systematically from the controller's map (x 15 % faster, y 20 %
+    // slower), as a fitted map may differ from the physics stage: clearance must still hold.
+    let mut plant = AnalyticVelocityModel::paper_like();
+    for g in plant.gain_um_per_v[0].iter_mut() {
+        *g *= 1.15;
+    }
+    for g in plant.gain_um_per_v[1].iter_mut() {
+        *g *= 0.8;
+    }
+    let path = Arc::new(Path::line([0.0, 0.0], [300.0, 0.0]).unwrap());
+    let obs = [Obstacle::new([150.0, 0.0], 18.0, 20.0).unwrap()];
+    for seed in 20..23 {
+        let mut stage =
+            KinematicStage::new(plant.clone(), [0.0, 0.0]).with_step_variation(0.1, seed);
+        let mut sensor = IdealSensor::new(FRAME_INTERVAL_S, NOISE_UM, seed).unwrap();
+        let model = Arc::new(AnalyticVelocityModel::paper_like());
+        let mut ctl = Controller::new(MpcConfig::default(), path.clone(), &obs, model).unwrap();
+        let r = run_closed_loop(
+            &mut stage,
+            &mut sensor,
+            &mut ctl,
+            &ClosedLoopConfig::default(),
+        )
+        .unwrap();
+        assert_eq!(
+            r.summary.outcome,
+            TrialOutcome::Completed,
+            "{:?}",
+            r.summary
+        );
+        assert!(r.summary.min_rho_um >= 20.0, "{:?}", r.summary);
+    }
+}

@@ -245,6 +245,9 @@ pub struct StepRecord {
     pub measurement_age_s: f64,
     /// Axes stopped (safe stop or path end).
     pub stopped: bool,
+    /// Online map-gain factors (dimensionless, 1 = map as fitted).
+    pub map_gain_x: f64,
+    pub map_gain_y: f64,
 }
 
 /// One row of table `trace`: the true trajectory every `eval_dt_s`.
@@ -535,6 +538,8 @@ pub fn run_closed_loop(
             step_us: step.step_us,
             measurement_age_s: step.measurement_age_s,
             stopped,
+            map_gain_x: step.map_gain[0],
+            map_gain_y: step.map_gain[1],
         });
         if ev.collided {
             outcome = TrialOutcome::Collision;

@@ -106,6 +106,14 @@ pub struct MpcConfig {
     pub projection_forward_um: f64,
     /// Amplitude commanded by a safe stop [V] (below the ≈ 10 V dead zone).
     pub safe_stop_amplitude_v: f64,
+    /// Online map-gain correction: after each measurement, the per-axis ratio of measured to
+    /// map-predicted displacement since the previous measurement updates a gain factor
+    /// g ← (1 − α) g + α·ratio (ratio clipped to `map_gain_range`), which scales the map in the
+    /// estimator and the prediction. α = `map_gain_adaptation` (0 disables it); ratios are only
+    /// taken when the predicted displacement exceeds `map_gain_min_displacement_um`.
+    pub map_gain_adaptation: f64,
+    pub map_gain_range: [f64; 2],
+    pub map_gain_min_displacement_um: f64,
     /// Clarabel iteration limit and tolerances.
     pub solver_max_iter: u32,
     pub solver_tol: f64,
@@ -138,6 +146,9 @@ impl Default for MpcConfig {
             projection_back_um: 10.0,
             projection_forward_um: 20.0,
             safe_stop_amplitude_v: 0.0,
+            map_gain_adaptation: 0.1,
+            map_gain_range: [0.6, 1.6],
+            map_gain_min_displacement_um: 1.0,
             solver_max_iter: 100,
             solver_tol: 1e-7,
             solver_iterative_refinement: false,
@@ -308,6 +319,24 @@ impl MpcConfig {
             c.safe_stop_amplitude_v,
             (0.0..10.0).contains(&c.safe_stop_amplitude_v),
             "0 to below the 10 V dead zone".into(),
+        )?;
+        range(
+            "map_gain_adaptation",
+            c.map_gain_adaptation,
+            (0.0..1.0).contains(&c.map_gain_adaptation),
+            "0 to below 1".into(),
+        )?;
+        range(
+            "map_gain_range",
+            c.map_gain_range[0],
+            c.map_gain_range[0] > 0.0 && c.map_gain_range[0] <= 1.0 && c.map_gain_range[1] >= 1.0,
+            "[lo, hi] with 0 < lo ≤ 1 ≤ hi".into(),
+        )?;
+        range(
+            "map_gain_min_displacement_um",
+            c.map_gain_min_displacement_um,
+            c.map_gain_min_displacement_um > 0.0,
+            "greater than 0 µm".into(),
         )?;
         range(
             "solver_max_iter",

@@ -98,6 +98,8 @@ pub struct ControlStep {
     pub solve_us: f64,
     /// Wall time of the whole step (upper layer, prediction, assembly, solves) [µs].
     pub step_us: f64,
+    /// Online map-gain factors (x, y) used in this step.
+    pub map_gain: Vec2,
 }
 
 /// The MPC controller for one path and a set of obstacles.
@@ -129,9 +131,28 @@ pub struct Controller {
     nom_state: Vec<[f64; 4]>,
     nom_vel: Vec<Vec2>,
     rho0: Vec<f64>,
+    /// Online map-gain factors per axis (1 = map as fitted).
+    gain: [f64; 2],
 }
 
 const PLANE: [Axis; 2] = [Axis::X, Axis::Y];
+
+/// The map sample of axis `h` scaled by a gain factor (velocity and both derivatives).
+fn scaled_sample(
+    model: &dyn VelocityModel,
+    gain: f64,
+    h: usize,
+    d: Direction,
+    a: f64,
+    f: f64,
+) -> crate::axis::VelocitySample {
+    let s = model.sample(PLANE[h], d, a, f);
+    crate::axis::VelocitySample {
+        velocity_um_s: gain * s.velocity_um_s,
+        d_da_um_s_per_v: gain * s.d_da_um_s_per_v,
+        d_df_um_s_per_hz: gain * s.d_df_um_s_per_hz,
+    }
+}
 
 impl Controller {
     pub fn new(
@@ -227,6 +248,7 @@ impl Controller {
             nom_state: vec![[0.0; 4]; n + 1],
             nom_vel: vec![[0.0; 2]; n],
             rho0: vec![0.0; no],
+            gain: [1.0; 2],
             cfg,
             path,
             obstacles: frames,
@@ -256,6 +278,9 @@ impl Controller {
                 && position_um[0].is_finite()
                 && position_um[1].is_finite()
             {
+                if let Some((tp, pp)) = self.last_meas {
+                    self.adapt_gain(tp, pp, timestamp_s, position_um);
+                }
                 self.last_meas = Some((timestamp_s, position_um));
                 // Drop velocity segments that ended before the measurement.
                 for seg in &mut self.segments {
@@ -265,6 +290,46 @@ impl Controller {
                 }
             }
         }
+    }
+
+    /// Displacement predicted by the (unscaled) map between t0 and t1 [µm].
+    fn map_displacement_um(&self, t0: f64, t1: f64) -> Vec2 {
+        let mut d = [0.0; 2];
+        for (h, seg) in self.segments.iter().enumerate() {
+            for (i, &(t_from, v)) in seg.iter().enumerate() {
+                let t_to = seg.get(i + 1).map_or(f64::INFINITY, |s| s.0);
+                let a = t_from.max(t0);
+                let b = t_to.min(t1);
+                if b > a {
+                    d[h] += v * (b - a);
+                }
+            }
+        }
+        d
+    }
+
+    /// Online map-gain correction from two consecutive measurements (see
+    /// [`MpcConfig::map_gain_adaptation`]).
+    fn adapt_gain(&mut self, tp: f64, pp: Vec2, tm: f64, pm: Vec2) {
+        let alpha = self.cfg.map_gain_adaptation;
+        if alpha <= 0.0 || tm <= tp {
+            return;
+        }
+        let pred = self.map_displacement_um(tp, tm);
+        let [lo, hi] = self.cfg.map_gain_range;
+        for h in 0..2 {
+            if pred[h].abs() >= self.cfg.map_gain_min_displacement_um {
+                let ratio = (pm[h] - pp[h]) / pred[h];
+                if ratio.is_finite() {
+                    self.gain[h] = (1.0 - alpha) * self.gain[h] + alpha * ratio.clamp(lo, hi);
+                }
+            }
+        }
+    }
+
+    /// Current map-gain factors per axis (x, y).
+    pub fn map_gain(&self) -> Vec2 {
+        self.gain
     }
 
     /// Position estimate at `now_s`: the latest measurement propagated with the map velocity of
@@ -278,15 +343,16 @@ impl Controller {
                 let a = t_from.max(tm);
                 let b = t_to.min(now_s);
                 if b > a {
-                    p[h] += v * (b - a);
+                    p[h] += self.gain[h] * v * (b - a);
                 }
             }
         }
         Some((p, now_s - tm))
     }
 
+    /// Map sample scaled by the online gain of axis `h`.
     fn sample(&self, h: usize, d: Direction, a: f64, f: f64) -> crate::axis::VelocitySample {
-        self.model.sample(PLANE[h], d, a, f)
+        scaled_sample(&*self.model, self.gain[h], h, d, a, f)
     }
 
     /// Predicts the nominal trajectory of `self.nominal` (nonlinear map) and fills the QP data
@@ -297,6 +363,7 @@ impl Controller {
         let th = dec.th_s;
         let d = &mut self.data;
         let dirs = dec.directions;
+        let gain = self.gain;
         let clamp = |c: usize, v: f64| v.clamp(d.state_min[c], d.state_max[c]);
         self.nom_state[0] = d.prev_inputs;
         for j in 0..n {
@@ -314,12 +381,13 @@ impl Controller {
             let mut vj = [0.0; 2];
             for h in 0..2 {
                 // B_{k+j}: derivatives at the predicted state before the increment (eq. 7).
-                let smp = self.model.sample(PLANE[h], dirs[h], s[2 * h], s[2 * h + 1]);
+                let smp = scaled_sample(&*self.model, gain[h], h, dirs[h], s[2 * h], s[2 * h + 1]);
                 bj[2 * h] = smp.d_da_um_s_per_v;
                 bj[2 * h + 1] = smp.d_df_um_s_per_hz;
-                vj[h] = self
-                    .model
-                    .velocity_um_s(PLANE[h], dirs[h], dr[2 * h], dr[2 * h + 1]);
+                vj[h] = gain[h]
+                    * self
+                        .model
+                        .velocity_um_s(PLANE[h], dirs[h], dr[2 * h], dr[2 * h + 1]);
             }
             d.b[j] = bj;
             self.nom_vel[j] = vj;
@@ -618,6 +686,7 @@ impl Controller {
             qp_iters: iters,
             solve_us,
             step_us: t_start.elapsed().as_secs_f64() * 1e6,
+            map_gain: self.gain,
         }
     }
 
@@ -633,8 +702,9 @@ impl Controller {
             let v = if stopped {
                 0.0
             } else {
-                self.sample(h, dirs[h], inputs[2 * h], inputs[2 * h + 1])
-                    .velocity_um_s
+                // Segments hold the unscaled map velocity; the estimator applies the gain.
+                self.model
+                    .velocity_um_s(PLANE[h], dirs[h], inputs[2 * h], inputs[2 * h + 1])
             };
             let t_from = now_s + latency;
             let seg = &mut self.segments[h];
@@ -691,6 +761,7 @@ impl Controller {
             qp_iters: iters,
             solve_us,
             step_us: t_start.elapsed().as_secs_f64() * 1e6,
+            map_gain: self.gain,
         }
     }
 
@@ -761,5 +832,37 @@ mod tests {
             assert!(cmd.amplitude_v >= 35.0 && cmd.amplitude_v <= 80.0);
             assert!(cmd.frequency_hz >= 5.0 && cmd.frequency_hz <= 20.0);
         }
+    }
+
+    #[test]
+    fn map_gain_converges_to_the_plant_bias() {
+        let mut c = controller(&[]);
+        c.observe(SensorReading::Measured {
+            position_um: [0.0, 0.0],
+            timestamp_s: 0.0,
+        });
+        let out = c.step(0.0);
+        // Unscaled map velocity of the command (gain is still 1).
+        let v = out.velocity_um_s;
+        assert_eq!(c.map_gain(), [1.0, 1.0]);
+        // The plant is 20 % faster on x and 10 % slower on y than the map.
+        let bias = [1.2, 0.9];
+        for k in 1..=60 {
+            let t = 1.3 * k as f64;
+            c.observe(SensorReading::Measured {
+                position_um: [bias[0] * v[0] * t, bias[1] * v[1] * t],
+                timestamp_s: t,
+            });
+        }
+        let g = c.map_gain();
+        // 60 updates with α = 0.1 leave (0.9)^60 ≈ 0.2 % of the initial error.
+        assert!(
+            (g[0] - 1.2).abs() < 1e-3 && (g[1] - 0.9).abs() < 1e-3,
+            "{g:?}"
+        );
+        // The estimate now propagates with the corrected velocity.
+        let (p, _) = c.estimate_um(78.0 + 2.0).unwrap();
+        let expect = bias[0] * v[0] * 78.0 + g[0] * v[0] * 2.0;
+        assert!((p[0] - expect).abs() < 1e-6, "{p:?} vs {expect}");
     }
 }
