@@ -2,6 +2,8 @@
 
 pub mod axis;
 pub mod characterize;
+pub mod geometry;
+pub mod mpc;
 pub mod plant;
 pub mod script;
 pub mod store;
