@@ -9,5 +9,6 @@ pub fn modules() -> Vec<Box<dyn ScriptModule>> {
         Box::new(super::core::CoreModule),
         Box::new(super::stage::StageModule),
         Box::new(super::characterize::CharacterizeModule),
+        Box::new(super::trial::TrialModule),
     ]
 }

@@ -31,6 +31,11 @@ pub enum StageSpec {
 impl StageSpec {
     /// A new stage at the origin, time 0, with its own seed.
     pub fn build(&self, seed: u64) -> Result<Box<dyn Stage>, plant::PlantError> {
+        Ok(self.build_send(seed)?)
+    }
+
+    /// [`StageSpec::build`] for use on another thread (parallel trials and sweep points).
+    pub fn build_send(&self, seed: u64) -> Result<Box<dyn Stage + Send>, plant::PlantError> {
         Ok(match self {
             StageSpec::Physics(p) => Box::new(PhysicsStage::new((**p).clone(), seed)?),
             StageSpec::Ideal {

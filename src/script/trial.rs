@@ -1,0 +1,571 @@
+//! Script access to closed-loop MPC trials (paper §VII): reference paths, obstacles, controller
+//! settings, and trials that wire a stage, a position sensor, velocity maps and the two-layer
+//! controller. Each trial is a seeded, resumable unit of work; repeated trials run in parallel
+//! and give the same tables as sequential ones. Tables: `steps` and `trace` (partitioned by
+//! experiment), `trials`, `paths`, `obstacles`.
+
+use super::args::{self, fail, lib_err, Options, RhaiResult};
+use super::session::SessionRef;
+use super::stage::{derived_seed, StageHandle, StageSpec};
+use super::{characterize::MapHandle, ScriptModule};
+use crate::geometry::{Obstacle, Path, PathSpec};
+use crate::mpc::{
+    run_trials, ClosedLoopConfig, Controller, IdealSensor, MpcConfig, MpcError, PositionSensor,
+    StepRecord, TracePoint, TrialRun, TrialSetup, TrialSummary,
+};
+use crate::plant::PlatformParams;
+use crate::velocity_map::{MapFile, MapSet};
+use polars::prelude::*;
+use rhai::{Array, Dynamic, Engine, Map};
+use std::rc::Rc;
+use std::sync::{Arc, OnceLock};
+
+/// The velocity maps shipped for the simulated platform (`characterization/maps/`), embedded so
+/// that trials work from any folder.
+pub fn default_maps() -> Arc<MapSet> {
+    static MAPS: OnceLock<Arc<MapSet>> = OnceLock::new();
+    MAPS.get_or_init(|| {
+        let text = include_str!("../../characterization/maps/isir-robotex-sim.json");
+        let file = MapFile::from_json(text, "characterization/maps/isir-robotex-sim.json")
+            .expect("the shipped map file is valid");
+        Arc::new(file.map_set().expect("the shipped maps are valid"))
+    })
+    .clone()
+}
+
+/// A reference path as a script value.
+#[derive(Clone)]
+pub struct PathHandle(pub Arc<Path>);
+
+/// An obstacle disc as a script value.
+#[derive(Clone)]
+pub struct ObstacleHandle(pub Obstacle);
+
+/// How each trial senses the tip position.
+#[derive(Debug, Clone, Copy)]
+pub enum SensorSpec {
+    /// Timestamped true positions every `interval_s`, with noise, latency and loss.
+    Ideal {
+        interval_s: f64,
+        noise_um: f64,
+        latency_s: f64,
+        loss_probability: f64,
+    },
+}
+
+impl SensorSpec {
+    fn build(&self, seed: u64) -> Result<Box<dyn PositionSensor + Send>, MpcError> {
+        match *self {
+            SensorSpec::Ideal {
+                interval_s,
+                noise_um,
+                latency_s,
+                loss_probability,
+            } => Ok(Box::new(
+                IdealSensor::new(interval_s, noise_um, seed)?
+                    .with_latency(latency_s)?
+                    .with_loss_probability(loss_probability)?,
+            )),
+        }
+    }
+}
+
+/// Everything one experiment's trials share.
+#[derive(Clone)]
+struct Experiment {
+    name: String,
+    path: Arc<Path>,
+    obstacles: Vec<Obstacle>,
+    maps: Arc<MapSet>,
+    stage: StageSpec,
+    sensor: SensorSpec,
+    mpc: MpcConfig,
+    closed_loop: ClosedLoopConfig,
+}
+
+fn setup(exp: &Experiment, trial: u64, seed: u64) -> Result<TrialSetup, MpcError> {
+    let stage = exp.stage.build_send(derived_seed(seed, "stage"))?;
+    let sensor = exp.sensor.build(derived_seed(seed, "sensor"))?;
+    let controller = Controller::new(
+        exp.mpc.clone(),
+        exp.path.clone(),
+        &exp.obstacles,
+        exp.maps.clone(),
+    )?;
+    let mut config = exp.closed_loop.clone();
+    config.trial = trial;
+    config.seed = seed;
+    Ok(TrialSetup {
+        stage,
+        sensor,
+        controller,
+        config,
+    })
+}
+
+fn step_frame(exp: &str, rows: &[StepRecord]) -> PolarsResult<DataFrame> {
+    macro_rules! col {
+        ($f:ident) => {
+            rows.iter().map(|r| r.$f).collect::<Vec<_>>()
+        };
+    }
+    df!(
+        "experiment" => vec![exp; rows.len()],
+        "trial" => rows.iter().map(|r| r.trial as i64).collect::<Vec<_>>(),
+        "k" => rows.iter().map(|r| r.k as i64).collect::<Vec<_>>(),
+        "t_s" => col!(t_s),
+        "x_um" => col!(x_um),
+        "y_um" => col!(y_um),
+        "x_true_um" => col!(x_true_um),
+        "y_true_um" => col!(y_true_um),
+        "xs_um" => col!(xs_um),
+        "ys_um" => col!(ys_um),
+        "s_um" => col!(s_um),
+        "err_um" => col!(err_um),
+        "vx_um_s" => col!(vx_um_s),
+        "vy_um_s" => col!(vy_um_s),
+        "speed_um_s" => col!(speed_um_s),
+        "amplitude_x_v" => col!(amplitude_x_v),
+        "frequency_x_hz" => col!(frequency_x_hz),
+        "amplitude_y_v" => col!(amplitude_y_v),
+        "frequency_y_hz" => col!(frequency_y_hz),
+        "dir_x" => rows.iter().map(|r| r.dir_x.as_str()).collect::<Vec<_>>(),
+        "dir_y" => rows.iter().map(|r| r.dir_y.as_str()).collect::<Vec<_>>(),
+        "th_s" => col!(th_s),
+        "case" => rows.iter().map(|r| r.case as i64).collect::<Vec<_>>(),
+        "rho_um" => col!(rho_um),
+        "rho_true_um" => col!(rho_true_um),
+        "qp_status" => rows.iter().map(|r| r.qp_status.as_str()).collect::<Vec<_>>(),
+        "qp_detail" => rows.iter().map(|r| r.qp_detail.as_str()).collect::<Vec<_>>(),
+        "qp_iters" => rows.iter().map(|r| r.qp_iters as i64).collect::<Vec<_>>(),
+        "solve_us" => col!(solve_us),
+        "step_us" => col!(step_us),
+        "measurement_age_s" => col!(measurement_age_s),
+        "stopped" => col!(stopped),
+        "map_gain_x" => col!(map_gain_x),
+        "map_gain_y" => col!(map_gain_y),
+    )
+}
+
+fn trace_frame(exp: &str, rows: &[TracePoint]) -> PolarsResult<DataFrame> {
+    df!(
+        "experiment" => vec![exp; rows.len()],
+        "trial" => rows.iter().map(|r| r.trial as i64).collect::<Vec<_>>(),
+        "t_s" => rows.iter().map(|r| r.t_s).collect::<Vec<_>>(),
+        "x_true_um" => rows.iter().map(|r| r.x_true_um).collect::<Vec<_>>(),
+        "y_true_um" => rows.iter().map(|r| r.y_true_um).collect::<Vec<_>>(),
+        "err_um" => rows.iter().map(|r| r.err_um).collect::<Vec<_>>(),
+        "rho_true_um" => rows.iter().map(|r| r.rho_true_um).collect::<Vec<_>>(),
+    )
+}
+
+fn summary_frame(exp: &str, s: &TrialSummary) -> PolarsResult<DataFrame> {
+    df!(
+        "experiment" => [exp],
+        "trial" => [s.trial as i64],
+        "seed" => [s.seed.to_string()],
+        "path" => [s.path.as_str()],
+        "outcome" => [s.outcome.as_str()],
+        "mean_err_um" => [s.mean_error_um],
+        "max_err_um" => [s.max_error_um],
+        "mean_speed_um_s" => [s.mean_speed_um_s],
+        "mean_model_speed_um_s" => [s.mean_model_speed_um_s],
+        "progress_speed_um_s" => [s.progress_speed_um_s],
+        "min_rho_um" => [s.min_rho_um],
+        "duration_s" => [s.duration_s],
+        "steps" => [s.steps as i64],
+        "violations" => [s.constraint_violations as i64],
+        "clearance_violations" => [s.clearance_violations as i64],
+        "safe_stops" => [s.safe_stops as i64],
+        "qp_fallbacks" => [s.qp_fallbacks as i64],
+        "mean_solve_us" => [s.mean_solve_us],
+        "max_solve_us" => [s.max_solve_us],
+    )
+}
+
+fn summary_map(exp: &str, s: &TrialSummary) -> Map {
+    let mut m = Map::new();
+    m.insert("experiment".into(), exp.into());
+    m.insert("trial".into(), (s.trial as i64).into());
+    m.insert("outcome".into(), s.outcome.as_str().into());
+    m.insert("mean_err_um".into(), s.mean_error_um.into());
+    m.insert("max_err_um".into(), s.max_error_um.into());
+    m.insert("mean_speed_um_s".into(), s.mean_speed_um_s.into());
+    m.insert("progress_speed_um_s".into(), s.progress_speed_um_s.into());
+    m.insert("min_rho_um".into(), s.min_rho_um.into());
+    m.insert("duration_s".into(), s.duration_s.into());
+    m.insert("steps".into(), (s.steps as i64).into());
+    m.insert("violations".into(), (s.constraint_violations as i64).into());
+    m
+}
+
+/// Rejects keys that are not fields of a serde struct (serde `default` structs accept typos
+/// silently otherwise), then deserializes.
+fn strict<T: serde::de::DeserializeOwned + serde::Serialize + Default>(
+    map: &Map,
+    func: &str,
+    what: &str,
+) -> RhaiResult<T> {
+    let known = serde_json::to_value(T::default()).expect("serializes");
+    let known: Vec<String> = known
+        .as_object()
+        .map(|o| o.keys().cloned().collect())
+        .unwrap_or_default();
+    if let Some(k) = map.keys().find(|k| !known.iter().any(|n| n == k.as_str())) {
+        return fail(format!(
+            "{func}(): unknown {what} setting `{k}` (known: {})",
+            known.join(", ")
+        ));
+    }
+    let json = super::to_json_plain(&Dynamic::from_map(map.clone()))
+        .map_err(|t| format!("{func}(): {what}: {t}"))?;
+    serde_json::from_value(json).map_err(|e| format!("{func}(): {what}: {e}").into())
+}
+
+const TRIAL_OPTIONS: &[&str] = &[
+    "experiment",
+    "path",
+    "obstacles",
+    "maps",
+    "stage",
+    "sensor",
+    "interval_s",
+    "noise_um",
+    "latency_s",
+    "loss_probability",
+    "controller",
+    "max_duration_s",
+    "export_qp_steps",
+];
+
+fn experiment(session: &SessionRef, opts: &Map, func: &str) -> RhaiResult<Experiment> {
+    let o = Options::new(opts, func, TRIAL_OPTIONS)?;
+    let name = o.text_or("experiment", "trial")?;
+    crate::store::validate_name("experiment", &name).map_err(lib_err(func))?;
+    let path = match o
+        .raw("path")
+        .and_then(|v| v.clone().try_cast::<PathHandle>())
+    {
+        Some(p) => p.0,
+        None => {
+            return fail(format!(
+                "{func}(): option `path` (a path from path()) is required"
+            ))
+        }
+    };
+    let mut obstacles = Vec::new();
+    if let Some(v) = o.raw("obstacles") {
+        let arr = v
+            .clone()
+            .into_array()
+            .or_else(|_| fail(format!("{func}(): option `obstacles` must be an array")))?;
+        for (i, x) in arr.into_iter().enumerate() {
+            match x.try_cast::<ObstacleHandle>() {
+                Some(h) => obstacles.push(h.0),
+                None => {
+                    return fail(format!(
+                        "{func}(): obstacles[{i}] must be an obstacle (from obstacle())"
+                    ))
+                }
+            }
+        }
+    }
+    let maps = match o.raw("maps") {
+        Some(v) => match v.clone().try_cast::<MapHandle>() {
+            Some(m) => m.maps,
+            None => return fail(format!("{func}(): option `maps` must be VelocityMaps")),
+        },
+        None => default_maps(),
+    };
+    let stage = match o.raw("stage") {
+        Some(v) => match v.clone().try_cast::<StageHandle>() {
+            Some(h) => h.spec,
+            None => return fail(format!("{func}(): option `stage` must be a Stage")),
+        },
+        None => StageSpec::Physics(Arc::new(PlatformParams::default_platform())),
+    };
+    let sensor = match o.text_or("sensor", "ideal")?.as_str() {
+        "ideal" => {
+            let interval_s = o.num_or("interval_s", 1.3, 1e-3, 1e3, "s")?;
+            SensorSpec::Ideal {
+                interval_s,
+                noise_um: o.num_or("noise_um", 0.1, 0.0, 1e3, "µm")?,
+                latency_s: o.num_or("latency_s", interval_s / 2.0, 0.0, 1e3, "s")?,
+                loss_probability: o.num_or("loss_probability", 0.0, 0.0, 0.99, "")?,
+            }
+        }
+        other => {
+            return fail(format!(
+                "{func}(): option `sensor` = `{other}` is unknown (expected ideal)"
+            ))
+        }
+    };
+    let mpc: MpcConfig = match o.raw("controller") {
+        Some(v) => match v.clone().try_cast::<Map>() {
+            Some(m) => strict(&m, func, "controller")?,
+            None => return fail(format!("{func}(): option `controller` must be a map")),
+        },
+        None => MpcConfig::default(),
+    };
+    mpc.validate().map_err(lib_err(func))?;
+    let mut closed_loop = ClosedLoopConfig {
+        max_duration_s: o.num_opt("max_duration_s", 1.0, 1e6, "s")?,
+        ..ClosedLoopConfig::default()
+    };
+    if let Some(steps) = o.nums_opt("export_qp_steps", 0.0, 1e9, "")? {
+        closed_loop.export_qp_steps = steps.iter().map(|&k| k as u64).collect();
+        closed_loop.export_dir = Some(session.borrow().run().dir().join("qp").join(&name));
+    }
+    Ok(Experiment {
+        name,
+        path,
+        obstacles,
+        maps,
+        stage,
+        sensor,
+        mpc,
+        closed_loop,
+    })
+}
+
+/// Records the experiment's path and obstacles once (for figures and analysis).
+fn record_geometry(session: &SessionRef, exp: &Experiment) -> RhaiResult<()> {
+    let mut s = session.borrow_mut();
+    let already = s
+        .table_ref("paths")
+        .map(|t| {
+            t.frame()
+                .ok()
+                .and_then(|f| {
+                    f.column("experiment").ok().map(|c| {
+                        c.str()
+                            .map(|c| c.iter().any(|v| v == Some(exp.name.as_str())))
+                            .unwrap_or(false)
+                    })
+                })
+                .unwrap_or(false)
+        })
+        .unwrap_or(false);
+    if already || s.in_unit() {
+        return Ok(());
+    }
+    let pts = exp.path.samples_um();
+    let step = exp.path.step_um();
+    let df = df!(
+        "experiment" => vec![exp.name.as_str(); pts.len()],
+        "s_um" => (0..pts.len()).map(|i| i as f64 * step).collect::<Vec<_>>(),
+        "x_um" => pts.iter().map(|p| p[0]).collect::<Vec<_>>(),
+        "y_um" => pts.iter().map(|p| p[1]).collect::<Vec<_>>(),
+    )
+    .map_err(lib_err("trial"))?;
+    s.append_frame("paths", "paths", df)
+        .map_err(lib_err("trial"))?;
+    if !exp.obstacles.is_empty() {
+        let ob = &exp.obstacles;
+        let df = df!(
+            "experiment" => vec![exp.name.as_str(); ob.len()],
+            "cx_um" => ob.iter().map(|o| o.center_um()[0]).collect::<Vec<_>>(),
+            "cy_um" => ob.iter().map(|o| o.center_um()[1]).collect::<Vec<_>>(),
+            "r_c_um" => ob.iter().map(|o| o.r_c_um()).collect::<Vec<_>>(),
+            "r_s_um" => ob.iter().map(|o| o.r_s_um()).collect::<Vec<_>>(),
+        )
+        .map_err(lib_err("trial"))?;
+        s.append_frame("obstacles", "obstacles", df)
+            .map_err(lib_err("trial"))?;
+    }
+    Ok(())
+}
+
+fn append_run(session: &SessionRef, exp: &str, run: &TrialRun) -> RhaiResult<()> {
+    let steps = step_frame(exp, &run.steps).map_err(lib_err("trial"))?;
+    let trace = trace_frame(exp, &run.trace).map_err(lib_err("trial"))?;
+    let summary = summary_frame(exp, &run.summary).map_err(lib_err("trial"))?;
+    let mut s = session.borrow_mut();
+    for (name, df) in [("steps", steps), ("trace", trace), ("trials", summary)] {
+        s.append_frame(name, name, df).map_err(lib_err("trial"))?;
+    }
+    s.set_partition("steps", "steps", "experiment")
+        .map_err(lib_err("trial"))?;
+    s.set_partition("trace", "trace", "experiment")
+        .map_err(lib_err("trial"))?;
+    Ok(())
+}
+
+/// Runs trials `0..n` of an experiment: each a unit of work `trial/<experiment>/<i>` seeded by
+/// (run seed, key); pending trials run in parallel batches and are committed in order.
+fn run_experiment(session: &SessionRef, n: usize, opts: &Map, func: &str) -> RhaiResult<Array> {
+    let exp = experiment(session, opts, func)?;
+    record_geometry(session, &exp)?;
+    let run_seed = session.borrow().seed;
+    let keys: Vec<String> = (0..n).map(|i| format!("trial/{}/{i}", exp.name)).collect();
+    let mut results: Vec<Option<Dynamic>> = vec![None; n];
+    let mut pending = Vec::new();
+    for (i, key) in keys.iter().enumerate() {
+        match session
+            .borrow_mut()
+            .reuse_unit(key)
+            .map_err(lib_err(func))?
+        {
+            Some(json) => results[i] = Some(super::from_json_exact(&json)),
+            None => pending.push(i),
+        }
+    }
+    let threads = rayon::current_num_threads().max(1);
+    for batch in pending.chunks(threads) {
+        if session.borrow().interrupted() {
+            return fail(format!("{func}(): interrupted"));
+        }
+        let seeds: Vec<u64> = batch
+            .iter()
+            .map(|&i| derived_seed(run_seed, &keys[i]))
+            .collect();
+        let runs = run_trials(&seeds, true, |seed| {
+            let i = batch[seeds
+                .iter()
+                .position(|&s| s == seed)
+                .expect("seed of the batch")];
+            setup(&exp, i as u64, seed)
+        });
+        for (&i, run) in batch.iter().zip(runs) {
+            let run = run.map_err(lib_err(func))?;
+            session
+                .borrow_mut()
+                .begin_unit(&keys[i])
+                .map_err(lib_err(func))?;
+            append_run(session, &exp.name, &run)?;
+            let value = Dynamic::from_map(summary_map(&exp.name, &run.summary));
+            let json = super::to_json_exact(&value).expect("plain summary");
+            session
+                .borrow_mut()
+                .commit_unit(json)
+                .map_err(lib_err(func))?;
+            results[i] = Some(value);
+        }
+    }
+    Ok(results
+        .into_iter()
+        .map(|r| r.expect("every trial ran"))
+        .collect())
+}
+
+fn xy(v: &Dynamic, func: &str, arg: &str) -> RhaiResult<[f64; 2]> {
+    let arr = v
+        .clone()
+        .into_array()
+        .ok()
+        .filter(|a| a.len() == 2)
+        .ok_or_else(|| format!("{func}(): `{arg}` must be a point [x_um, y_um]"))?;
+    Ok([
+        args::num(&arr[0], func, arg)?,
+        args::num(&arr[1], func, arg)?,
+    ])
+}
+
+pub struct TrialModule;
+
+impl ScriptModule for TrialModule {
+    fn name(&self) -> &'static str {
+        "trial"
+    }
+
+    fn register(&self, engine: &mut Engine, session: &SessionRef) {
+        engine
+            .register_type_with_name::<PathHandle>("Path")
+            .register_type_with_name::<ObstacleHandle>("Obstacle");
+        reg!(
+            engine,
+            "path",
+            ["spec: map", "Path"],
+            |spec: Map| -> RhaiResult<PathHandle> {
+                let json = super::to_json_plain(&Dynamic::from_map(spec))
+                    .map_err(|t| format!("path(): {t}"))?;
+                let spec: PathSpec =
+                    serde_json::from_value(json).map_err(|e| format!("path(): {e}"))?;
+                Ok(PathHandle(Arc::new(
+                    Path::from_spec(spec).map_err(lib_err("path"))?,
+                )))
+            }
+        );
+        reg!(
+            engine,
+            "path_points",
+            ["points: array", "smooth: bool", "Path"],
+            |points: Array, smooth: bool| -> RhaiResult<PathHandle> {
+                let pts = points
+                    .iter()
+                    .enumerate()
+                    .map(|(i, p)| xy(p, "path_points", &format!("points[{i}]")))
+                    .collect::<RhaiResult<Vec<_>>>()?;
+                let p = if smooth {
+                    Path::smooth(pts)
+                } else {
+                    Path::polyline(pts)
+                };
+                Ok(PathHandle(Arc::new(p.map_err(lib_err("path_points"))?)))
+            }
+        );
+        reg!(
+            engine,
+            "length_um",
+            ["path: Path", "float"],
+            |p: &mut PathHandle| p.0.length_um()
+        );
+        reg!(
+            engine,
+            "point_at",
+            ["path: Path", "s_um: number", "array"],
+            |p: &mut PathHandle, s: Dynamic| -> RhaiResult<Array> {
+                let s = args::num(&s, "point_at", "s_um")?;
+                let q = p.0.point_at(s);
+                Ok(vec![q[0].into(), q[1].into()])
+            }
+        );
+        reg!(
+            engine,
+            "distance_um",
+            ["path: Path", "point: array", "float"],
+            |p: &mut PathHandle, q: Dynamic| -> RhaiResult<f64> {
+                Ok(p.0.distance_um(xy(&q, "distance_um", "point")?))
+            }
+        );
+        reg!(
+            engine,
+            "obstacle",
+            [
+                "center_um: array",
+                "r_c_um: number",
+                "r_s_um: number",
+                "Obstacle"
+            ],
+            |c: Dynamic, r_c: Dynamic, r_s: Dynamic| -> RhaiResult<ObstacleHandle> {
+                let c = xy(&c, "obstacle", "center_um")?;
+                let r_c = args::num(&r_c, "obstacle", "r_c_um")?;
+                let r_s = args::num(&r_s, "obstacle", "r_s_um")?;
+                Ok(ObstacleHandle(
+                    Obstacle::new(c, r_c, r_s).map_err(lib_err("obstacle"))?,
+                ))
+            }
+        );
+        let s = Rc::downgrade(session);
+        reg!(
+            engine,
+            "trial",
+            ["options: map", "map"],
+            move |opts: Map| -> RhaiResult<Map> {
+                let sess = s.upgrade().expect("session");
+                let mut out = run_experiment(&sess, 1, &opts, "trial")?;
+                Ok(out.remove(0).cast::<Map>())
+            }
+        );
+        let s = Rc::downgrade(session);
+        reg!(
+            engine,
+            "trials",
+            ["n: int", "options: map", "array"],
+            move |n: Dynamic, opts: Map| -> RhaiResult<Array> {
+                let n = args::count(&n, "trials", "n", 10_000)?;
+                run_experiment(&s.upgrade().expect("session"), n, &opts, "trials")
+            }
+        );
+    }
+}
