@@ -684,6 +684,18 @@ impl ScriptModule for CoreModule {
             }
         );
 
+        let s = Rc::downgrade(session);
+        reg!(
+            engine,
+            "file_exists",
+            ["path: string", "bool"],
+            move |path: &str| -> bool {
+                let sess = s.upgrade().expect("session outlives the engine");
+                let p = sess.borrow().resolve_path(path);
+                p.exists()
+            }
+        );
+
         // ---- run information ---------------------------------------------------------
         let s = Rc::downgrade(session);
         reg!(engine, "run_dir", ["string"], move || -> ImmutableString {
