@@ -1,0 +1,591 @@
+//! Templates and template-matching backends. The score is the zero-mean normalized
+//! cross-correlation, defined exactly as OpenCV's `TM_CCOEFF_NORMED`:
+//!
+//! R(x, y) = Σ T'(x', y')·I'(x + x', y + y') / √(Σ T'² · Σ I'²),
+//! T' = T − mean(T), I' = I − mean of the image window under the template,
+//!
+//! with OpenCV's guards (a flat window scores 0, |R| is clipped to 1). Backends implement
+//! [`TemplateMatcher`] and return a [`ScoreMap`] over template top-left positions; the localizer
+//! does the peak search and sub-pixel refinement on that map, so any backend (pure Rust here, an
+//! OpenCV `imgproc::match_template` one behind the `opencv` feature) gives the same positions when
+//! its scores agree.
+//!
+//! The pure-Rust backend computes the numerator directly (Σ T'·I, since Σ T' = 0) with an
+//! AXPY-style kernel that vectorizes (AVX2 when the CPU has it, chosen at run time; the summation
+//! order is the same on every path, so results are bit-identical), and the window sums Σ I, Σ I²
+//! from summed-area tables in f64. Large maps are split over rows with rayon.
+
+use super::frame::{read_grey, Frame};
+use super::VisionError;
+use rayon::prelude::*;
+use std::path::Path;
+
+/// A template with its anchor: the tip point's position inside the template, in template pixel
+/// coordinates (pixel (0, 0) centre = (0, 0)).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Template {
+    width: usize,
+    height: usize,
+    pixels: Vec<f32>,
+    zero_mean: Vec<f32>,
+    norm: f64,
+    anchor_px: [f64; 2],
+}
+
+impl Template {
+    /// Builds a template from row-major grey pixels. Errors: empty, non-finite, or constant.
+    pub fn new(
+        width: usize,
+        height: usize,
+        pixels: Vec<f32>,
+        anchor_px: [f64; 2],
+    ) -> Result<Template, VisionError> {
+        if width == 0 || height == 0 || pixels.is_empty() {
+            return Err(VisionError::EmptyTemplate);
+        }
+        if pixels.len() != width * height {
+            return Err(VisionError::InvalidSetting {
+                field: "template pixels".into(),
+                reason: format!("{} values for a {width} x {height} template", pixels.len()),
+            });
+        }
+        if pixels.iter().any(|v| !v.is_finite()) {
+            return Err(VisionError::InvalidSetting {
+                field: "template pixels".into(),
+                reason: "contains a non-finite value".into(),
+            });
+        }
+        if !anchor_px[0].is_finite() || !anchor_px[1].is_finite() {
+            return Err(VisionError::InvalidSetting {
+                field: "anchor_px".into(),
+                reason: format!("{anchor_px:?} is not finite"),
+            });
+        }
+        let n = pixels.len() as f64;
+        let mean = pixels.iter().map(|&v| v as f64).sum::<f64>() / n;
+        let zero_mean: Vec<f32> = pixels.iter().map(|&v| (v as f64 - mean) as f32).collect();
+        let norm = zero_mean
+            .iter()
+            .map(|&v| v as f64 * v as f64)
+            .sum::<f64>()
+            .sqrt();
+        // A template whose RMS deviation is below 1e-6 of full scale carries no pattern.
+        if norm <= 1e-6 * n.sqrt() {
+            return Err(VisionError::FlatTemplate);
+        }
+        Ok(Template {
+            width,
+            height,
+            pixels,
+            zero_mean,
+            norm,
+            anchor_px,
+        })
+    }
+
+    /// Cuts the window `[left, left + width) × [top, top + height)` out of `frame`; the anchor is
+    /// the tip point `tip_px` (frame pixel coordinates) relative to the window.
+    pub fn from_frame(
+        frame: &Frame,
+        left: usize,
+        top: usize,
+        width: usize,
+        height: usize,
+        tip_px: [f64; 2],
+    ) -> Result<Template, VisionError> {
+        if width == 0 || height == 0 {
+            return Err(VisionError::EmptyTemplate);
+        }
+        if left + width > frame.width() || top + height > frame.height() {
+            return Err(VisionError::TemplateWindow {
+                reason: format!(
+                    "[{left}, {}) x [{top}, {}) does not fit in the {} x {} frame",
+                    left + width,
+                    top + height,
+                    frame.width(),
+                    frame.height()
+                ),
+            });
+        }
+        let mut px = Vec::with_capacity(width * height);
+        for y in top..top + height {
+            px.extend_from_slice(&frame.row(y)[left..left + width]);
+        }
+        Template::new(
+            width,
+            height,
+            px,
+            [tip_px[0] - left as f64, tip_px[1] - top as f64],
+        )
+    }
+
+    /// Cuts a `width × height` window centred on the (clicked) point `tip_px`, which becomes the
+    /// anchor.
+    pub fn around(
+        frame: &Frame,
+        tip_px: [f64; 2],
+        width: usize,
+        height: usize,
+    ) -> Result<Template, VisionError> {
+        let left = (tip_px[0] - (width as f64 - 1.0) / 2.0).round();
+        let top = (tip_px[1] - (height as f64 - 1.0) / 2.0).round();
+        if !(left >= 0.0 && top >= 0.0) {
+            return Err(VisionError::TemplateWindow {
+                reason: format!("around {tip_px:?} starts outside the frame"),
+            });
+        }
+        Template::from_frame(frame, left as usize, top as usize, width, height, tip_px)
+    }
+
+    /// Loads a template image (PNG/TIFF, 8 or 16 bit); `anchor_px` defaults to the centre.
+    pub fn load(path: &Path, anchor_px: Option<[f64; 2]>) -> Result<Template, VisionError> {
+        let (w, h, px) = read_grey(path)?;
+        let anchor = anchor_px.unwrap_or([(w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0]);
+        Template::new(w, h, px, anchor)
+    }
+
+    /// The template as a frame (scale 1, time 0), e.g. to save it with [`Frame::save_png`].
+    pub fn to_frame(&self) -> Frame {
+        Frame::new(
+            self.width,
+            self.height,
+            self.pixels.clone(),
+            1.0,
+            [0.0, 0.0],
+            0.0,
+            0.0,
+        )
+        .expect("a valid template is a valid frame")
+    }
+
+    pub fn width(&self) -> usize {
+        self.width
+    }
+    pub fn height(&self) -> usize {
+        self.height
+    }
+    pub fn pixels(&self) -> &[f32] {
+        &self.pixels
+    }
+    /// Template minus its mean (T').
+    pub fn zero_mean(&self) -> &[f32] {
+        &self.zero_mean
+    }
+    /// √(Σ T'²).
+    pub fn norm(&self) -> f64 {
+        self.norm
+    }
+    /// Tip point inside the template [px].
+    pub fn anchor_px(&self) -> [f64; 2] {
+        self.anchor_px
+    }
+
+    /// Checks that the template fits in `frame`.
+    pub fn check_fits(&self, frame: &Frame) -> Result<(), VisionError> {
+        if self.width > frame.width() || self.height > frame.height() {
+            return Err(VisionError::TemplateLargerThanImage {
+                template_w: self.width,
+                template_h: self.height,
+                image_w: frame.width(),
+                image_h: frame.height(),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// An inclusive range of template top-left positions `[x0, x1] × [y0, y1]` to score.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SearchRegion {
+    pub x0: usize,
+    pub y0: usize,
+    pub x1: usize,
+    pub y1: usize,
+}
+
+impl SearchRegion {
+    /// Every position where the template fits in the frame.
+    pub fn full(frame: &Frame, template: &Template) -> Result<SearchRegion, VisionError> {
+        template.check_fits(frame)?;
+        Ok(SearchRegion {
+            x0: 0,
+            y0: 0,
+            x1: frame.width() - template.width(),
+            y1: frame.height() - template.height(),
+        })
+    }
+
+    /// Positions whose tip point lies within `radius_px` (per axis) of `tip_px`, clipped to the
+    /// frame. A prediction far outside the frame gives the nearest valid band.
+    pub fn around_tip(
+        frame: &Frame,
+        template: &Template,
+        tip_px: [f64; 2],
+        radius_px: f64,
+    ) -> Result<SearchRegion, VisionError> {
+        let full = SearchRegion::full(frame, template)?;
+        let a = template.anchor_px();
+        let clip = |v: f64, hi: usize| v.clamp(0.0, hi as f64) as usize;
+        let cx = tip_px[0] - a[0];
+        let cy = tip_px[1] - a[1];
+        Ok(SearchRegion {
+            x0: clip((cx - radius_px).floor(), full.x1),
+            x1: clip((cx + radius_px).ceil(), full.x1),
+            y0: clip((cy - radius_px).floor(), full.y1),
+            y1: clip((cy + radius_px).ceil(), full.y1),
+        })
+    }
+
+    pub fn width(&self) -> usize {
+        self.x1 - self.x0 + 1
+    }
+    pub fn height(&self) -> usize {
+        self.y1 - self.y0 + 1
+    }
+    pub fn positions(&self) -> usize {
+        self.width() * self.height()
+    }
+}
+
+/// Scores over a [`SearchRegion`]: `scores[(y − y0)·width + (x − x0)]` for top-left (x, y).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ScoreMap {
+    pub x0: usize,
+    pub y0: usize,
+    pub width: usize,
+    pub height: usize,
+    pub scores: Vec<f32>,
+}
+
+impl ScoreMap {
+    /// Score at map coordinates (i, j) = top-left (x0 + i, y0 + j).
+    pub fn at(&self, i: usize, j: usize) -> f32 {
+        self.scores[j * self.width + i]
+    }
+    /// Map coordinates and value of the highest score (first one on ties, row-major).
+    pub fn argmax(&self) -> Option<(usize, usize, f32)> {
+        let mut best: Option<(usize, f32)> = None;
+        for (k, &v) in self.scores.iter().enumerate() {
+            if best.is_none_or(|(_, b)| v > b) {
+                best = Some((k, v));
+            }
+        }
+        best.map(|(k, v)| (k % self.width, k / self.width, v))
+    }
+    /// Resets the map to `region` (reusing the allocation) with all scores 0.
+    pub fn reset(&mut self, region: SearchRegion) {
+        self.x0 = region.x0;
+        self.y0 = region.y0;
+        self.width = region.width();
+        self.height = region.height();
+        self.scores.clear();
+        self.scores.resize(self.width * self.height, 0.0);
+    }
+}
+
+/// A template-matching backend producing `TM_CCOEFF_NORMED` scores.
+pub trait TemplateMatcher: Send + Sync + std::fmt::Debug {
+    /// Short backend name (`"rust"`, `"opencv"`).
+    fn name(&self) -> &'static str;
+    /// Scores every top-left position of `region` into `out` (resized as needed).
+    fn match_region(
+        &self,
+        frame: &Frame,
+        template: &Template,
+        region: SearchRegion,
+        out: &mut ScoreMap,
+    ) -> Result<(), VisionError>;
+}
+
+/// Pure-Rust backend (default build).
+#[derive(Debug, Clone)]
+pub struct PureRustMatcher {
+    /// Maps with at least this many positions are computed in parallel (rayon) by rows.
+    pub parallel_min_positions: usize,
+}
+
+impl Default for PureRustMatcher {
+    fn default() -> Self {
+        PureRustMatcher {
+            parallel_min_positions: 20_000,
+        }
+    }
+}
+
+/// Summed-area tables of I and I² over a window of the frame, in f64.
+struct SumTables {
+    w1: usize,
+    s1: Vec<f64>,
+    s2: Vec<f64>,
+}
+
+impl SumTables {
+    fn new(frame: &Frame, x0: usize, y0: usize, ww: usize, wh: usize) -> SumTables {
+        let w1 = ww + 1;
+        let mut s1 = vec![0.0f64; w1 * (wh + 1)];
+        let mut s2 = vec![0.0f64; w1 * (wh + 1)];
+        for y in 0..wh {
+            let row = &frame.row(y0 + y)[x0..x0 + ww];
+            let (mut r1, mut r2) = (0.0f64, 0.0f64);
+            for (x, &v) in row.iter().enumerate() {
+                let v = v as f64;
+                r1 += v;
+                r2 += v * v;
+                let k = (y + 1) * w1 + x + 1;
+                s1[k] = s1[k - w1] + r1;
+                s2[k] = s2[k - w1] + r2;
+            }
+        }
+        SumTables { w1, s1, s2 }
+    }
+    /// (Σ I, Σ I²) over the rectangle with window corner (x, y) and size (w, h).
+    #[inline]
+    fn rect(&self, x: usize, y: usize, w: usize, h: usize) -> (f64, f64) {
+        let a = y * self.w1 + x;
+        let b = a + w;
+        let c = (y + h) * self.w1 + x;
+        let d = c + w;
+        (
+            self.s1[d] - self.s1[b] - self.s1[c] + self.s1[a],
+            self.s2[d] - self.s2[b] - self.s2[c] + self.s2[a],
+        )
+    }
+}
+
+/// OpenCV's normalization of a correlation numerator (templmatch.cpp, `common_matchTemplate`).
+#[inline]
+fn normalize(num: f64, sum1: f64, sum2: f64, n: f64, templ_norm: f64) -> f32 {
+    let mean2 = sum1 * sum1 / n;
+    let diff2 = (sum2 - mean2).max(0.0);
+    let t = if diff2 <= (0.5f64).min(10.0 * f32::EPSILON as f64 * sum2) {
+        0.0
+    } else {
+        diff2.sqrt() * templ_norm
+    };
+    let r = if num.abs() < t {
+        num / t
+    } else if num.abs() < t * 1.125 {
+        num.signum()
+    } else {
+        0.0
+    };
+    r as f32
+}
+
+/// acc[i] += Σ_tx t[tx] · img[i + tx] (one template row against one image row), 4 taps at a
+/// time; `img.len() ≥ acc.len() + t.len() − 1`.
+#[inline(always)]
+fn correlate_row_generic(acc: &mut [f32], img: &[f32], t: &[f32]) {
+    let n = acc.len();
+    let mut tx = 0;
+    while tx + 4 <= t.len() {
+        let (a, b, c, d) = (t[tx], t[tx + 1], t[tx + 2], t[tx + 3]);
+        let r0 = &img[tx..tx + n];
+        let r1 = &img[tx + 1..tx + 1 + n];
+        let r2 = &img[tx + 2..tx + 2 + n];
+        let r3 = &img[tx + 3..tx + 3 + n];
+        for ((((o, &x0), &x1), &x2), &x3) in acc.iter_mut().zip(r0).zip(r1).zip(r2).zip(r3) {
+            *o += a * x0 + b * x1 + c * x2 + d * x3;
+        }
+        tx += 4;
+    }
+    while tx < t.len() {
+        let a = t[tx];
+        for (o, &x) in acc.iter_mut().zip(&img[tx..tx + n]) {
+            *o += a * x;
+        }
+        tx += 1;
+    }
+}
+
+/// Numerators of one output row: out[i] = Σ_ty Σ_tx T'[ty][tx] · I[y + ty][x0 + i + tx].
+#[inline(always)]
+fn numerator_row_generic(out: &mut [f32], frame: &Frame, template: &Template, x0: usize, y: usize) {
+    out.iter_mut().for_each(|v| *v = 0.0);
+    let tw = template.width();
+    let span = out.len() + tw - 1;
+    for ty in 0..template.height() {
+        let img = &frame.row(y + ty)[x0..x0 + span];
+        let t = &template.zero_mean()[ty * tw..(ty + 1) * tw];
+        correlate_row_generic(out, img, t);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn numerator_row_avx2(out: &mut [f32], frame: &Frame, template: &Template, x0: usize, y: usize) {
+    numerator_row_generic(out, frame, template, x0, y)
+}
+
+fn numerator_row(out: &mut [f32], frame: &Frame, template: &Template, x0: usize, y: usize) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            unsafe { numerator_row_avx2(out, frame, template, x0, y) };
+            return;
+        }
+    }
+    numerator_row_generic(out, frame, template, x0, y)
+}
+
+impl TemplateMatcher for PureRustMatcher {
+    fn name(&self) -> &'static str {
+        "rust"
+    }
+
+    fn match_region(
+        &self,
+        frame: &Frame,
+        template: &Template,
+        region: SearchRegion,
+        out: &mut ScoreMap,
+    ) -> Result<(), VisionError> {
+        template.check_fits(frame)?;
+        let (tw, th) = (template.width(), template.height());
+        if region.x0 > region.x1
+            || region.y0 > region.y1
+            || region.x1 + tw > frame.width()
+            || region.y1 + th > frame.height()
+        {
+            return Err(VisionError::InvalidSetting {
+                field: "search region".into(),
+                reason: format!("{region:?} does not fit a {tw} x {th} template in the frame"),
+            });
+        }
+        out.reset(region);
+        let ow = region.width();
+        let sums = SumTables::new(
+            frame,
+            region.x0,
+            region.y0,
+            ow + tw - 1,
+            region.height() + th - 1,
+        );
+        let n = (tw * th) as f64;
+        let tn = template.norm();
+        let do_row = |j: usize, row: &mut [f32]| {
+            numerator_row(row, frame, template, region.x0, region.y0 + j);
+            for (i, v) in row.iter_mut().enumerate() {
+                let (s1, s2) = sums.rect(i, j, tw, th);
+                *v = normalize(*v as f64, s1, s2, n, tn);
+            }
+        };
+        if region.positions() >= self.parallel_min_positions {
+            out.scores
+                .par_chunks_mut(ow)
+                .enumerate()
+                .for_each(|(j, row)| do_row(j, row));
+        } else {
+            for (j, row) in out.scores.chunks_mut(ow).enumerate() {
+                do_row(j, row);
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Direct evaluation of the TM_CCOEFF_NORMED definition in f64 (reference).
+    fn reference_score(frame: &Frame, t: &Template, x: usize, y: usize) -> f64 {
+        let n = (t.width() * t.height()) as f64;
+        let mut win = Vec::new();
+        for ty in 0..t.height() {
+            for tx in 0..t.width() {
+                win.push(frame.pixel(x + tx, y + ty) as f64);
+            }
+        }
+        let mi = win.iter().sum::<f64>() / n;
+        let mt = t.pixels().iter().map(|&v| v as f64).sum::<f64>() / n;
+        let (mut num, mut si, mut st) = (0.0, 0.0, 0.0);
+        for (k, &iv) in win.iter().enumerate() {
+            let tv = t.pixels()[k] as f64 - mt;
+            num += tv * (iv - mi);
+            si += (iv - mi).powi(2);
+            st += tv * tv;
+        }
+        num / (si * st).sqrt()
+    }
+
+    fn pseudo_frame(w: usize, h: usize, seed: u64) -> Frame {
+        let mut s = seed;
+        let px = (0..w * h)
+            .map(|_| {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                (s >> 40) as f32 / (1u64 << 24) as f32
+            })
+            .collect();
+        Frame::new(w, h, px, 1.0, [0.0; 2], 0.0, 0.0).unwrap()
+    }
+
+    #[test]
+    fn scores_match_the_definition() {
+        let f = pseudo_frame(60, 45, 1);
+        let t = Template::from_frame(&f, 20, 11, 13, 9, [26.0, 15.0]).unwrap();
+        let region = SearchRegion::full(&f, &t).unwrap();
+        let mut map = ScoreMap::default();
+        PureRustMatcher::default()
+            .match_region(&f, &t, region, &mut map)
+            .unwrap();
+        assert_eq!((map.width, map.height), (48, 37));
+        // Tolerance: f32 accumulation of ~100 products of values ≤ 1.
+        for (i, j) in [(0, 0), (20, 11), (47, 36), (5, 30)] {
+            let r = reference_score(&f, &t, i, j);
+            assert!((map.at(i, j) as f64 - r).abs() < 1e-5, "({i},{j})");
+        }
+        let (bi, bj, bv) = map.argmax().unwrap();
+        assert_eq!((bi, bj), (20, 11));
+        assert!((bv - 1.0).abs() < 1e-5);
+        // Parallel path gives the same scores bit for bit.
+        let mut par = ScoreMap::default();
+        PureRustMatcher {
+            parallel_min_positions: 1,
+        }
+        .match_region(&f, &t, region, &mut par)
+        .unwrap();
+        assert_eq!(map, par);
+    }
+
+    #[test]
+    fn flat_window_scores_zero_and_bad_templates_fail() {
+        let mut px = vec![0.5f32; 30 * 20];
+        px[15 * 30 + 20] = 1.0;
+        let f = Frame::new(30, 20, px, 1.0, [0.0; 2], 0.0, 0.0).unwrap();
+        let t = Template::from_frame(&f, 18, 13, 5, 5, [20.0, 15.0]).unwrap();
+        let mut map = ScoreMap::default();
+        PureRustMatcher::default()
+            .match_region(&f, &t, SearchRegion::full(&f, &t).unwrap(), &mut map)
+            .unwrap();
+        assert_eq!(map.at(0, 0), 0.0, "a flat window scores 0 as in OpenCV");
+        assert!(matches!(
+            Template::new(0, 0, vec![], [0.0; 2]),
+            Err(VisionError::EmptyTemplate)
+        ));
+        assert!(matches!(
+            Template::from_frame(&f, 0, 0, 4, 4, [0.0; 2]),
+            Err(VisionError::FlatTemplate)
+        ));
+        let big = Template::new(40, 2, (0..80).map(|i| i as f32).collect(), [0.0; 2]).unwrap();
+        let e = SearchRegion::full(&f, &big).unwrap_err();
+        assert!(
+            matches!(e, VisionError::TemplateLargerThanImage { .. }),
+            "{e}"
+        );
+        assert!(e.to_string().contains("40 x 2"), "{e}");
+    }
+
+    #[test]
+    fn region_around_tip_is_clipped() {
+        let f = pseudo_frame(100, 80, 2);
+        let t = Template::from_frame(&f, 10, 10, 20, 10, [15.0, 12.0]).unwrap();
+        let r = SearchRegion::around_tip(&f, &t, [50.0, 40.0], 5.0).unwrap();
+        assert_eq!((r.x0, r.x1, r.y0, r.y1), (40, 50, 33, 43));
+        let r = SearchRegion::around_tip(&f, &t, [-500.0, 1e4], 5.0).unwrap();
+        assert_eq!((r.x0, r.x1, r.y0, r.y1), (0, 0, 70, 70));
+    }
+}

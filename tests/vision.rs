@@ -1,0 +1,537 @@
+//! Integration tests of the simulated SEM, the frame sources, the localizer and obstacle
+//! detection, plus the reproducible accuracy report of docs/vision.md (ignored test
+//! `accuracy_report`).
+
+use nanompc::axis::Axis;
+use nanompc::plant::{Drive, PlantError, Stage};
+use nanompc::vision::localizer::Subpixel;
+use nanompc::vision::{
+    detect_obstacles, BitDepth, DetectionConfig, FrameRecorder, FrameSource, LocalizationStatus,
+    Localizer, LocalizerConfig, Particle, ReplayConfig, ReplayFolder, SceneConfig, Sem, SemConfig,
+    Template, VisionError,
+};
+use proptest::prelude::*;
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// Test-only stage: the tip moves at constant velocity from `p0_um`, ignoring drives.
+struct ConstVelocityStage {
+    t_s: f64,
+    p0_um: [f64; 2],
+    v_um_s: [f64; 2],
+    advances: usize,
+}
+
+impl ConstVelocityStage {
+    fn new(p0_um: [f64; 2], v_um_s: [f64; 2]) -> Self {
+        ConstVelocityStage {
+            t_s: 0.0,
+            p0_um,
+            v_um_s,
+            advances: 0,
+        }
+    }
+    fn at(&self, t_s: f64) -> [f64; 2] {
+        [
+            self.p0_um[0] + self.v_um_s[0] * t_s,
+            self.p0_um[1] + self.v_um_s[1] * t_s,
+        ]
+    }
+}
+
+impl Stage for ConstVelocityStage {
+    fn axes(&self) -> &[Axis] {
+        &Axis::ALL
+    }
+    fn set_drive(&mut self, _axis: Axis, _drive: Drive) -> Result<(), PlantError> {
+        Ok(())
+    }
+    fn stop(&mut self, _axis: Axis) -> Result<(), PlantError> {
+        Ok(())
+    }
+    fn drive(&self, _axis: Axis) -> Option<Drive> {
+        None
+    }
+    fn advance(&mut self, dt_s: f64) -> Result<(), PlantError> {
+        self.t_s += dt_s;
+        self.advances += 1;
+        Ok(())
+    }
+    fn time_s(&self) -> f64 {
+        self.t_s
+    }
+    fn true_position_um(&self) -> Option<[f64; 3]> {
+        let p = self.at(self.t_s);
+        Some([p[0], p[1], 0.0])
+    }
+    fn max_frequency_hz(&self) -> f64 {
+        1000.0
+    }
+}
+
+/// Acceptance bound of the issue: static probe, σ = 0.05, RMS error ≤ 0.1 px.
+const STATIC_RMS_LIMIT_PX: f64 = 0.1;
+/// Template size used throughout [px].
+const TEMPLATE_PX: usize = 40;
+
+fn sem_with_sigma(sigma: f64, seed: u64) -> Sem {
+    let cfg = SemConfig {
+        noise_sigma: Some(sigma),
+        seed,
+        ..SemConfig::default()
+    };
+    Sem::new(cfg, SceneConfig::default()).unwrap()
+}
+
+/// Localization errors [px] over `frames` static frames with the probe at random sub-pixel
+/// positions within ±3 µm of the origin: (dx, dy) per valid frame and the lost count.
+fn static_errors(
+    sigma: f64,
+    frames: usize,
+    seed: u64,
+    noisy_template: bool,
+    subpixel: Subpixel,
+) -> (Vec<[f64; 2]>, usize) {
+    let mut sem = sem_with_sigma(sigma, seed);
+    let clean = sem.probe_template(TEMPLATE_PX, TEMPLATE_PX).unwrap();
+    let template = if noisy_template {
+        // Same window as the clean template, cut from a noisy frame.
+        let f = sem.render_static([0.0, 0.0], 0.0).unwrap();
+        let a = clean.anchor_px();
+        let tip = sem.tip_px([0.0, 0.0]);
+        let (left, top) = ((tip[0] - a[0]).round(), (tip[1] - a[1]).round());
+        Template::from_frame(
+            &f,
+            left as usize,
+            top as usize,
+            TEMPLATE_PX,
+            TEMPLATE_PX,
+            tip,
+        )
+        .unwrap()
+    } else {
+        clean
+    };
+    let cfg = LocalizerConfig {
+        subpixel,
+        ..LocalizerConfig::default()
+    };
+    let mut loc = Localizer::new(template, cfg).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xA5A5);
+    let mut errs = Vec::with_capacity(frames);
+    let mut lost = 0;
+    for k in 0..frames {
+        let p = [rng.random_range(-3.0..3.0), rng.random_range(-3.0..3.0)];
+        let f = sem.render_static(p, 1.3 * k as f64).unwrap();
+        let m = loc.localize(&f, None).unwrap();
+        if m.status == LocalizationStatus::Lost {
+            lost += 1;
+            continue;
+        }
+        let truth = sem.tip_px(p);
+        errs.push([m.x_px - truth[0], m.y_px - truth[1]]);
+    }
+    (errs, lost)
+}
+
+fn rms(errs: &[[f64; 2]]) -> f64 {
+    (errs.iter().map(|e| e[0] * e[0] + e[1] * e[1]).sum::<f64>() / errs.len() as f64).sqrt()
+}
+
+/// (RMS x, RMS y, bias x, bias y, max) of error vectors.
+fn stats(e: &[[f64; 2]]) -> [f64; 5] {
+    let n = e.len() as f64;
+    [
+        (e.iter().map(|v| v[0] * v[0]).sum::<f64>() / n).sqrt(),
+        (e.iter().map(|v| v[1] * v[1]).sum::<f64>() / n).sqrt(),
+        e.iter().map(|v| v[0]).sum::<f64>() / n,
+        e.iter().map(|v| v[1]).sum::<f64>() / n,
+        e.iter().map(|v| v[0].hypot(v[1])).fold(0.0, f64::max),
+    ]
+}
+
+#[test]
+fn static_probe_rms_error_within_limit_at_sigma_005() {
+    let (errs, lost) = static_errors(0.05, 200, 11, false, Subpixel::Paraboloid3x3);
+    assert_eq!(lost, 0);
+    let r = rms(&errs);
+    assert!(r <= STATIC_RMS_LIMIT_PX, "RMS error {r:.4} px");
+}
+
+#[test]
+fn acquire_scans_line_by_line_and_ends_at_frame_end() {
+    let mut sem = sem_with_sigma(0.05, 1);
+    let mut stage = ConstVelocityStage::new([10.0, -5.0], [3.0, 1.0]);
+    stage.t_s = 2.0;
+    let f = sem.acquire(&mut stage).unwrap();
+    assert_eq!((f.width(), f.height()), (610, 460));
+    assert_eq!(f.t_start_s(), 2.0);
+    // Tolerance: float rounding of the summed line periods.
+    assert!((stage.time_s() - 3.3).abs() < 1e-9);
+    assert!((f.line_period_s() - 1.3 / 460.0).abs() < 1e-15);
+    assert!(stage.advances >= 459, "one advance per line");
+    let truth = f.line_truth_um().unwrap();
+    for y in [0usize, 100, 459] {
+        let want = stage.at(f.line_time_s(y as f64));
+        assert!((truth[y][0] - want[0]).abs() < 1e-9 && (truth[y][1] - want[1]).abs() < 1e-9);
+    }
+    // The next frame starts where this one ended.
+    let g = sem.acquire(&mut stage).unwrap();
+    assert!((g.t_start_s() - 3.3).abs() < 1e-9);
+}
+
+#[test]
+fn moving_probe_is_measured_at_its_line_time() {
+    // 20 µm/s along x: 26 µm per frame, so the tip line's time matters.
+    let mut sem = sem_with_sigma(0.05, 2);
+    let mut stage = ConstVelocityStage::new([-20.0, 0.0], [20.0, 0.0]);
+    let template = sem.probe_template(TEMPLATE_PX, TEMPLATE_PX).unwrap();
+    let mut loc = Localizer::new(template, LocalizerConfig::default()).unwrap();
+    let f = sem.acquire(&mut stage).unwrap();
+    let m = loc.localize(&f, None).unwrap();
+    assert!(m.status.is_valid());
+    let x_true = m.x_true_um.unwrap();
+    // The truth at the tip's line is ≈ 13 µm past the position at frame start.
+    assert!((x_true - stage.at(f.t_start_s())[0]).abs() > 10.0);
+    assert!((x_true - stage.at(m.t_s)[0]).abs() < 1e-9);
+    // Skew across the template (≈ 2.3 µm over 40 lines) limits the agreement to about 1 µm.
+    assert!((m.x_um - x_true).abs() < 1.0, "{} vs {x_true}", m.x_um);
+    assert!((m.y_um - m.y_true_um.unwrap()).abs() < 1.0);
+}
+
+#[test]
+fn lost_when_the_probe_leaves_the_image_and_reacquired_after_a_jump() {
+    let mut sem = sem_with_sigma(0.05, 3);
+    let template = sem.probe_template(TEMPLATE_PX, TEMPLATE_PX).unwrap();
+    let mut loc = Localizer::new(template, LocalizerConfig::default()).unwrap();
+    let m = loc
+        .localize(&sem.render_static([0.0, 0.0], 0.0).unwrap(), None)
+        .unwrap();
+    assert_eq!(
+        m.status,
+        LocalizationStatus::Reacquired,
+        "first frame: full search"
+    );
+    let m = loc
+        .localize(&sem.render_static([2.0, 1.0], 1.3).unwrap(), None)
+        .unwrap();
+    assert_eq!(m.status, LocalizationStatus::Tracked);
+    let before = loc.last_tip_px().unwrap();
+    // Probe far outside the field of view.
+    let m = loc
+        .localize(&sem.render_static([5000.0, 5000.0], 2.6).unwrap(), None)
+        .unwrap();
+    assert_eq!(m.status, LocalizationStatus::Lost, "score {}", m.score);
+    assert_eq!(
+        loc.last_tip_px(),
+        Some(before),
+        "a lost frame does not move the track"
+    );
+    // A jump of 150 µm, far outside the search region: found again by a full-frame search.
+    let m = loc
+        .localize(&sem.render_static([-150.0, 60.0], 3.9).unwrap(), None)
+        .unwrap();
+    assert_eq!(m.status, LocalizationStatus::Reacquired);
+    assert!(
+        (m.x_um + 150.0).abs() < 0.5 && (m.y_um - 60.0).abs() < 0.5,
+        "{m:?}"
+    );
+}
+
+#[test]
+fn obstacles_on_a_rendered_scene_within_one_pixel() {
+    // Particles in the left half; the probe (pointing up-right from the centre) stays clear.
+    let particles =
+        Particle::random_set(5, 5, [8.0, 25.0], [-280.0, -200.0, -40.0, 200.0], 12.0).unwrap();
+    let scene = SceneConfig {
+        particles: particles.clone(),
+        ..SceneConfig::default()
+    };
+    let mut sem = Sem::new(SemConfig::default(), scene).unwrap();
+    let frame = sem.render_static([0.0, 0.0], 0.0).unwrap();
+    let found = detect_obstacles(&frame, &DetectionConfig::default()).unwrap();
+    assert_eq!(found.len(), particles.len(), "{found:?}");
+    let dist = |c: [f64; 2], p: &Particle| (c[0] - p.center_um[0]).hypot(c[1] - p.center_um[1]);
+    for p in &particles {
+        let o = found
+            .iter()
+            .min_by(|a, b| dist(a.disc.center_um, p).total_cmp(&dist(b.disc.center_um, p)))
+            .unwrap();
+        // 1 px = 1 µm here; the acceptance tolerance of the issue.
+        assert!(
+            (o.disc.center_um[0] - p.center_um[0]).abs() < 1.0,
+            "{o:?} vs {p:?}"
+        );
+        assert!(
+            (o.disc.center_um[1] - p.center_um[1]).abs() < 1.0,
+            "{o:?} vs {p:?}"
+        );
+        assert!(
+            (o.disc.radius_um - p.radius_um).abs() < 1.0,
+            "{o:?} vs {p:?}"
+        );
+    }
+}
+
+#[test]
+fn replayed_recording_localizes_like_the_original() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut sem = sem_with_sigma(0.05, 4);
+    let mut stage = ConstVelocityStage::new([0.0, 0.0], [3.0, -2.0]);
+    let template = sem.probe_template(TEMPLATE_PX, TEMPLATE_PX).unwrap();
+    let mut rec = FrameRecorder::create(&dir.path().join("rec"), BitDepth::Sixteen).unwrap();
+    let mut live = Localizer::new(template.clone(), LocalizerConfig::default()).unwrap();
+    let mut want = Vec::new();
+    for _ in 0..3 {
+        let f = sem.acquire(&mut stage).unwrap();
+        rec.record(&f).unwrap();
+        want.push(live.localize(&f, None).unwrap());
+    }
+    let cfg = ReplayConfig {
+        origin_um: sem.config().origin_um(),
+        expected_size_px: Some([610, 460]),
+        ..ReplayConfig::default()
+    };
+    let mut replay = ReplayFolder::open(&dir.path().join("rec"), cfg).unwrap();
+    let mut loc = Localizer::new(template, LocalizerConfig::default()).unwrap();
+    let mut other = ConstVelocityStage::new([0.0, 0.0], [0.0, 0.0]);
+    for w in &want {
+        let f = replay.acquire(&mut other).unwrap();
+        let m = loc.localize(&f, None).unwrap();
+        // 16-bit quantization (1.5e-5 of full scale) moves the peak by far less than 0.01 px.
+        assert!((m.x_px - w.x_px).abs() < 0.01 && (m.y_px - w.y_px).abs() < 0.01);
+        assert!((m.t_s - w.t_s).abs() < 1e-4);
+        assert!((m.x_um - w.x_um).abs() < 0.01);
+        assert_eq!(m.x_true_um, None, "recorded frames carry no truth");
+    }
+    assert!(matches!(
+        replay.acquire(&mut other),
+        Err(VisionError::EndOfReplay(3))
+    ));
+}
+
+#[test]
+fn bad_input_gives_clear_errors() {
+    let mut sem = sem_with_sigma(0.05, 5);
+    let frame = sem.render_static([0.0, 0.0], 0.0).unwrap();
+    assert!(matches!(
+        Template::new(0, 0, vec![], [0.0; 2]),
+        Err(VisionError::EmptyTemplate)
+    ));
+    assert!(matches!(
+        Template::from_frame(&frame, 10, 10, 0, 5, [0.0; 2]),
+        Err(VisionError::EmptyTemplate)
+    ));
+    // A template larger than the image.
+    let big = Template::new(
+        700,
+        2,
+        (0..1400).map(|i| (i % 13) as f32).collect(),
+        [0.0; 2],
+    )
+    .unwrap();
+    let mut loc = Localizer::new(big, LocalizerConfig::default()).unwrap();
+    let e = loc.localize(&frame, None).unwrap_err();
+    assert!(e.to_string().contains("larger than the image"), "{e}");
+    // A template window outside the frame.
+    assert!(Template::from_frame(&frame, 600, 0, 20, 20, [0.0; 2]).is_err());
+    // Unreadable template file.
+    let dir = tempfile::tempdir().unwrap();
+    let junk = dir.path().join("t.png");
+    std::fs::write(&junk, b"nope").unwrap();
+    assert!(matches!(
+        Template::load(&junk, None),
+        Err(VisionError::UnreadableFrame { .. })
+    ));
+    // Wrong-sized frames in a replay.
+    let small = Sem::new(
+        SemConfig {
+            width_px: 300,
+            height_px: 200,
+            tip_offset_px: [150.0, 100.0],
+            ..SemConfig::default()
+        },
+        SceneConfig::default(),
+    )
+    .unwrap()
+    .render_static([0.0, 0.0], 0.0)
+    .unwrap();
+    let rec_dir = dir.path().join("rec");
+    let mut rec = FrameRecorder::create(&rec_dir, BitDepth::Eight).unwrap();
+    rec.record(&frame).unwrap();
+    rec.record(&small).unwrap();
+    let mut rp = ReplayFolder::open(&rec_dir, ReplayConfig::default()).unwrap();
+    rp.next_frame().unwrap();
+    let e = rp.next_frame().unwrap_err();
+    assert!(
+        e.to_string()
+            .contains("is 300 x 200 px, expected 610 x 460 px"),
+        "{e}"
+    );
+}
+
+#[test]
+fn templates_round_trip_through_png() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut sem = sem_with_sigma(0.05, 6);
+    let t = sem.probe_template(TEMPLATE_PX, TEMPLATE_PX).unwrap();
+    let p = dir.path().join("tip.png");
+    t.to_frame().save_png(&p, BitDepth::Sixteen).unwrap();
+    let u = Template::load(&p, Some(t.anchor_px())).unwrap();
+    assert_eq!(
+        (u.width(), u.height(), u.anchor_px()),
+        (t.width(), t.height(), t.anchor_px())
+    );
+    let f = sem.render_static([1.5, -0.5], 0.0).unwrap();
+    let a = Localizer::new(t, LocalizerConfig::default())
+        .unwrap()
+        .localize(&f, None)
+        .unwrap();
+    let b = Localizer::new(u, LocalizerConfig::default())
+        .unwrap()
+        .localize(&f, None)
+        .unwrap();
+    assert!((a.x_px - b.x_px).abs() < 0.01 && (a.y_px - b.y_px).abs() < 0.01);
+}
+
+#[test]
+fn same_seeds_give_identical_measurements() {
+    let run = || {
+        let mut sem = sem_with_sigma(0.08, 9);
+        let mut stage = ConstVelocityStage::new([0.0, 0.0], [3.0, 0.0]);
+        let t = sem.probe_template(TEMPLATE_PX, TEMPLATE_PX).unwrap();
+        let mut loc = Localizer::new(t, LocalizerConfig::default()).unwrap();
+        (0..3)
+            .map(|_| {
+                loc.localize(&sem.acquire(&mut stage).unwrap(), None)
+                    .unwrap()
+            })
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(run(), run());
+}
+
+#[test]
+fn poisson_noise_scales_with_signal() {
+    let cfg = SemConfig {
+        noise_sigma: Some(0.1),
+        poisson_noise: true,
+        line_jitter_px: 0.0,
+        ..SemConfig::default()
+    };
+    let mut sem = Sem::new(cfg, SceneConfig::default()).unwrap();
+    let clean = sem.render_clean([0.0, 0.0]).unwrap();
+    let noisy = sem.render_static([0.0, 0.0], 0.0).unwrap();
+    // Shot noise: variance = I·σ² (σ relative at full scale) at grey level I ≈ 0.3.
+    let d: Vec<f64> = clean
+        .pixels()
+        .iter()
+        .zip(noisy.pixels())
+        .filter(|(c, _)| **c >= 0.28 && **c < 0.32)
+        .map(|(c, n)| (*n - *c) as f64)
+        .collect();
+    let var = d.iter().map(|v| v * v).sum::<f64>() / d.len() as f64;
+    // Expected 0.3 · 0.01 = 0.003; 10 % covers the sampling error of > 10 000 pixels.
+    assert!(d.len() > 10_000);
+    assert!((var - 0.003).abs() < 0.0003, "{var}");
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(24))]
+    /// Noise-free frames: sub-pixel localization of the clean template is within 0.05 px
+    /// anywhere (pixel-locking bound of the 3 × 3 paraboloid on this probe).
+    #[test]
+    fn clean_frames_localize_within_005_px(x in -50.0f64..50.0, y in -50.0f64..50.0) {
+        let cfg = SemConfig { noise_sigma: Some(0.0), line_jitter_px: 0.0, ..SemConfig::default() };
+        let mut sem = Sem::new(cfg, SceneConfig::default()).unwrap();
+        let t = sem.probe_template(TEMPLATE_PX, TEMPLATE_PX).unwrap();
+        let f = sem.render_clean([x, y]).unwrap();
+        let m = Localizer::new(t, LocalizerConfig::default()).unwrap().localize(&f, None).unwrap();
+        let truth = sem.tip_px([x, y]);
+        prop_assert!(m.score > 0.9);
+        prop_assert!((m.x_px - truth[0]).abs() < 0.05 && (m.y_px - truth[1]).abs() < 0.05,
+            "({}, {}) vs {:?}", m.x_px, m.y_px, truth);
+    }
+}
+
+/// Reproduces the accuracy tables of docs/vision.md:
+/// `cargo test --release --test vision -- --ignored --nocapture accuracy_report`
+#[test]
+#[ignore]
+fn accuracy_report() {
+    println!("Static probe, 200 frames per row, default SEM (blur 0.6 px, jitter 0.1 px), template 40 x 40 px");
+    println!();
+    println!("| σ | sub-pixel | template | lost | RMS x [px] | RMS y [px] | RMS [px] | bias x | bias y | max [px] |");
+    println!("|---|---|---|---|---|---|---|---|---|---|");
+    let rows: Vec<(f64, Subpixel, bool)> = [0.02, 0.05, 0.1, 0.2]
+        .iter()
+        .flat_map(|&s| {
+            [
+                (s, Subpixel::Paraboloid3x3, false),
+                (s, Subpixel::Paraboloid3x3, true),
+            ]
+        })
+        .chain([
+            (0.05, Subpixel::Parabola1d, false),
+            (0.05, Subpixel::None, false),
+        ])
+        .collect();
+    for (sigma, sub, noisy) in rows {
+        let (e, lost) = static_errors(sigma, 200, 11, noisy, sub);
+        let s = stats(&e);
+        println!(
+            "| {sigma} | {sub:?} | {} | {lost} | {:.3} | {:.3} | {:.3} | {:+.3} | {:+.3} | {:.3} |",
+            if noisy { "noisy frame" } else { "clean render" },
+            s[0],
+            s[1],
+            rms(&e),
+            s[2],
+            s[3],
+            s[4]
+        );
+    }
+    println!();
+    println!("Moving probe, 3 µm/s, scan mode 1 (1.3 s, σ = 0.08), 46 frames (60 s) per row; error vs truth at the tip's line");
+    println!();
+    println!(
+        "| direction | lost | RMS x [µm] | RMS y [µm] | RMS [µm] | bias x | bias y | max [µm] |"
+    );
+    println!("|---|---|---|---|---|---|---|---|");
+    let dirs: [(&str, [f64; 2]); 5] = [
+        ("static", [0.0, 0.0]),
+        ("+x", [3.0, 0.0]),
+        ("−x", [-3.0, 0.0]),
+        ("+y", [0.0, 3.0]),
+        ("diagonal", [2.1213, 2.1213]),
+    ];
+    for (name, v) in dirs {
+        let cfg = SemConfig {
+            seed: 21,
+            ..SemConfig::default()
+        };
+        let mut sem = Sem::new(cfg, SceneConfig::default()).unwrap();
+        let t = sem.probe_template(TEMPLATE_PX, TEMPLATE_PX).unwrap();
+        let mut loc = Localizer::new(t, LocalizerConfig::default()).unwrap();
+        let mut stage = ConstVelocityStage::new([-30.0 * v[0], -30.0 * v[1]], v);
+        let (mut e, mut lost) = (Vec::new(), 0);
+        for _ in 0..46 {
+            let f = sem.acquire(&mut stage).unwrap();
+            let m = loc.localize(&f, None).unwrap();
+            if !m.status.is_valid() {
+                lost += 1;
+                continue;
+            }
+            e.push([m.x_um - m.x_true_um.unwrap(), m.y_um - m.y_true_um.unwrap()]);
+        }
+        let s = stats(&e);
+        println!(
+            "| {name} | {lost} | {:.3} | {:.3} | {:.3} | {:+.3} | {:+.3} | {:.3} |",
+            s[0],
+            s[1],
+            rms(&e),
+            s[2],
+            s[3],
+            s[4]
+        );
+    }
+}
