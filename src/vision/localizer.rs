@@ -38,8 +38,8 @@ impl Default for LocalizerConfig {
     fn default() -> Self {
         LocalizerConfig {
             search_radius_px: 20.0,
-            reacquire_below: 0.45,
-            lost_below: 0.3,
+            reacquire_below: 0.5,
+            lost_below: 0.4,
             subpixel: Subpixel::Paraboloid3x3,
         }
     }

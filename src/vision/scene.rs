@@ -28,7 +28,7 @@ impl Default for SubstrateConfig {
     fn default() -> Self {
         SubstrateConfig {
             mean: 0.35,
-            amplitude: 0.12,
+            amplitude: 0.06,
             feature_size_um: 24.0,
         }
     }

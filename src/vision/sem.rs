@@ -432,12 +432,21 @@ impl Sem {
     /// A probe template of `width_px × height_px` cut from a clean render with the stage at
     /// (0, 0): the window is centred a third of its size from the tip along the beam, so it holds
     /// the apex, both tip edges and the start of the beam; its anchor is the tip point.
+    ///
+    /// The probe is rendered on a uniform substrate (the texture mean, no particles), so the
+    /// template holds no background texture: a textured background would pull the match towards
+    /// the place the template was cut from, and would match the bare substrate once the probe has
+    /// left (the static probe error stays the same; the `lost` detection becomes reliable).
     pub fn probe_template(
         &mut self,
         width_px: usize,
         height_px: usize,
     ) -> Result<Template, VisionError> {
-        let frame = self.render_clean([0.0, 0.0])?;
+        let mut plain_scene = self.scene.clone();
+        plain_scene.substrate.amplitude = 0.0;
+        plain_scene.particles.clear();
+        let mut plain = Sem::new(self.cfg.clone(), plain_scene)?;
+        let frame = plain.render_clean([0.0, 0.0])?;
         let tip = self.tip_px([0.0, 0.0]);
         let th = self.scene.probe.body_direction_deg.to_radians();
         let reach = width_px.min(height_px) as f64 / 3.0;
