@@ -540,9 +540,13 @@ fn accuracy_report() {
     }
 }
 
+/// Substrate dependence of the static error (docs/vision.md):
+/// `cargo test --release --test vision -- --ignored --nocapture accuracy_substrate_report`
 #[test]
 #[ignore]
-fn tmp_seed_dependence() {
+fn accuracy_substrate_report() {
+    println!("| scene seed | texture amplitude | RMS [px] | bias x [px] | bias y [px] |");
+    println!("|---|---|---|---|---|");
     for scene_seed in 0..6u64 {
         for amp in [0.06, 0.12] {
             let cfg = SemConfig {
@@ -569,7 +573,7 @@ fn tmp_seed_dependence() {
             }
             let s = stats(&e);
             println!(
-                "seed {scene_seed} amp {amp}: rms {:.3} bias {:+.3} {:+.3}",
+                "| {scene_seed} | {amp} | {:.3} | {:+.3} | {:+.3} |",
                 rms(&e),
                 s[2],
                 s[3]
