@@ -439,6 +439,98 @@ fn poisson_noise_scales_with_signal() {
     assert!((var - 0.0035).abs() < 0.000175, "{var}");
 }
 
+#[test]
+fn other_scale_and_size_give_stage_coordinates() {
+    // 2 µm/px on a 320 × 240 image: the probe is half as many pixels wide.
+    let cfg = SemConfig {
+        width_px: 320,
+        height_px: 240,
+        scale_um_per_px: 2.0,
+        tip_offset_px: [160.0, 120.0],
+        noise_sigma: Some(0.05),
+        ..SemConfig::default()
+    };
+    let mut sem = Sem::new(cfg, SceneConfig::default()).unwrap();
+    let t = sem.probe_template(32, 32).unwrap();
+    let mut loc = Localizer::new(t, LocalizerConfig::default()).unwrap();
+    let m = loc
+        .localize(&sem.render_static([21.3, -14.6], 0.0).unwrap(), None)
+        .unwrap();
+    assert!(m.status.is_valid());
+    // 0.1 px = 0.2 µm at this scale.
+    assert!(
+        (m.x_um - 21.3).abs() < 0.2 && (m.y_um + 14.6).abs() < 0.2,
+        "{m:?}"
+    );
+    assert!((m.x_px - (160.0 + 21.3 / 2.0)).abs() < 0.1);
+}
+
+/// A stage without position truth (like hardware).
+struct BlindStage(f64);
+
+impl Stage for BlindStage {
+    fn axes(&self) -> &[Axis] {
+        &Axis::PLANE
+    }
+    fn set_drive(&mut self, _: Axis, _: Drive) -> Result<(), PlantError> {
+        Ok(())
+    }
+    fn stop(&mut self, _: Axis) -> Result<(), PlantError> {
+        Ok(())
+    }
+    fn drive(&self, _: Axis) -> Option<Drive> {
+        None
+    }
+    fn advance(&mut self, dt_s: f64) -> Result<(), PlantError> {
+        self.0 += dt_s;
+        Ok(())
+    }
+    fn time_s(&self) -> f64 {
+        self.0
+    }
+    fn true_position_um(&self) -> Option<[f64; 3]> {
+        None
+    }
+    fn max_frequency_hz(&self) -> f64 {
+        1000.0
+    }
+}
+
+#[test]
+fn simulated_sem_needs_a_stage_with_truth() {
+    let mut sem = sem_with_sigma(0.05, 7);
+    let e = sem.acquire(&mut BlindStage(0.0)).unwrap_err();
+    assert!(matches!(e, VisionError::NoTruePosition), "{e}");
+}
+
+#[test]
+fn dropped_frames_are_reported_lost_not_jumped() {
+    let cfg = SemConfig {
+        dropout_probability: 0.5,
+        seed: 8,
+        ..SemConfig::default()
+    };
+    let mut sem = Sem::new(cfg, SceneConfig::default()).unwrap();
+    let t = sem.probe_template(TEMPLATE_PX, TEMPLATE_PX).unwrap();
+    let mut loc = Localizer::new(t, LocalizerConfig::default()).unwrap();
+    let mut stage = ConstVelocityStage::new([0.0, 0.0], [3.0, 0.0]);
+    let (mut lost, mut valid) = (0, 0);
+    for _ in 0..20 {
+        let m = loc
+            .localize(&sem.acquire(&mut stage).unwrap(), None)
+            .unwrap();
+        if m.status.is_valid() {
+            valid += 1;
+            // Valid measurements stay on the truth (0.5 µm covers motion skew and noise).
+            assert!((m.x_um - m.x_true_um.unwrap()).abs() < 0.5, "{m:?}");
+        } else {
+            lost += 1;
+        }
+    }
+    // With p = 0.5 over 20 frames, both kinds occur (probability of neither failing ≈ 2e-6).
+    assert!(lost > 0 && valid > 0, "lost {lost}, valid {valid}");
+}
+
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(24))]
     /// Noise-free frames: sub-pixel localization of the clean template is within 0.1 px anywhere

@@ -83,8 +83,11 @@ pub struct SemConfig {
     pub scan_mode: u8,
     /// Frame time override [s].
     pub frame_time_s: Option<f64>,
-    /// Noise σ override (full scale 0..1).
+    /// Noise σ override (full scale 0..1). Without it σ = 0.08·√(1.3 s / frame time).
     pub noise_sigma: Option<f64>,
+    /// Probability that a frame is lost to a beam/detector glitch: the scan takes its time but
+    /// the image holds only noise around the substrate mean (the localizer reports `lost`).
+    pub dropout_probability: f64,
     /// Poisson shot noise instead of Gaussian: counts ~ Poisson(I / σ²), so σ is the relative
     /// noise at full-scale signal.
     pub poisson_noise: bool,
@@ -112,6 +115,7 @@ impl Default for SemConfig {
             scan_mode: 1,
             frame_time_s: None,
             noise_sigma: None,
+            dropout_probability: 0.0,
             poisson_noise: false,
             beam_blur_px: 0.6,
             line_jitter_px: 0.1,
@@ -149,6 +153,13 @@ impl SemConfig {
         if let Some(s) = self.noise_sigma {
             check_range("noise_sigma", s, 0.0, 1.0, "")?;
         }
+        check_range(
+            "dropout_probability",
+            self.dropout_probability,
+            0.0,
+            1.0,
+            "",
+        )?;
         check_range("beam_blur_px", self.beam_blur_px, 0.0, 10.0, " px")?;
         check_range("line_jitter_px", self.line_jitter_px, 0.0, 10.0, " px")?;
         check_range("drift_um_s[0]", self.drift_um_s[0], -100.0, 100.0, " µm/s")?;
@@ -169,12 +180,11 @@ impl SemConfig {
                 .unwrap_or(MODE1_FRAME_TIME_S)
         })
     }
-    /// Effective noise σ (override or scan mode).
+    /// Effective noise σ: the override, else σ = 0.08·√(1.3 s / effective frame time) (equal to
+    /// [`ScanMode::noise_sigma`] when the frame time is the mode's).
     pub fn effective_noise_sigma(&self) -> f64 {
         self.noise_sigma.unwrap_or_else(|| {
-            ScanMode::new(self.scan_mode)
-                .map(|m| m.noise_sigma())
-                .unwrap_or(MODE1_NOISE_SIGMA)
+            MODE1_NOISE_SIGMA * (MODE1_FRAME_TIME_S / self.effective_frame_time_s()).sqrt()
         })
     }
     /// World position [µm] of the centre of pixel (0, 0).
@@ -301,6 +311,10 @@ impl Sem {
             0.0
         };
         let t0 = *self.drift_t0_s.get_or_insert(t_start_s);
+        // A lost frame (glitch): drawn only when enabled, so p = 0 leaves the noise stream as is.
+        let dropout = fx.noise
+            && self.cfg.dropout_probability > 0.0
+            && self.rng.random::<f64>() < self.cfg.dropout_probability;
         let mut pixels = vec![0.0f32; w * h];
         let mut truth = Vec::with_capacity(h);
         for y in 0..h {
@@ -320,11 +334,20 @@ impl Sem {
                 let j: f64 = self.rng.sample(StandardNormal);
                 shift[0] += j * self.cfg.line_jitter_px;
             }
-            self.sample_world_row(y, shift, &mut pixels[y * w..(y + 1) * w]);
-            // Probe: point of pixel (c, y) relative to the tip, in µm.
             let row = &mut pixels[y * w..(y + 1) * w];
+            if dropout {
+                row.fill(self.scene.substrate.mean as f32);
+            } else {
+                self.sample_world_row(y, shift, row);
+            }
+            // Probe: point of pixel (c, y) relative to the tip, in µm.
             let y_rel = origin[1] + (y as f64 - shift[1]) * s - pos[1];
-            if let Some((lo, hi)) = self.probe.line_span(y_rel, margin_um) {
+            let span = if dropout {
+                None
+            } else {
+                self.probe.line_span(y_rel, margin_um)
+            };
+            if let Some((lo, hi)) = span {
                 // x_rel(c) = origin_x + (c − shift_x)·s − pos_x.
                 let c_of = |x_rel: f64| (x_rel + pos[0] - origin[0]) / s + shift[0];
                 let c0 = c_of(lo).floor().max(0.0);
@@ -579,6 +602,10 @@ mod tests {
             ("scan_mode", Box::new(|c| c.scan_mode = 12)),
             ("frame_time_s", Box::new(|c| c.frame_time_s = Some(0.0))),
             ("noise_sigma", Box::new(|c| c.noise_sigma = Some(2.0))),
+            (
+                "dropout_probability",
+                Box::new(|c| c.dropout_probability = 1.5),
+            ),
             ("beam_blur_px", Box::new(|c| c.beam_blur_px = 50.0)),
             ("line_jitter_px", Box::new(|c| c.line_jitter_px = -0.1)),
             ("drift_um_s[0]", Box::new(|c| c.drift_um_s[0] = 1e3)),
