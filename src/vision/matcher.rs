@@ -11,9 +11,11 @@
 //! its scores agree.
 //!
 //! The pure-Rust backend computes the numerator directly (Σ T'·I, since Σ T' = 0) with an
-//! AXPY-style kernel that vectorizes (AVX2 when the CPU has it, chosen at run time; the summation
-//! order is the same on every path, so results are bit-identical), and the window sums Σ I, Σ I²
-//! from summed-area tables in f64. Large maps are split over rows with rayon.
+//! AXPY-style kernel over output rows (two template rows × 8 taps per pass) that the compiler
+//! vectorizes; AVX-512F or AVX2 code is chosen at run time. Every path evaluates the same
+//! expression tree without fused multiply-add, so results are bit-identical on every CPU. The
+//! window sums Σ I, Σ I² come from summed-area tables in f64. Large maps are split over rows
+//! with rayon.
 
 use super::frame::{read_grey, Frame};
 use super::VisionError;
@@ -378,6 +380,16 @@ fn normalize(num: f64, sum1: f64, sum2: f64, n: f64, templ_norm: f64) -> f32 {
 fn correlate_row_generic(acc: &mut [f32], img: &[f32], t: &[f32]) {
     let n = acc.len();
     let mut tx = 0;
+    while tx + 8 <= t.len() {
+        let k: [f32; 8] = t[tx..tx + 8].try_into().expect("8 taps");
+        let r = &img[tx..tx + n + 7];
+        for (i, o) in acc.iter_mut().enumerate() {
+            let w = &r[i..i + 8];
+            *o += (k[0] * w[0] + k[1] * w[1] + k[2] * w[2] + k[3] * w[3])
+                + (k[4] * w[4] + k[5] * w[5] + k[6] * w[6] + k[7] * w[7]);
+        }
+        tx += 8;
+    }
     while tx + 4 <= t.len() {
         let (a, b, c, d) = (t[tx], t[tx + 1], t[tx + 2], t[tx + 3]);
         let r0 = &img[tx..tx + n];
@@ -403,8 +415,38 @@ fn correlate_row_generic(acc: &mut [f32], img: &[f32], t: &[f32]) {
 fn numerator_row_generic(out: &mut [f32], frame: &Frame, template: &Template, x0: usize, y: usize) {
     out.iter_mut().for_each(|v| *v = 0.0);
     let tw = template.width();
-    let span = out.len() + tw - 1;
-    for ty in 0..template.height() {
+    let n = out.len();
+    let span = n + tw - 1;
+    let mut ty = 0;
+    // Two template rows per pass, 8 taps each: 16 products per load/store of the accumulator.
+    while ty + 2 <= template.height() {
+        let ia = &frame.row(y + ty)[x0..x0 + span];
+        let ib = &frame.row(y + ty + 1)[x0..x0 + span];
+        let ta = &template.zero_mean()[ty * tw..(ty + 1) * tw];
+        let tb = &template.zero_mean()[(ty + 1) * tw..(ty + 2) * tw];
+        let mut tx = 0;
+        while tx + 8 <= tw {
+            let ka: [f32; 8] = ta[tx..tx + 8].try_into().expect("8 taps");
+            let kb: [f32; 8] = tb[tx..tx + 8].try_into().expect("8 taps");
+            let ra = &ia[tx..tx + n + 7];
+            let rb = &ib[tx..tx + n + 7];
+            for (i, o) in out.iter_mut().enumerate() {
+                let a = &ra[i..i + 8];
+                let b = &rb[i..i + 8];
+                *o += ((ka[0] * a[0] + ka[1] * a[1] + ka[2] * a[2] + ka[3] * a[3])
+                    + (ka[4] * a[4] + ka[5] * a[5] + ka[6] * a[6] + ka[7] * a[7]))
+                    + ((kb[0] * b[0] + kb[1] * b[1] + kb[2] * b[2] + kb[3] * b[3])
+                        + (kb[4] * b[4] + kb[5] * b[5] + kb[6] * b[6] + kb[7] * b[7]));
+            }
+            tx += 8;
+        }
+        if tx < tw {
+            correlate_row_generic(out, &ia[tx..], &ta[tx..]);
+            correlate_row_generic(out, &ib[tx..], &tb[tx..]);
+        }
+        ty += 2;
+    }
+    if ty < template.height() {
         let img = &frame.row(y + ty)[x0..x0 + span];
         let t = &template.zero_mean()[ty * tw..(ty + 1) * tw];
         correlate_row_generic(out, img, t);
@@ -417,9 +459,20 @@ fn numerator_row_avx2(out: &mut [f32], frame: &Frame, template: &Template, x0: u
     numerator_row_generic(out, frame, template, x0, y)
 }
 
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn numerator_row_avx512(out: &mut [f32], frame: &Frame, template: &Template, x0: usize, y: usize) {
+    numerator_row_generic(out, frame, template, x0, y)
+}
+
 fn numerator_row(out: &mut [f32], frame: &Frame, template: &Template, x0: usize, y: usize) {
     #[cfg(target_arch = "x86_64")]
     {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports AVX-512F (checked just above).
+            unsafe { numerator_row_avx512(out, frame, template, x0, y) };
+            return;
+        }
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU supports AVX2 (checked just above).
             unsafe { numerator_row_avx2(out, frame, template, x0, y) };
@@ -577,6 +630,20 @@ mod tests {
             "{e}"
         );
         assert!(e.to_string().contains("40 x 2"), "{e}");
+    }
+
+    #[test]
+    fn simd_and_generic_kernels_are_bit_identical() {
+        // Odd template sizes exercise every remainder branch of the kernel.
+        let f = pseudo_frame(97, 40, 3);
+        let t = Template::from_frame(&f, 5, 3, 21, 13, [0.0; 2]).unwrap();
+        let n = 97 - 21 + 1;
+        let (mut a, mut b) = (vec![0.0f32; n], vec![0.0f32; n]);
+        for y in [0usize, 7, 27] {
+            numerator_row_generic(&mut a, &f, &t, 0, y);
+            numerator_row(&mut b, &f, &t, 0, y);
+            assert_eq!(a, b);
+        }
     }
 
     #[test]
