@@ -241,38 +241,75 @@ fn lost_when_the_probe_leaves_the_image_and_reacquired_after_a_jump() {
 }
 
 #[test]
-fn obstacles_on_a_rendered_scene_within_one_pixel() {
-    // Particles in the left half; the probe (pointing up-right from the centre) stays clear.
-    let particles =
-        Particle::random_set(5, 5, [8.0, 25.0], [-280.0, -200.0, -40.0, 200.0], 12.0).unwrap();
+fn obstacles_on_rendered_scenes_within_one_pixel() {
+    // Particles in the left part of the image; the probe (pointing up-right from the centre)
+    // stays clear of them. Noise of scan mode 5 (σ = 0.024), mode 1 (0.08) and worse (0.15).
+    for sigma in [0.024, 0.08, 0.15] {
+        for seed in 0..4u64 {
+            let particles =
+                Particle::random_set(seed, 5, [6.0, 25.0], [-270.0, -195.0, -45.0, 195.0], 10.0)
+                    .unwrap();
+            let scene = SceneConfig {
+                seed,
+                particles: particles.clone(),
+                ..SceneConfig::default()
+            };
+            let cfg = SemConfig {
+                noise_sigma: Some(sigma),
+                seed,
+                ..SemConfig::default()
+            };
+            let frame = Sem::new(cfg, scene)
+                .unwrap()
+                .render_static([0.0, 0.0], 0.0)
+                .unwrap();
+            let found = detect_obstacles(&frame, &DetectionConfig::default()).unwrap();
+            assert_eq!(
+                found.len(),
+                particles.len(),
+                "σ {sigma} seed {seed}: {found:?}"
+            );
+            let dist =
+                |c: [f64; 2], p: &Particle| (c[0] - p.center_um[0]).hypot(c[1] - p.center_um[1]);
+            for p in &particles {
+                let o = found
+                    .iter()
+                    .min_by(|a, b| dist(a.disc.center_um, p).total_cmp(&dist(b.disc.center_um, p)))
+                    .unwrap();
+                // 1 px = 1 µm here; the acceptance tolerance of the issue.
+                let ok = (o.disc.center_um[0] - p.center_um[0]).abs() < 1.0
+                    && (o.disc.center_um[1] - p.center_um[1]).abs() < 1.0
+                    && (o.disc.radius_um - p.radius_um).abs() < 1.0;
+                assert!(ok, "σ {sigma} seed {seed}: {o:?} vs {p:?}");
+            }
+        }
+    }
+}
+
+#[test]
+fn obstacle_margin_and_exclusion() {
+    let particles = vec![
+        Particle::new([-150.0, 0.0], 15.0),
+        Particle::new([-150.0, 120.0], 10.0),
+    ];
     let scene = SceneConfig {
-        particles: particles.clone(),
+        particles,
         ..SceneConfig::default()
     };
-    let mut sem = Sem::new(SemConfig::default(), scene).unwrap();
-    let frame = sem.render_static([0.0, 0.0], 0.0).unwrap();
-    let found = detect_obstacles(&frame, &DetectionConfig::default()).unwrap();
-    assert_eq!(found.len(), particles.len(), "{found:?}");
-    let dist = |c: [f64; 2], p: &Particle| (c[0] - p.center_um[0]).hypot(c[1] - p.center_um[1]);
-    for p in &particles {
-        let o = found
-            .iter()
-            .min_by(|a, b| dist(a.disc.center_um, p).total_cmp(&dist(b.disc.center_um, p)))
-            .unwrap();
-        // 1 px = 1 µm here; the acceptance tolerance of the issue.
-        assert!(
-            (o.disc.center_um[0] - p.center_um[0]).abs() < 1.0,
-            "{o:?} vs {p:?}"
-        );
-        assert!(
-            (o.disc.center_um[1] - p.center_um[1]).abs() < 1.0,
-            "{o:?} vs {p:?}"
-        );
-        assert!(
-            (o.disc.radius_um - p.radius_um).abs() < 1.0,
-            "{o:?} vs {p:?}"
-        );
-    }
+    let frame = Sem::new(SemConfig::default(), scene)
+        .unwrap()
+        .render_static([0.0, 0.0], 0.0)
+        .unwrap();
+    let cfg = DetectionConfig {
+        margin_um: 5.0,
+        // Pixel rectangle around the second particle (centre at pixel (155, 350)).
+        exclude_px: vec![[130.0, 325.0, 180.0, 375.0]],
+        ..DetectionConfig::default()
+    };
+    let found = detect_obstacles(&frame, &cfg).unwrap();
+    assert_eq!(found.len(), 1, "{found:?}");
+    // Radius 15 µm + 5 µm margin, within the 1 px detection tolerance.
+    assert!((found[0].disc.radius_um - 20.0).abs() < 1.0, "{found:?}");
 }
 
 #[test]

@@ -632,6 +632,34 @@ mod tests {
         assert!(e.to_string().contains("40 x 2"), "{e}");
     }
 
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+        /// Scores are correlations: within [−1, 1] for any image and template, and 1 where the
+        /// template was cut (an exact copy).
+        #[test]
+        fn scores_are_bounded_and_one_at_the_source(
+            seed in 0u64..1_000_000,
+            tw in 1usize..12,
+            th in 1usize..9,
+            left in 0usize..20,
+            top in 0usize..15,
+        ) {
+            let f = pseudo_frame(32, 24, seed);
+            let t = match Template::from_frame(&f, left, top, tw, th, [0.0; 2]) {
+                Ok(t) => t,
+                Err(VisionError::FlatTemplate) => return Ok(()),
+                Err(e) => panic!("{e}"),
+            };
+            let mut map = ScoreMap::default();
+            PureRustMatcher::default()
+                .match_region(&f, &t, SearchRegion::full(&f, &t).unwrap(), &mut map)
+                .unwrap();
+            proptest::prop_assert!(map.scores.iter().all(|v| (-1.0..=1.0).contains(v)));
+            // f32 accumulation over at most 99 products.
+            proptest::prop_assert!((map.at(left, top) - 1.0).abs() < 1e-4);
+        }
+    }
+
     #[test]
     fn simd_and_generic_kernels_are_bit_identical() {
         // Odd template sizes exercise every remainder branch of the kernel.

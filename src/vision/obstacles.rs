@@ -63,7 +63,8 @@ pub struct DetectionConfig {
     /// Objects with an equivalent radius outside this range are ignored [px].
     pub min_radius_px: f64,
     pub max_radius_px: f64,
-    /// Minimum area / (π · extent²): rejects elongated shapes such as the probe's bright edges.
+    /// Minimum area / (π · (extent + 0.5 px)²): rejects elongated shapes such as the probe's
+    /// bright edges.
     pub min_fill: f64,
     /// Ignore components touching the image border (the probe beam always does).
     pub drop_border_touching: bool,
@@ -191,16 +192,18 @@ pub fn detect_obstacles(
             (a + (k % w) as f64, b + (k / w) as f64)
         });
         let c = [sx / n, sy / n];
+        // Farthest pixel centre: for a disc of radius r the pixel centres above the half-level
+        // threshold reach r (the edge lies at r), so this estimates r without a half-pixel term.
         let extent = members
             .iter()
             .map(|&k| ((k % w) as f64 - c[0]).hypot((k / w) as f64 - c[1]))
-            .fold(0.0, f64::max)
-            + 0.5;
+            .fold(0.0, f64::max);
         let r_eq = (n / std::f64::consts::PI).sqrt();
         if r_eq < cfg.min_radius_px || r_eq > cfg.max_radius_px {
             continue;
         }
-        if n / (std::f64::consts::PI * extent * extent) < cfg.min_fill {
+        let reach = extent + 0.5;
+        if n / (std::f64::consts::PI * reach * reach) < cfg.min_fill {
             continue;
         }
         let r_px = extent.max(r_eq) + cfg.margin_um / frame.scale_um_per_px();
