@@ -183,6 +183,27 @@ fn acquire_scans_line_by_line_and_ends_at_frame_end() {
 }
 
 #[test]
+fn sparse_stage_sampling_interpolates_the_trajectory() {
+    // Constant velocity: linear interpolation between sampled lines is exact.
+    let cfg = SemConfig {
+        stage_sample_lines: 50,
+        ..SemConfig::default()
+    };
+    let mut sem = Sem::new(cfg, SceneConfig::default()).unwrap();
+    let mut stage = ConstVelocityStage::new([1.0, 2.0], [3.0, -4.0]);
+    let f = sem.acquire(&mut stage).unwrap();
+    // Lines 0, 50, …, 450 and 459: 11 samples (10 advances) plus the advance to the frame end.
+    assert_eq!(stage.advances, 11);
+    assert!((stage.time_s() - 1.3).abs() < 1e-9);
+    let truth = f.line_truth_um().unwrap();
+    for y in [0usize, 17, 50, 333, 455, 459] {
+        let want = stage.at(f.line_time_s(y as f64));
+        // Interpolation rounding only.
+        assert!((truth[y][0] - want[0]).abs() < 1e-9 && (truth[y][1] - want[1]).abs() < 1e-9);
+    }
+}
+
+#[test]
 fn moving_probe_is_measured_at_its_line_time() {
     // 20 µm/s along x: 26 µm per frame, so the tip line's time matters.
     let mut sem = sem_with_sigma(0.05, 2);

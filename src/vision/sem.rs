@@ -95,6 +95,10 @@ pub struct SemConfig {
     pub beam_blur_px: f64,
     /// σ of the horizontal shift of each line [px].
     pub line_jitter_px: f64,
+    /// The stage is advanced and read every this many lines (and at the last line); positions
+    /// in between are interpolated linearly. 1 = every line (exact); larger values cut the number
+    /// of `Stage::advance` calls per frame for expensive physics stages.
+    pub stage_sample_lines: usize,
     /// Slow drift of the whole image [µm/s] (x, y), linear in time from the first frame.
     pub drift_um_s: [f64; 2],
     /// Added to the signal (full scale).
@@ -119,6 +123,7 @@ impl Default for SemConfig {
             poisson_noise: false,
             beam_blur_px: 0.6,
             line_jitter_px: 0.1,
+            stage_sample_lines: 1,
             drift_um_s: [0.0, 0.0],
             brightness: 0.0,
             contrast: 1.0,
@@ -161,6 +166,13 @@ impl SemConfig {
             "",
         )?;
         check_range("beam_blur_px", self.beam_blur_px, 0.0, 10.0, " px")?;
+        if self.stage_sample_lines == 0 || self.stage_sample_lines > self.height_px {
+            return Err(VisionError::OutOfRange {
+                field: "stage_sample_lines",
+                value: self.stage_sample_lines as f64,
+                allowed: format!("1 to height_px = {}", self.height_px),
+            });
+        }
         check_range("line_jitter_px", self.line_jitter_px, 0.0, 10.0, " px")?;
         check_range("drift_um_s[0]", self.drift_um_s[0], -100.0, 100.0, " µm/s")?;
         check_range("drift_um_s[1]", self.drift_um_s[1], -100.0, 100.0, " µm/s")?;
@@ -509,8 +521,10 @@ impl FrameSource for Sem {
             jitter: true,
             drift: true,
         };
-        let frame = self.render_with(t0, lp, fx, |_, t| {
-            let dt = t - stage.time_s();
+        let k = self.cfg.stage_sample_lines;
+        let h = self.cfg.height_px;
+        let mut sample = |y: usize| -> Result<[f64; 2], VisionError> {
+            let dt = t0 + y as f64 * lp - stage.time_s();
             if dt > 0.0 {
                 stage.advance(dt)?;
             }
@@ -518,7 +532,32 @@ impl FrameSource for Sem {
                 .true_position_um()
                 .ok_or(VisionError::NoTruePosition)?;
             Ok([p[0], p[1]])
-        })?;
+        };
+        let frame = if k == 1 {
+            self.render_with(t0, lp, fx, |y, _| sample(y))?
+        } else {
+            // Sample every k-th line (and the last one), interpolate linearly in between.
+            let mut lines: Vec<usize> = (0..h).step_by(k).collect();
+            if lines.last() != Some(&(h - 1)) {
+                lines.push(h - 1);
+            }
+            let mut samples = Vec::with_capacity(lines.len());
+            for &y in &lines {
+                samples.push((y, sample(y)?));
+            }
+            let mut seg = 0;
+            self.render_with(t0, lp, fx, |y, _| {
+                while seg + 1 < samples.len() && samples[seg + 1].0 < y {
+                    seg += 1;
+                }
+                let (ya, pa) = samples[seg];
+                let Some(&(yb, pb)) = samples.get(seg + 1) else {
+                    return Ok(pa);
+                };
+                let w = (y as f64 - ya as f64) / (yb - ya) as f64;
+                Ok([pa[0] + (pb[0] - pa[0]) * w, pa[1] + (pb[1] - pa[1]) * w])
+            })?
+        };
         let t_end = t0 + self.cfg.effective_frame_time_s();
         let dt = t_end - stage.time_s();
         if dt > 0.0 {
@@ -608,6 +647,7 @@ mod tests {
             ),
             ("beam_blur_px", Box::new(|c| c.beam_blur_px = 50.0)),
             ("line_jitter_px", Box::new(|c| c.line_jitter_px = -0.1)),
+            ("stage_sample_lines", Box::new(|c| c.stage_sample_lines = 0)),
             ("drift_um_s[0]", Box::new(|c| c.drift_um_s[0] = 1e3)),
             ("brightness", Box::new(|c| c.brightness = 3.0)),
             ("contrast", Box::new(|c| c.contrast = -1.0)),
