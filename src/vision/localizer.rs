@@ -27,9 +27,11 @@ pub enum Subpixel {
 pub struct LocalizerConfig {
     /// Half-size of the searched square of tip positions around the prediction [px].
     pub search_radius_px: f64,
-    /// Region score below which the whole frame is searched.
+    /// Region score below which the whole frame is searched; also the score a full-frame peak
+    /// away from the prediction needs to be accepted (`reacquired`).
     pub reacquire_below: f64,
-    /// Best score below which the measurement is `lost`.
+    /// Region score below which the measurement is `lost` (when the full frame offers no peak
+    /// scoring at least `reacquire_below` either).
     pub lost_below: f64,
     pub subpixel: Subpixel,
 }
@@ -39,7 +41,7 @@ impl Default for LocalizerConfig {
         LocalizerConfig {
             search_radius_px: 20.0,
             reacquire_below: 0.5,
-            lost_below: 0.4,
+            lost_below: 0.5,
             subpixel: Subpixel::Paraboloid3x3,
         }
     }
@@ -66,10 +68,11 @@ impl LocalizerConfig {
 pub enum LocalizationStatus {
     /// Found in the search region around the prediction.
     Tracked,
-    /// Found by a full-frame search (first frame, no prediction, or region score too low).
+    /// Found by a full-frame search with a score ≥ `reacquire_below` (first frame, no
+    /// prediction, or the region score was too low).
     Reacquired,
-    /// Best score below `lost_below`: the position is the best candidate but must not be used as
-    /// feedback.
+    /// No acceptable peak: the position is the best full-frame candidate, for diagnostics only;
+    /// it must not be used as feedback.
     Lost,
 }
 
@@ -198,35 +201,35 @@ impl Localizer {
         self.template.check_fits(frame)?;
         let full = SearchRegion::full(frame, &self.template)?;
         let centre = predicted_tip_px.or(self.last_tip_px);
-        let mut found: Option<(Peak, LocalizationStatus)> = None;
+        let accept = self.config.reacquire_below;
+        let weak = self.config.lost_below;
+        let mut region_peak: Option<Peak> = None;
         if let Some(c) = centre.filter(|c| c[0].is_finite() && c[1].is_finite()) {
-            let mut region =
+            let region =
                 SearchRegion::around_tip(frame, &self.template, c, self.config.search_radius_px)?;
-            let mut peak = self.search(frame, region)?;
-            // A peak on the region border (not the frame border) means the tip moved further
-            // than expected: search once more around that peak.
-            if peak.on_region_border(region, full) {
-                let a = self.template.anchor_px();
-                let tip = [peak.x as f64 + a[0], peak.y as f64 + a[1]];
-                region = SearchRegion::around_tip(
-                    frame,
-                    &self.template,
-                    tip,
-                    self.config.search_radius_px,
-                )?;
-                peak = self.search(frame, region)?;
-            }
-            if (peak.score as f64) >= self.config.reacquire_below {
-                found = Some((peak, LocalizationStatus::Tracked));
+            let peak = self.search(frame, region)?;
+            // A peak on the region border (not the frame border) is not a track: the tip moved
+            // further than predicted or the match slid onto something else; the full-frame
+            // search below decides.
+            if !peak.on_region_border(region, full) {
+                region_peak = Some(peak);
             }
         }
-        let (peak, mut status) = match found {
-            Some(p) => p,
-            None => (self.search(frame, full)?, LocalizationStatus::Reacquired),
+        // Near the prediction a moderate score is trusted (≥ lost_below); a jump elsewhere in the
+        // frame needs a good one (≥ reacquire_below). Anything else is `lost`.
+        let (peak, status) = match region_peak {
+            Some(p) if p.score as f64 >= accept => (p, LocalizationStatus::Tracked),
+            _ => {
+                let f = self.search(frame, full)?;
+                let same =
+                    region_peak.is_some_and(|p| p.x.abs_diff(f.x) <= 1 && p.y.abs_diff(f.y) <= 1);
+                match region_peak {
+                    _ if f.score as f64 >= accept && !same => (f, LocalizationStatus::Reacquired),
+                    Some(p) if p.score as f64 >= weak => (p, LocalizationStatus::Tracked),
+                    _ => (f, LocalizationStatus::Lost),
+                }
+            }
         };
-        if (peak.score as f64) < self.config.lost_below {
-            status = LocalizationStatus::Lost;
-        }
         let a = self.template.anchor_px();
         let tip = [
             peak.x as f64 + peak.dx + a[0],

@@ -24,14 +24,24 @@ use std::path::Path;
 
 /// A template with its anchor: the tip point's position inside the template, in template pixel
 /// coordinates (pixel (0, 0) centre = (0, 0)).
+///
+/// Optionally masked: only mask pixels take part in the correlation (OpenCV's `matchTemplate`
+/// with a binary mask: T' and I' are taken over the mask, with mask means). A mask on the probe
+/// and a thin band around it keeps nearby objects out of the score.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Template {
     width: usize,
     height: usize,
     pixels: Vec<f32>,
+    /// T − mean over the mask inside the mask, 0 outside.
     zero_mean: Vec<f32>,
     norm: f64,
     anchor_px: [f64; 2],
+    mask: Option<Vec<bool>>,
+    /// Mask runs (row, first column, end column) — used for the window sums.
+    runs: Vec<(usize, usize, usize)>,
+    /// Pixels taking part (mask count, or width · height).
+    count: usize,
 }
 
 impl Template {
@@ -63,9 +73,59 @@ impl Template {
                 reason: format!("{anchor_px:?} is not finite"),
             });
         }
-        let n = pixels.len() as f64;
-        let mean = pixels.iter().map(|&v| v as f64).sum::<f64>() / n;
-        let zero_mean: Vec<f32> = pixels.iter().map(|&v| (v as f64 - mean) as f32).collect();
+        Template::build(width, height, pixels, anchor_px, None)
+    }
+
+    /// The same template restricted to `mask` (row-major, `true` = used). Errors: wrong size,
+    /// empty mask, constant inside the mask.
+    pub fn with_mask(self, mask: Vec<bool>) -> Result<Template, VisionError> {
+        if mask.len() != self.width * self.height {
+            return Err(VisionError::InvalidSetting {
+                field: "template mask".into(),
+                reason: format!(
+                    "{} values for a {} x {} template",
+                    mask.len(),
+                    self.width,
+                    self.height
+                ),
+            });
+        }
+        Template::build(
+            self.width,
+            self.height,
+            self.pixels,
+            self.anchor_px,
+            Some(mask),
+        )
+    }
+
+    fn build(
+        width: usize,
+        height: usize,
+        pixels: Vec<f32>,
+        anchor_px: [f64; 2],
+        mask: Option<Vec<bool>>,
+    ) -> Result<Template, VisionError> {
+        let used = |k: usize| mask.as_ref().is_none_or(|m| m[k]);
+        let count = (0..pixels.len()).filter(|&k| used(k)).count();
+        if count == 0 {
+            return Err(VisionError::EmptyTemplate);
+        }
+        let n = count as f64;
+        let mean = (0..pixels.len())
+            .filter(|&k| used(k))
+            .map(|k| pixels[k] as f64)
+            .sum::<f64>()
+            / n;
+        let zero_mean: Vec<f32> = (0..pixels.len())
+            .map(|k| {
+                if used(k) {
+                    (pixels[k] as f64 - mean) as f32
+                } else {
+                    0.0
+                }
+            })
+            .collect();
         let norm = zero_mean
             .iter()
             .map(|&v| v as f64 * v as f64)
@@ -75,6 +135,23 @@ impl Template {
         if norm <= 1e-6 * n.sqrt() {
             return Err(VisionError::FlatTemplate);
         }
+        let mut runs = Vec::new();
+        if mask.is_some() {
+            for r in 0..height {
+                let mut c = 0;
+                while c < width {
+                    if used(r * width + c) {
+                        let start = c;
+                        while c < width && used(r * width + c) {
+                            c += 1;
+                        }
+                        runs.push((r, start, c));
+                    } else {
+                        c += 1;
+                    }
+                }
+            }
+        }
         Ok(Template {
             width,
             height,
@@ -82,7 +159,19 @@ impl Template {
             zero_mean,
             norm,
             anchor_px,
+            mask,
+            runs,
+            count,
         })
+    }
+
+    /// The mask, when the template is masked.
+    pub fn mask(&self) -> Option<&[bool]> {
+        self.mask.as_deref()
+    }
+    /// Pixels taking part in the correlation.
+    pub fn used_pixels(&self) -> usize {
+        self.count
     }
 
     /// Cuts the window `[left, left + width) × [top, top + height)` out of `frame`; the anchor is
@@ -515,12 +604,24 @@ impl TemplateMatcher for PureRustMatcher {
             ow + tw - 1,
             region.height() + th - 1,
         );
-        let n = (tw * th) as f64;
+        let n = template.used_pixels() as f64;
         let tn = template.norm();
+        let masked = template.mask().is_some();
         let do_row = |j: usize, row: &mut [f32]| {
             numerator_row(row, frame, template, region.x0, region.y0 + j);
             for (i, v) in row.iter_mut().enumerate() {
-                let (s1, s2) = sums.rect(i, j, tw, th);
+                let (s1, s2) = if masked {
+                    // Window sums over the mask: one summed-area lookup per mask run.
+                    template
+                        .runs
+                        .iter()
+                        .fold((0.0, 0.0), |(a, b), &(r, c0, c1)| {
+                            let (p, q) = sums.rect(i + c0, j + r, c1 - c0, 1);
+                            (a + p, b + q)
+                        })
+                } else {
+                    sums.rect(i, j, tw, th)
+                };
                 *v = normalize(*v as f64, s1, s2, n, tn);
             }
         };
@@ -542,23 +643,28 @@ impl TemplateMatcher for PureRustMatcher {
 mod tests {
     use super::*;
 
-    /// Direct evaluation of the TM_CCOEFF_NORMED definition in f64 (reference).
+    /// Direct evaluation of the TM_CCOEFF_NORMED definition in f64 (reference), over the mask
+    /// when there is one.
     fn reference_score(frame: &Frame, t: &Template, x: usize, y: usize) -> f64 {
-        let n = (t.width() * t.height()) as f64;
+        let used = |k: usize| t.mask().is_none_or(|m| m[k]);
         let mut win = Vec::new();
+        let mut tpl = Vec::new();
         for ty in 0..t.height() {
             for tx in 0..t.width() {
-                win.push(frame.pixel(x + tx, y + ty) as f64);
+                if used(ty * t.width() + tx) {
+                    win.push(frame.pixel(x + tx, y + ty) as f64);
+                    tpl.push(t.pixels()[ty * t.width() + tx] as f64);
+                }
             }
         }
+        let n = win.len() as f64;
         let mi = win.iter().sum::<f64>() / n;
-        let mt = t.pixels().iter().map(|&v| v as f64).sum::<f64>() / n;
+        let mt = tpl.iter().sum::<f64>() / n;
         let (mut num, mut si, mut st) = (0.0, 0.0, 0.0);
-        for (k, &iv) in win.iter().enumerate() {
-            let tv = t.pixels()[k] as f64 - mt;
-            num += tv * (iv - mi);
+        for (iv, tv) in win.iter().zip(&tpl) {
+            num += (tv - mt) * (iv - mi);
             si += (iv - mi).powi(2);
-            st += tv * tv;
+            st += (tv - mt).powi(2);
         }
         num / (si * st).sqrt()
     }
@@ -602,6 +708,37 @@ mod tests {
         .match_region(&f, &t, region, &mut par)
         .unwrap();
         assert_eq!(map, par);
+    }
+
+    #[test]
+    fn masked_scores_match_the_masked_definition() {
+        let f = pseudo_frame(50, 40, 4);
+        let t = Template::from_frame(&f, 10, 12, 11, 9, [0.0; 2]).unwrap();
+        // A disc-shaped mask with a hole: several runs per row.
+        let mask: Vec<bool> = (0..99)
+            .map(|k| {
+                let (x, y) = ((k % 11) as f64 - 5.0, (k / 11) as f64 - 4.0);
+                let r = x.hypot(y);
+                r <= 4.5 && r >= 1.2
+            })
+            .collect();
+        let t = t.with_mask(mask).unwrap();
+        assert!(t.used_pixels() < 99);
+        let mut map = ScoreMap::default();
+        PureRustMatcher::default()
+            .match_region(&f, &t, SearchRegion::full(&f, &t).unwrap(), &mut map)
+            .unwrap();
+        // Tolerance: f32 accumulation of < 100 products of values ≤ 1.
+        for (i, j) in [(0, 0), (10, 12), (39, 31), (20, 5)] {
+            let r = reference_score(&f, &t, i, j);
+            assert!((map.at(i, j) as f64 - r).abs() < 1e-5, "({i},{j})");
+        }
+        assert_eq!(map.argmax().map(|(i, j, _)| (i, j)), Some((10, 12)));
+        let e = Template::from_frame(&f, 0, 0, 3, 3, [0.0; 2])
+            .unwrap()
+            .with_mask(vec![false; 9])
+            .unwrap_err();
+        assert!(matches!(e, VisionError::EmptyTemplate), "{e}");
     }
 
     #[test]

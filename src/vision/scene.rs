@@ -405,6 +405,16 @@ impl ProbeShape {
         (lo <= hi).then_some((lo, hi))
     }
 
+    /// Signed distance to the silhouette [µm] (negative inside; the largest half-plane distance,
+    /// exact inside and along the edges).
+    pub(crate) fn signed_distance(&self, p: [f64; 2]) -> f64 {
+        self.normals
+            .iter()
+            .zip(&self.offsets)
+            .map(|(n, &c)| n[0] * p[0] + n[1] * p[1] - c)
+            .fold(f64::NEG_INFINITY, f64::max)
+    }
+
     /// Coverage (0..1, blurred by a Gaussian of σ = `blur_um`) and grey level of the probe at
     /// point `p` relative to the tip.
     #[inline]

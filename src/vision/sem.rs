@@ -28,6 +28,10 @@ pub const MODE1_NOISE_SIGMA: f64 = 0.08;
 /// Margin of the pre-rendered world tile around the view [px]: drift and jitter up to this are
 /// served without re-rendering the tile.
 const TILE_MARGIN_PX: usize = 24;
+/// Suggested band around the probe silhouette for a masked template
+/// ([`Sem::probe_template_with_band`]) [px]: covers the blurred edge (≈ 3 σ of the default beam
+/// blur) plus one pixel of background.
+pub const PROBE_MASK_BAND_PX: f64 = 3.0;
 /// Smallest blur σ used for the probe edge [px] (a sharper edge would alias when point-sampled).
 const MIN_EDGE_BLUR_PX: f64 = 0.05;
 
@@ -465,18 +469,36 @@ impl Sem {
     }
 
     /// A probe template of `width_px × height_px` cut from a clean render with the stage at
-    /// (0, 0): the window is centred a third of its size from the tip along the beam, so it holds
-    /// the apex, both tip edges and the start of the beam; its anchor is the tip point.
-    ///
-    /// The probe is rendered on a uniform substrate (the texture mean, no particles), so the
-    /// template holds no background texture: a textured background would pull the match towards
-    /// the place the template was cut from, and would match the bare substrate once the probe has
-    /// left (the static probe error stays the same; the `lost` detection becomes reliable).
+    /// (0, 0), unmasked; see [`Sem::probe_template_with_band`].
     pub fn probe_template(
         &mut self,
         width_px: usize,
         height_px: usize,
     ) -> Result<Template, VisionError> {
+        self.probe_template_with_band(width_px, height_px, None)
+    }
+
+    /// A probe template cut from a clean render with the stage at (0, 0): the window is centred
+    /// a third of its size from the tip along the beam, so it holds the apex, both tip edges and
+    /// the start of the beam; its anchor is the tip point.
+    ///
+    /// The probe is rendered on a uniform substrate (the texture mean, no particles), so the
+    /// template holds no background texture: a textured background would pull the match towards
+    /// the place the template was cut from, and would match the bare substrate once the probe has
+    /// left. With `mask_band_px = Some(b)` only the probe and a band of b px around its silhouette
+    /// take part in the correlation, so objects next to the probe (an obstacle being bypassed)
+    /// disturb the score much less; the price is a bias growing with the noise (≈ 2.4·σ px with
+    /// b = 3, see docs/vision.md). `None` gives an unmasked template (the default of
+    /// [`Sem::probe_template`]).
+    pub fn probe_template_with_band(
+        &mut self,
+        width_px: usize,
+        height_px: usize,
+        mask_band_px: Option<f64>,
+    ) -> Result<Template, VisionError> {
+        if let Some(b) = mask_band_px {
+            check_range("mask_band_px", b, 0.0, 1.0e3, " px")?;
+        }
         let mut plain_scene = self.scene.clone();
         plain_scene.substrate.amplitude = 0.0;
         plain_scene.particles.clear();
@@ -493,14 +515,22 @@ impl Sem {
                 reason: format!("at ({left}, {top}) starts outside the image"),
             });
         }
-        Template::from_frame(
-            &frame,
-            left as usize,
-            top as usize,
-            width_px,
-            height_px,
-            tip,
-        )
+        let (left, top) = (left as usize, top as usize);
+        let template = Template::from_frame(&frame, left, top, width_px, height_px, tip)?;
+        let Some(band_px) = mask_band_px else {
+            return Ok(template);
+        };
+        // Pixel (c, r) shows the world point origin + (c, r)·scale; the tip is at world (0, 0).
+        let s = self.cfg.scale_um_per_px;
+        let o = self.cfg.origin_um();
+        let mut mask = Vec::with_capacity(width_px * height_px);
+        for r in top..top + height_px {
+            for c in left..left + width_px {
+                let p = [o[0] + c as f64 * s, o[1] + r as f64 * s];
+                mask.push(self.probe.signed_distance(p) <= band_px * s);
+            }
+        }
+        template.with_mask(mask)
     }
 
     /// Time between lines [s] = frame time / height.
