@@ -83,18 +83,42 @@ fn sem_with_sigma(sigma: f64, seed: u64) -> Sem {
     Sem::new(cfg, SceneConfig::default()).unwrap()
 }
 
+/// Which template a static series uses.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Tpl {
+    /// `probe_template` (clean render, unmasked).
+    Clean,
+    /// The same window cut from a noisy frame.
+    Noisy,
+    /// Clean render masked to the probe + 3 px.
+    Masked,
+}
+
+impl Tpl {
+    fn label(self) -> &'static str {
+        match self {
+            Tpl::Clean => "clean render",
+            Tpl::Noisy => "noisy frame",
+            Tpl::Masked => "clean, masked 3 px",
+        }
+    }
+}
+
 /// Localization errors [px] over `frames` static frames with the probe at random sub-pixel
 /// positions within ±3 µm of the origin: (dx, dy) per valid frame and the lost count.
 fn static_errors(
     sigma: f64,
     frames: usize,
     seed: u64,
-    noisy_template: bool,
+    kind: Tpl,
     subpixel: Subpixel,
 ) -> (Vec<[f64; 2]>, usize, f64) {
     let mut sem = sem_with_sigma(sigma, seed);
     let clean = sem.probe_template(TEMPLATE_PX, TEMPLATE_PX).unwrap();
-    let template = if noisy_template {
+    let template = if kind == Tpl::Masked {
+        sem.probe_template_with_band(TEMPLATE_PX, TEMPLATE_PX, Some(3.0))
+            .unwrap()
+    } else if kind == Tpl::Noisy {
         // Same window as the clean template, cut from a noisy frame.
         let f = sem.render_static([0.0, 0.0], 0.0).unwrap();
         let a = clean.anchor_px();
@@ -154,7 +178,7 @@ fn stats(e: &[[f64; 2]]) -> [f64; 5] {
 
 #[test]
 fn static_probe_rms_error_within_limit_at_sigma_005() {
-    let (errs, lost, _) = static_errors(0.05, 200, 11, false, Subpixel::Paraboloid3x3);
+    let (errs, lost, _) = static_errors(0.05, 200, 11, Tpl::Clean, Subpixel::Paraboloid3x3);
     assert_eq!(lost, 0);
     let r = rms(&errs);
     assert!(r <= STATIC_RMS_LIMIT_PX, "RMS error {r:.4} px");
@@ -589,6 +613,73 @@ fn dropped_frames_are_reported_lost_not_jumped() {
     assert!(lost > 0 && valid > 0, "lost {lost}, valid {valid}");
 }
 
+/// One localization series next to a particle of radius `r_um` whose centre is 20 µm from the
+/// tip (the paper's r_s = 20 px), at `angle_deg` around the tip: (worst error of valid frames
+/// [µm], lost count, statuses as letters).
+fn near_particle(
+    r_um: f64,
+    angle_deg: f64,
+    band: Option<f64>,
+    frames: usize,
+) -> (f64, usize, String) {
+    let a = angle_deg.to_radians();
+    let scene = SceneConfig {
+        particles: vec![Particle::new([20.0 * a.cos(), 20.0 * a.sin()], r_um)],
+        ..SceneConfig::default()
+    };
+    let cfg = SemConfig {
+        noise_sigma: Some(0.08),
+        ..SemConfig::default()
+    };
+    let mut sem = Sem::new(cfg, scene).unwrap();
+    let t = sem
+        .probe_template_with_band(TEMPLATE_PX, TEMPLATE_PX, band)
+        .unwrap();
+    let mut loc = Localizer::new(t, LocalizerConfig::default()).unwrap();
+    let p = [0.3, -0.2];
+    let (mut worst, mut lost, mut st) = (0.0f64, 0, String::new());
+    for k in 0..frames {
+        let f = sem.render_static(p, 1.3 * k as f64).unwrap();
+        // Prediction: where the tip is drawn with the stage at the origin (0.36 px off).
+        let m = loc.localize(&f, Some(sem.tip_px([0.0, 0.0]))).unwrap();
+        st.push_str(&m.status.as_str()[..1]);
+        if m.status.is_valid() {
+            worst = worst.max((m.x_um - p[0]).hypot(m.y_um - p[1]));
+        } else {
+            lost += 1;
+        }
+    }
+    (worst, lost, st)
+}
+
+#[test]
+fn masked_template_tracks_next_to_an_obstacle() {
+    // A particle of radius 12 µm, 20 µm from the tip, all around: the masked template keeps
+    // tracking (1.5 µm bounds the measured worst case of 1.36 µm, bias included).
+    for angle in (0..360).step_by(30) {
+        let (worst, lost, st) = near_particle(12.0, angle as f64, Some(3.0), 3);
+        assert_eq!(lost, 0, "angle {angle}: {st}");
+        assert!(worst < 1.5, "angle {angle}: worst {worst:.2} µm");
+    }
+}
+
+/// Near-obstacle table of docs/vision.md:
+/// `cargo test --release --test vision -- --ignored --nocapture near_obstacle_report`
+#[test]
+#[ignore]
+fn near_obstacle_report() {
+    println!("| template | particle radius [µm] | angle [deg] | worst valid error [µm] | lost / 10 | statuses |");
+    println!("|---|---|---|---|---|---|");
+    for (name, band) in [("unmasked", None), ("masked 3 px", Some(3.0))] {
+        for r in [8.0, 12.0, 18.0] {
+            for angle in (0..360).step_by(30) {
+                let (worst, lost, st) = near_particle(r, angle as f64, band, 10);
+                println!("| {name} | {r} | {angle} | {worst:.2} | {lost} | {st} |");
+            }
+        }
+    }
+}
+
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(24))]
     /// Noise-free frames: sub-pixel localization of the clean template is within 0.1 px anywhere
@@ -617,25 +708,26 @@ fn accuracy_report() {
     println!();
     println!("| σ | sub-pixel | template | lost | min score | RMS x [px] | RMS y [px] | RMS [px] | bias x | bias y | max [px] |");
     println!("|---|---|---|---|---|---|---|---|---|---|---|");
-    let rows: Vec<(f64, Subpixel, bool)> = [0.02, 0.05, 0.1, 0.2]
+    let rows: Vec<(f64, Subpixel, Tpl)> = [0.02, 0.05, 0.1, 0.2]
         .iter()
         .flat_map(|&s| {
             [
-                (s, Subpixel::Paraboloid3x3, false),
-                (s, Subpixel::Paraboloid3x3, true),
+                (s, Subpixel::Paraboloid3x3, Tpl::Clean),
+                (s, Subpixel::Paraboloid3x3, Tpl::Noisy),
+                (s, Subpixel::Paraboloid3x3, Tpl::Masked),
             ]
         })
         .chain([
-            (0.05, Subpixel::Parabola1d, false),
-            (0.05, Subpixel::None, false),
+            (0.05, Subpixel::Parabola1d, Tpl::Clean),
+            (0.05, Subpixel::None, Tpl::Clean),
         ])
         .collect();
-    for (sigma, sub, noisy) in rows {
-        let (e, lost, min_score) = static_errors(sigma, 200, 11, noisy, sub);
+    for (sigma, sub, kind) in rows {
+        let (e, lost, min_score) = static_errors(sigma, 200, 11, kind, sub);
         let s = stats(&e);
         println!(
             "| {sigma} | {sub:?} | {} | {lost} | {min_score:.2} | {:.3} | {:.3} | {:.3} | {:+.3} | {:+.3} | {:.3} |",
-            if noisy { "noisy frame" } else { "clean render" },
+            kind.label(),
             s[0],
             s[1],
             rms(&e),
