@@ -28,9 +28,9 @@ pub const MODE1_NOISE_SIGMA: f64 = 0.08;
 /// Margin of the pre-rendered world tile around the view [px]: drift and jitter up to this are
 /// served without re-rendering the tile.
 const TILE_MARGIN_PX: usize = 24;
-/// Suggested band around the probe silhouette for a masked template
+/// Suggested half-width of the edge band of a masked template
 /// ([`Sem::probe_template_with_band`]) [px]: covers the blurred edge (≈ 3 σ of the default beam
-/// blur) plus one pixel of background.
+/// blur) plus about one pixel on each side (measured trade-off in docs/vision.md).
 pub const PROBE_MASK_BAND_PX: f64 = 3.0;
 /// Smallest blur σ used for the probe edge [px] (a sharper edge would alias when point-sampled).
 const MIN_EDGE_BLUR_PX: f64 = 0.05;
@@ -485,11 +485,15 @@ impl Sem {
     /// The probe is rendered on a uniform substrate (the texture mean, no particles), so the
     /// template holds no background texture: a textured background would pull the match towards
     /// the place the template was cut from, and would match the bare substrate once the probe has
-    /// left. With `mask_band_px = Some(b)` only the probe and a band of b px around its silhouette
-    /// take part in the correlation, so objects next to the probe (an obstacle being bypassed)
-    /// disturb the score much less; the price is a bias growing with the noise (≈ 2.4·σ px with
-    /// b = 3, see docs/vision.md). `None` gives an unmasked template (the default of
-    /// [`Sem::probe_template`]).
+    /// left.
+    ///
+    /// With `mask_band_px = Some(b)` only pixels within b px of the silhouette outline (inside
+    /// and outside) take part in the correlation: the edges carry the position, and objects a
+    /// few pixels away from the probe (an obstacle being bypassed) no longer enter the score. The
+    /// band is centred on the outline so that it is half bright, half dark; a mask covering the
+    /// whole probe interior biased the match in proportion to the noise. `None` gives an
+    /// unmasked template (the default of [`Sem::probe_template`]). Measured trade-offs are in
+    /// docs/vision.md.
     pub fn probe_template_with_band(
         &mut self,
         width_px: usize,
@@ -521,13 +525,14 @@ impl Sem {
             return Ok(template);
         };
         // Pixel (c, r) shows the world point origin + (c, r)·scale; the tip is at world (0, 0).
+        // Keep the band |distance to the outline| ≤ b.
         let s = self.cfg.scale_um_per_px;
         let o = self.cfg.origin_um();
         let mut mask = Vec::with_capacity(width_px * height_px);
         for r in top..top + height_px {
             for c in left..left + width_px {
                 let p = [o[0] + c as f64 * s, o[1] + r as f64 * s];
-                mask.push(self.probe.signed_distance(p) <= band_px * s);
+                mask.push(self.probe.signed_distance(p).abs() <= band_px * s);
             }
         }
         template.with_mask(mask)
