@@ -85,6 +85,17 @@ fn benches(c: &mut Criterion) {
             )
         })
     });
+    let masked = sem.probe_template_with_band(40, 40, Some(3.0)).unwrap();
+    let mut loc_masked = Localizer::new(masked, LocalizerConfig::default()).unwrap();
+    c.bench_function("localize_region_r20_t40_masked", |b| {
+        b.iter(|| {
+            black_box(
+                loc_masked
+                    .localize(&frame, Some([tip[0] + 3.0, tip[1] - 2.0]))
+                    .unwrap(),
+            )
+        })
+    });
     c.bench_function("localize_full_frame_t40", |b| {
         b.iter(|| {
             loc.reset();
