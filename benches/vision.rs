@@ -85,12 +85,12 @@ fn benches(c: &mut Criterion) {
             )
         })
     });
-    let masked = sem.probe_template_with_band(40, 40, Some(3.0)).unwrap();
-    let mut loc_masked = Localizer::new(masked, LocalizerConfig::default()).unwrap();
-    c.bench_function("localize_region_r20_t40_masked", |b| {
+    let unmasked = sem.probe_template_with_band(40, 40, None).unwrap();
+    let mut loc_unmasked = Localizer::new(unmasked, LocalizerConfig::default()).unwrap();
+    c.bench_function("localize_region_r20_t40_unmasked", |b| {
         b.iter(|| {
             black_box(
-                loc_masked
+                loc_unmasked
                     .localize(&frame, Some([tip[0] + 3.0, tip[1] - 2.0]))
                     .unwrap(),
             )

@@ -7,8 +7,8 @@ use nanompc::plant::{Drive, PlantError, Stage};
 use nanompc::vision::localizer::Subpixel;
 use nanompc::vision::{
     detect_obstacles, BitDepth, DetectionConfig, FrameRecorder, FrameSource, LocalizationStatus,
-    Localizer, LocalizerConfig, Particle, ReplayConfig, ReplayFolder, SceneConfig, Sem, SemConfig,
-    Template, VisionError,
+    Localizer, LocalizerConfig, MaskBand, Particle, ReplayConfig, ReplayFolder, SceneConfig, Sem,
+    SemConfig, Template, VisionError,
 };
 use proptest::prelude::*;
 use rand::{RngExt, SeedableRng};
@@ -86,20 +86,20 @@ fn sem_with_sigma(sigma: f64, seed: u64) -> Sem {
 /// Which template a static series uses.
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Tpl {
-    /// `probe_template` (clean render, unmasked).
+    /// `probe_template` (clean render, masked to the default band).
     Clean,
-    /// The same window cut from a noisy frame.
+    /// The same window cut from a noisy frame (unmasked, as a clicked template would be).
     Noisy,
-    /// Clean render masked to the probe + 3 px.
-    Masked,
+    /// Clean render, unmasked.
+    Unmasked,
 }
 
 impl Tpl {
     fn label(self) -> &'static str {
         match self {
-            Tpl::Clean => "clean render",
+            Tpl::Clean => "clean render, masked",
             Tpl::Noisy => "noisy frame",
-            Tpl::Masked => "clean, masked 3 px",
+            Tpl::Unmasked => "clean render, unmasked",
         }
     }
 }
@@ -115,8 +115,8 @@ fn static_errors(
 ) -> (Vec<[f64; 2]>, usize, f64) {
     let mut sem = sem_with_sigma(sigma, seed);
     let clean = sem.probe_template(TEMPLATE_PX, TEMPLATE_PX).unwrap();
-    let template = if kind == Tpl::Masked {
-        sem.probe_template_with_band(TEMPLATE_PX, TEMPLATE_PX, Some(3.0))
+    let template = if kind == Tpl::Unmasked {
+        sem.probe_template_with_band(TEMPLATE_PX, TEMPLATE_PX, None)
             .unwrap()
     } else if kind == Tpl::Noisy {
         // Same window as the clean template, cut from a noisy frame.
@@ -539,12 +539,14 @@ fn other_scale_and_size_give_stage_coordinates() {
         .localize(&sem.render_static([21.3, -14.6], 0.0).unwrap(), None)
         .unwrap();
     assert!(m.status.is_valid());
-    // 0.1 px = 0.2 µm at this scale.
+    // The test is about the px ↔ µm mapping; 0.25 px (0.5 µm here) is ≈ 3 × the single-frame
+    // RMS error, while a wrong scale or offset would be off by ≥ 10 µm.
     assert!(
-        (m.x_um - 21.3).abs() < 0.2 && (m.y_um + 14.6).abs() < 0.2,
+        (m.x_um - 21.3).abs() < 0.5 && (m.y_um + 14.6).abs() < 0.5,
         "{m:?}"
     );
-    assert!((m.x_px - (160.0 + 21.3 / 2.0)).abs() < 0.1);
+    assert!((m.x_px - (160.0 + 21.3 / 2.0)).abs() < 0.25);
+    assert!((m.y_px - (120.0 - 14.6 / 2.0)).abs() < 0.25);
 }
 
 /// A stage without position truth (like hardware).
@@ -619,7 +621,7 @@ fn dropped_frames_are_reported_lost_not_jumped() {
 fn near_particle(
     r_um: f64,
     angle_deg: f64,
-    band: Option<f64>,
+    band: Option<MaskBand>,
     frames: usize,
 ) -> (f64, usize, String) {
     let a = angle_deg.to_radians();
@@ -654,12 +656,19 @@ fn near_particle(
 
 #[test]
 fn masked_template_tracks_next_to_an_obstacle() {
-    // A particle of radius 12 µm, 20 µm from the tip, all around: the masked template keeps
-    // tracking (1.5 µm bounds the measured worst case of 1.36 µm, bias included).
     for angle in (0..360).step_by(30) {
-        let (worst, lost, st) = near_particle(12.0, angle as f64, Some(3.0), 3);
-        assert_eq!(lost, 0, "angle {angle}: {st}");
-        assert!(worst < 1.5, "angle {angle}: worst {worst:.2} µm");
+        // Radius 12 µm, centre 20 µm from the tip (edge 8 µm away), all around: tracking goes
+        // on (1.5 µm bounds the measured worst case of 0.93 µm, bias included).
+        let (worst, lost, st) = near_particle(12.0, angle as f64, Some(MaskBand::default()), 3);
+        assert_eq!(lost, 0, "r 12, angle {angle}: {st}");
+        assert!(worst < 1.5, "r 12, angle {angle}: worst {worst:.2} µm");
+        // Radius 18 µm touches the probe outline: frames may be lost, but a valid one is never
+        // off by more than 2 µm (measured worst 1.36 µm).
+        let (worst, _, st) = near_particle(18.0, angle as f64, Some(MaskBand::default()), 3);
+        assert!(
+            worst < 2.0,
+            "r 18, angle {angle}: worst {worst:.2} µm ({st})"
+        );
     }
 }
 
@@ -670,7 +679,10 @@ fn masked_template_tracks_next_to_an_obstacle() {
 fn near_obstacle_report() {
     println!("| template | particle radius [µm] | angle [deg] | worst valid error [µm] | lost / 10 | statuses |");
     println!("|---|---|---|---|---|---|");
-    for (name, band) in [("unmasked", None), ("masked 3 px", Some(3.0))] {
+    for (name, band) in [
+        ("unmasked", None),
+        ("masked (default)", Some(MaskBand::default())),
+    ] {
         for r in [8.0, 12.0, 18.0] {
             for angle in (0..360).step_by(30) {
                 let (worst, lost, st) = near_particle(r, angle as f64, band, 10);
@@ -714,7 +726,7 @@ fn accuracy_report() {
             [
                 (s, Subpixel::Paraboloid3x3, Tpl::Clean),
                 (s, Subpixel::Paraboloid3x3, Tpl::Noisy),
-                (s, Subpixel::Paraboloid3x3, Tpl::Masked),
+                (s, Subpixel::Paraboloid3x3, Tpl::Unmasked),
             ]
         })
         .chain([

@@ -35,7 +35,7 @@ pub use localizer::{
 pub use matcher::{PureRustMatcher, ScoreMap, SearchRegion, Template, TemplateMatcher};
 pub use obstacles::{detect_obstacles, CoveringDisc, DetectedObstacle, DetectionConfig};
 pub use scene::{Particle, ProbeConfig, SceneConfig, SubstrateConfig};
-pub use sem::{ScanMode, Sem, SemConfig};
+pub use sem::{MaskBand, ScanMode, Sem, SemConfig};
 pub use source::{FrameRecorder, FrameSource, ReplayConfig, ReplayFolder};
 
 use crate::plant::PlantError;

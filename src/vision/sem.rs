@@ -28,10 +28,24 @@ pub const MODE1_NOISE_SIGMA: f64 = 0.08;
 /// Margin of the pre-rendered world tile around the view [px]: drift and jitter up to this are
 /// served without re-rendering the tile.
 const TILE_MARGIN_PX: usize = 24;
-/// Suggested half-width of the edge band of a masked template
-/// ([`Sem::probe_template_with_band`]) [px]: covers the blurred edge (≈ 3 σ of the default beam
-/// blur) plus about one pixel on each side (measured trade-off in docs/vision.md).
-pub const PROBE_MASK_BAND_PX: f64 = 3.0;
+/// The band around the probe outline kept by a masked probe template [px]: pixels whose signed
+/// distance d to the outline satisfies −inside_px ≤ d ≤ outside_px.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct MaskBand {
+    pub inside_px: f64,
+    pub outside_px: f64,
+}
+
+impl Default for MaskBand {
+    /// 2 px inside, 3 px outside: covers the blurred edge (≈ 3 σ of the default beam blur) and
+    /// keeps the bias lowest among the bands measured (docs/vision.md).
+    fn default() -> Self {
+        MaskBand {
+            inside_px: 2.0,
+            outside_px: 3.0,
+        }
+    }
+}
 /// Smallest blur σ used for the probe edge [px] (a sharper edge would alias when point-sampled).
 const MIN_EDGE_BLUR_PX: f64 = 0.05;
 
@@ -469,13 +483,14 @@ impl Sem {
     }
 
     /// A probe template of `width_px × height_px` cut from a clean render with the stage at
-    /// (0, 0), unmasked; see [`Sem::probe_template_with_band`].
+    /// (0, 0), masked to the default [`MaskBand`] around the outline; see
+    /// [`Sem::probe_template_with_band`].
     pub fn probe_template(
         &mut self,
         width_px: usize,
         height_px: usize,
     ) -> Result<Template, VisionError> {
-        self.probe_template_with_band(width_px, height_px, None)
+        self.probe_template_with_band(width_px, height_px, Some(MaskBand::default()))
     }
 
     /// A probe template cut from a clean render with the stage at (0, 0): the window is centred
@@ -487,21 +502,22 @@ impl Sem {
     /// the place the template was cut from, and would match the bare substrate once the probe has
     /// left.
     ///
-    /// With `mask_band_px = Some(b)` only pixels within b px of the silhouette outline (inside
-    /// and outside) take part in the correlation: the edges carry the position, and objects a
-    /// few pixels away from the probe (an obstacle being bypassed) no longer enter the score. The
-    /// band is centred on the outline so that it is half bright, half dark; a mask covering the
-    /// whole probe interior biased the match in proportion to the noise. `None` gives an
-    /// unmasked template (the default of [`Sem::probe_template`]). Measured trade-offs are in
+    /// With `band = Some(b)` only pixels in the band `b` around the silhouette outline take
+    /// part in the correlation: the edges carry the position, and objects a few pixels away from
+    /// the probe (an obstacle being bypassed) no longer enter the score. A mask covering the
+    /// whole probe interior biased the match in proportion to the noise; a thin band, slightly
+    /// narrower inside than outside, did not. `None` gives an unmasked template, which next to a
+    /// bright particle can lock onto the particle with a high score. Measurements in
     /// docs/vision.md.
     pub fn probe_template_with_band(
         &mut self,
         width_px: usize,
         height_px: usize,
-        mask_band_px: Option<f64>,
+        band: Option<MaskBand>,
     ) -> Result<Template, VisionError> {
-        if let Some(b) = mask_band_px {
-            check_range("mask_band_px", b, 0.0, 1.0e3, " px")?;
+        if let Some(b) = band {
+            check_range("mask band inside_px", b.inside_px, 0.0, 1.0e3, " px")?;
+            check_range("mask band outside_px", b.outside_px, 0.0, 1.0e3, " px")?;
         }
         let mut plain_scene = self.scene.clone();
         plain_scene.substrate.amplitude = 0.0;
@@ -521,18 +537,19 @@ impl Sem {
         }
         let (left, top) = (left as usize, top as usize);
         let template = Template::from_frame(&frame, left, top, width_px, height_px, tip)?;
-        let Some(band_px) = mask_band_px else {
+        let Some(band) = band else {
             return Ok(template);
         };
         // Pixel (c, r) shows the world point origin + (c, r)·scale; the tip is at world (0, 0).
-        // Keep the band |distance to the outline| ≤ b.
+        // Keep the band −inside ≤ signed distance to the outline ≤ outside.
         let s = self.cfg.scale_um_per_px;
         let o = self.cfg.origin_um();
         let mut mask = Vec::with_capacity(width_px * height_px);
         for r in top..top + height_px {
             for c in left..left + width_px {
                 let p = [o[0] + c as f64 * s, o[1] + r as f64 * s];
-                mask.push(self.probe.signed_distance(p).abs() <= band_px * s);
+                let sd = self.probe.signed_distance(p);
+                mask.push(sd <= band.outside_px * s && sd >= -band.inside_px * s);
             }
         }
         template.with_mask(mask)
