@@ -8,3 +8,4 @@ pub mod plant;
 pub mod script;
 pub mod store;
 pub mod velocity_map;
+pub mod vision;
