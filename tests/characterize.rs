@@ -268,3 +268,61 @@ fn sweep_plans_that_cannot_fit_are_refused_with_the_reason() {
         stderr(&o)
     );
 }
+
+/// Held-out accuracy target of issue 5 with SEM measurement: RMS ≤ 5 % of the range.
+const SEM_RMS_FRACTION: f64 = 0.05;
+
+#[test]
+fn sem_measured_maps_are_accurate_at_held_out_points() {
+    let d = tempfile::tempdir().unwrap();
+    let script = d.path().join("sem.rhai");
+    fs::write(
+        &script,
+        "sweep(#{ axes: [\"y\"], frequencies_hz: [5, 12, 20], amplitudes_v: [35, 60, 90] }, \
+         #{ source: \"sem\" });\nlet m = fit_map(\"sweep\", #{ degree: [2, 1] });\nm.save();\n",
+    )
+    .unwrap();
+    let run_dir = run(&script, &d.path().join("runs"), &[]);
+    let sweep = parquet::read_file(&run_dir.join("sweep.parquet")).unwrap();
+    let source = sweep
+        .column("source")
+        .unwrap()
+        .str()
+        .unwrap()
+        .get(0)
+        .unwrap()
+        .to_string();
+    assert_eq!(source, "sem");
+    let maps = MapFile::load(run_dir.join("maps.json"))
+        .unwrap()
+        .map_set()
+        .unwrap();
+    let platform = PlatformParams::default_platform();
+    for dir in Direction::BOTH {
+        let (mut sq, mut n, mut lo, mut hi) = (0.0, 0.0, f64::MAX, f64::MIN);
+        for a in [45.0, 75.0] {
+            for f in [8.0, 16.0] {
+                let truth = calibrate::steady_velocity_um_s(
+                    &platform,
+                    Axis::Y,
+                    dir,
+                    a,
+                    f,
+                    20,
+                    Integrator::EventDriven,
+                )
+                .unwrap();
+                sq += (maps.velocity_um_s(Axis::Y, dir, a, f) - truth).powi(2);
+                n += 1.0;
+                lo = lo.min(truth);
+                hi = hi.max(truth);
+            }
+        }
+        let rms = (sq / n).sqrt();
+        assert!(
+            rms <= SEM_RMS_FRACTION * (hi - lo),
+            "y/{dir}: SEM held-out RMS {rms:.4} µm/s vs range {:.3} µm/s",
+            hi - lo
+        );
+    }
+}

@@ -36,11 +36,30 @@ pub enum ProbeSpec {
         noise_um: f64,
         loss_probability: f64,
     },
+    /// The simulated SEM and localizer (as in the paper): one position per frame.
+    Sem { scan_mode: u8 },
 }
 
 impl ProbeSpec {
     fn build(&self, seed: u64) -> Result<Box<dyn PositionProbe>, String> {
         match *self {
+            ProbeSpec::Sem { scan_mode } => {
+                let cfg = crate::vision::SemConfig {
+                    scan_mode,
+                    seed: derived_seed(seed, "sem"),
+                    // The stage moves < 0.1 µm in 4 lines (11 ms) at ≤ 25 µm/s: interpolating
+                    // between samples changes nothing visible and saves stage queries.
+                    stage_sample_lines: 4,
+                    ..Default::default()
+                };
+                let scene = crate::vision::SceneConfig {
+                    seed: derived_seed(seed, "scene"),
+                    ..Default::default()
+                };
+                Ok(Box::new(
+                    crate::feedback::SemProbe::new(cfg, scene).map_err(|e| e.to_string())?,
+                ))
+            }
             ProbeSpec::Truth {
                 rate_hz,
                 noise_um,
@@ -82,6 +101,7 @@ const SWEEP_OPTIONS: &[&str] = &[
     "rate_hz",
     "noise_um",
     "loss_probability",
+    "scan_mode",
     "stage",
     "table",
 ];
@@ -100,9 +120,12 @@ fn run_sweep_script(session: &SessionRef, plan: Map, opts: Map) -> RhaiResult<i6
             noise_um: o.num_or("noise_um", 0.0, 0.0, 1e3, "µm")?,
             loss_probability: o.num_or("loss_probability", 0.0, 0.0, 0.99, "")?,
         },
+        "sem" => ProbeSpec::Sem {
+            scan_mode: o.count_or("scan_mode", 1, 9)?.max(1) as u8,
+        },
         other => {
             return fail(format!(
-                "sweep(): option `source` = `{other}` is unknown (expected truth)"
+                "sweep(): option `source` = `{other}` is unknown (expected truth or sem)"
             ))
         }
     };

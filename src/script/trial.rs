@@ -51,11 +51,76 @@ pub enum SensorSpec {
         latency_s: f64,
         loss_probability: f64,
     },
+    /// The simulated SEM scanning the stage (obstacles drawn as particles) and the
+    /// template-matching localizer: one position per frame, timestamped at the tip's line.
+    Sem {
+        scan_mode: u8,
+        /// Pixel of the stage origin: chosen so that the path and obstacles sit in the middle
+        /// of the field of view.
+        tip_offset_px: [f64; 2],
+        sample_every_lines: usize,
+        dropout_probability: f64,
+    },
+}
+
+/// Tip offset [px] that centres the bounding box of the path and obstacles in a 610 × 460 µm
+/// field (1 µm/px).
+fn centred_tip_offset_px(path: &Path, obstacles: &[Obstacle]) -> [f64; 2] {
+    let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
+    let mut add = |p: [f64; 2], r: f64| {
+        for k in 0..2 {
+            lo[k] = lo[k].min(p[k] - r);
+            hi[k] = hi[k].max(p[k] + r);
+        }
+    };
+    for p in path.samples_um() {
+        add(*p, 0.0);
+    }
+    add([0.0, 0.0], 0.0);
+    for o in obstacles {
+        add(o.center_um(), o.r_s_um());
+    }
+    let defaults = crate::vision::SemConfig::default();
+    let size = [defaults.width_px as f64, defaults.height_px as f64];
+    [
+        size[0] / 2.0 - (lo[0] + hi[0]) / 2.0,
+        size[1] / 2.0 - (lo[1] + hi[1]) / 2.0,
+    ]
 }
 
 impl SensorSpec {
-    fn build(&self, seed: u64) -> Result<Box<dyn PositionSensor + Send>, MpcError> {
+    fn build(
+        &self,
+        seed: u64,
+        obstacles: &[Obstacle],
+    ) -> Result<Box<dyn PositionSensor + Send>, MpcError> {
         match *self {
+            SensorSpec::Sem {
+                scan_mode,
+                tip_offset_px,
+                sample_every_lines,
+                dropout_probability,
+            } => {
+                let cfg = crate::vision::SemConfig {
+                    scan_mode,
+                    tip_offset_px,
+                    dropout_probability,
+                    seed: derived_seed(seed, "sem"),
+                    ..Default::default()
+                };
+                let scene = crate::vision::SceneConfig {
+                    seed: derived_seed(seed, "scene"),
+                    // The objects the obstacles' covering discs (radius r_c) surround.
+                    particles: obstacles
+                        .iter()
+                        .map(|o| crate::vision::Particle::new(o.center_um(), 0.8 * o.r_c_um()))
+                        .collect(),
+                    ..Default::default()
+                };
+                let sensor = crate::feedback::SemSensor::new(cfg, scene, sample_every_lines)
+                    .map_err(|e| MpcError::Solver(format!("SEM sensor: {e}")))?;
+                Ok(Box::new(sensor))
+            }
             SensorSpec::Ideal {
                 interval_s,
                 noise_um,
@@ -85,7 +150,9 @@ struct Experiment {
 
 fn setup(exp: &Experiment, trial: u64, seed: u64) -> Result<TrialSetup, MpcError> {
     let stage = exp.stage.build_send(derived_seed(seed, "stage"))?;
-    let sensor = exp.sensor.build(derived_seed(seed, "sensor"))?;
+    let sensor = exp
+        .sensor
+        .build(derived_seed(seed, "sensor"), &exp.obstacles)?;
     let controller = Controller::new(
         exp.mpc.clone(),
         exp.path.clone(),
@@ -233,6 +300,8 @@ const TRIAL_OPTIONS: &[&str] = &[
     "noise_um",
     "latency_s",
     "loss_probability",
+    "scan_mode",
+    "sample_every_lines",
     "controller",
     "max_duration_s",
     "export_qp_steps",
@@ -294,9 +363,15 @@ fn experiment(session: &SessionRef, opts: &Map, func: &str) -> RhaiResult<Experi
                 loss_probability: o.num_or("loss_probability", 0.0, 0.0, 0.99, "")?,
             }
         }
+        "sem" => SensorSpec::Sem {
+            scan_mode: o.count_or("scan_mode", 1, 9)?.max(1) as u8,
+            tip_offset_px: centred_tip_offset_px(&path, &obstacles),
+            sample_every_lines: o.count_or("sample_every_lines", 4, 460)?.max(1),
+            dropout_probability: o.num_or("loss_probability", 0.0, 0.0, 0.99, "")?,
+        },
         other => {
             return fail(format!(
-                "{func}(): option `sensor` = `{other}` is unknown (expected ideal)"
+                "{func}(): option `sensor` = `{other}` is unknown (expected ideal or sem)"
             ))
         }
     };

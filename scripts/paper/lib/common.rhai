@@ -13,7 +13,7 @@ fn options(experiment, path) {
         experiment: experiment,
         path: path,
         maps: maps(),
-        sensor: param("sensor", "ideal"),
+        sensor: param("sensor", "sem"),
         controller: #{ desired_speed_um_s: param("speed_um_s", 3.0) },
     }
 }
