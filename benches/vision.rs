@@ -85,8 +85,11 @@ fn benches(c: &mut Criterion) {
             )
         })
     });
-    let unmasked = sem.probe_template_with_band(40, 40, None).unwrap();
-    let mut loc_unmasked = Localizer::new(unmasked, LocalizerConfig::default()).unwrap();
+    let mut loc_unmasked = Localizer::new(
+        sem.probe_template_with_band(40, 40, None).unwrap(),
+        LocalizerConfig::default(),
+    )
+    .unwrap();
     c.bench_function("localize_region_r20_t40_unmasked", |b| {
         b.iter(|| {
             black_box(
@@ -111,6 +114,15 @@ fn benches(c: &mut Criterion) {
         b.iter(|| {
             serial
                 .match_region(&frame, &template, full, &mut map)
+                .unwrap();
+            black_box(map.scores[0])
+        })
+    });
+    let unmasked = sem.probe_template_with_band(40, 40, None).unwrap();
+    c.bench_function("match_full_frame_t40_one_thread_unmasked", |b| {
+        b.iter(|| {
+            serial
+                .match_region(&frame, &unmasked, full, &mut map)
                 .unwrap();
             black_box(map.scores[0])
         })
