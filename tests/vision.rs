@@ -286,6 +286,37 @@ fn lost_when_the_probe_leaves_the_image_and_reacquired_after_a_jump() {
 }
 
 #[test]
+fn thresholds_decide_between_tracked_reacquired_and_lost() {
+    // σ = 0.1: the true match scores ≈ 0.8 (docs/vision.md), between the thresholds below.
+    let mut sem = sem_with_sigma(0.1, 12);
+    let frame = sem.render_static([0.0, 0.0], 0.0).unwrap();
+    let tip = sem.tip_px([0.0, 0.0]);
+    let strict = |lost_below: f64| LocalizerConfig {
+        reacquire_below: 0.95,
+        lost_below,
+        ..LocalizerConfig::default()
+    };
+    let t = sem.probe_template(TEMPLATE_PX, TEMPLATE_PX).unwrap();
+    // Near the prediction a weaker match is accepted when lost_below allows it…
+    let mut weak = Localizer::new(t.clone(), strict(0.3)).unwrap();
+    let m = weak.localize(&frame, Some(tip)).unwrap();
+    assert_eq!(m.status, LocalizationStatus::Tracked, "{m:?}");
+    assert!(m.score < 0.95 && (m.x_px - tip[0]).abs() < 0.5);
+    // …and without a prediction the same score is not enough to (re)acquire.
+    let m = Localizer::new(t.clone(), strict(0.3))
+        .unwrap()
+        .localize(&frame, None)
+        .unwrap();
+    assert_eq!(m.status, LocalizationStatus::Lost, "{m:?}");
+    // With lost_below = reacquire_below the weak match is lost too.
+    let m = Localizer::new(t, strict(0.95))
+        .unwrap()
+        .localize(&frame, Some(tip))
+        .unwrap();
+    assert_eq!(m.status, LocalizationStatus::Lost, "{m:?}");
+}
+
+#[test]
 fn obstacles_on_rendered_scenes_within_one_pixel() {
     // Particles in the left part of the image; the probe (pointing up-right from the centre)
     // stays clear of them. Noise of scan mode 5 (σ = 0.024), mode 1 (0.08) and worse (0.15).
