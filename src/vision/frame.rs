@@ -296,6 +296,23 @@ mod tests {
     }
 
     #[test]
+    fn reads_16_bit_tiff() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("f.tiff");
+        let data: Vec<u16> = (0..6 * 4).map(|i| (i * 2700) as u16).collect();
+        ImageBuffer::<Luma<u16>, _>::from_raw(6, 4, data.clone())
+            .unwrap()
+            .save_with_format(&p, image::ImageFormat::Tiff)
+            .unwrap();
+        let f = Frame::load(&p, 1.0, [0.0; 2], 0.0, 0.0).unwrap();
+        assert_eq!((f.width(), f.height()), (6, 4));
+        for (a, &b) in f.pixels().iter().zip(&data) {
+            // Exact 16-bit levels, up to f32 rounding of the division by 65535.
+            assert!((a - b as f32 / 65535.0).abs() < 1e-6);
+        }
+    }
+
+    #[test]
     fn unreadable_file_is_a_clear_error() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("junk.png");
