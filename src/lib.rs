@@ -3,6 +3,7 @@
 pub mod axis;
 pub mod characterize;
 pub mod plant;
+pub mod report;
 pub mod script;
 pub mod store;
 pub mod velocity_map;

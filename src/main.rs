@@ -3,6 +3,7 @@
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
+use nanompc::report;
 use nanompc::script::{self, Limits, Outcome, RunOptions};
 use nanompc::store::{self, Run, RunSpec, RunStatus};
 use std::fs::{File, OpenOptions};
@@ -59,6 +60,30 @@ enum Command {
     Show {
         /// The run folder.
         run_dir: PathBuf,
+    },
+    /// Compute a run's metrics from its tables, print a summary, draw its figures and write
+    /// report.md (figures under <run>/figures/).
+    #[command(after_help = "Example:\n  nanompc report data/runs/20261213T080000Z-all-1a2b3c")]
+    Report {
+        /// The run folder.
+        run_dir: PathBuf,
+        /// Also write every figure as SVG.
+        #[arg(long)]
+        svg: bool,
+    },
+    /// Draw one figure of a run (paper numbering: 2, 5, 6, 7, 8, 9, 10).
+    #[command(
+        after_help = "Example:\n  nanompc plot data/runs/20261213T080000Z-all-1a2b3c --figure 9 --format svg"
+    )]
+    Plot {
+        /// The run folder.
+        run_dir: PathBuf,
+        /// Figure number (2, 5–10).
+        #[arg(long)]
+        figure: u32,
+        /// png or svg.
+        #[arg(long, default_value = "png")]
+        format: String,
     },
 }
 
@@ -436,6 +461,49 @@ fn cmd_show(dir: &Path) -> Result<u8> {
     Ok(EXIT_OK)
 }
 
+fn cmd_report(dir: &Path, svg: bool) -> Result<u8> {
+    let options = report::ReportOptions {
+        svg,
+        ..Default::default()
+    };
+    match report::build_report_with(dir, &options) {
+        Ok(r) => {
+            print!("{}", r.summary_table());
+            Ok(EXIT_OK)
+        }
+        Err(e @ report::ReportError::NotARun { .. }) => {
+            eprintln!("error: {e}");
+            Ok(EXIT_USAGE)
+        }
+        Err(e) => Err(e.into()),
+    }
+}
+
+fn cmd_plot(dir: &Path, figure: u32, format: &str) -> Result<u8> {
+    let format: report::ImageFormat = match format.parse() {
+        Ok(f) => f,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return Ok(EXIT_USAGE);
+        }
+    };
+    match report::plot(dir, figure, format) {
+        Ok(path) => {
+            println!("{}", path.display());
+            Ok(EXIT_OK)
+        }
+        Err(
+            e @ (report::ReportError::NotARun { .. }
+            | report::ReportError::UnknownFigure(_)
+            | report::ReportError::FigureUnavailable { .. }),
+        ) => {
+            eprintln!("error: {e}");
+            Ok(EXIT_USAGE)
+        }
+        Err(e) => Err(e.into()),
+    }
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
@@ -443,6 +511,12 @@ fn main() -> ExitCode {
         Command::Check { script } => cmd_check(&script),
         Command::Runs { dir } => cmd_runs(&dir),
         Command::Show { run_dir } => cmd_show(&run_dir),
+        Command::Report { run_dir, svg } => cmd_report(&run_dir, svg),
+        Command::Plot {
+            run_dir,
+            figure,
+            format,
+        } => cmd_plot(&run_dir, figure, &format),
     };
     match result {
         Ok(code) => ExitCode::from(code),

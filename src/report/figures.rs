@@ -1,0 +1,793 @@
+//! The paper's figures built from a run's tables: Fig. 2 velocity maps with the sweep points,
+//! Fig. 5 eight-shape trajectories and repeatability, Fig. 6 tracking error and speed over time,
+//! Fig. 7 obstacle trials with the r_c and r_s circles, Fig. 8 their repeatability, Fig. 9 ρ(t)
+//! with r_s, Fig. 10 the sawtooth inputs with the bounds (15). Each builder returns a
+//! [`FigureSpec`] or [`ReportError::FigureUnavailable`] naming what is missing.
+
+use super::canvas::{color, Disc, FigureSpec, HLine, Line, Markers, Panel, Stroke};
+use super::metrics::{trial_metrics, InputBounds};
+use super::tables::{f64s, first_present, has, per_trial, strs, RunData};
+use super::ReportError;
+use crate::axis::{Axis, Direction, VelocityModel};
+use plotters::style::{RGBColor, BLACK};
+use polars::prelude::DataFrame;
+
+/// The figures the report draws, by paper number.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum FigureId {
+    /// Fig. 2: velocity maps per axis and direction with the sweep points.
+    VelocityMaps,
+    /// Fig. 5: eight-shape trajectories of all trials and their repeatability.
+    EightTrajectories,
+    /// Fig. 6: tracking error and speed over time.
+    EightErrorSpeed,
+    /// Fig. 7: obstacle trials with obstacle and safety circles.
+    ObstacleTrials,
+    /// Fig. 8: repeatability of the obstacle trials.
+    ObstacleRepeatability,
+    /// Fig. 9: ρ(t) with the r_s line.
+    Rho,
+    /// Fig. 10: sawtooth inputs with their bounds (15).
+    Inputs,
+}
+
+impl FigureId {
+    pub const ALL: [FigureId; 7] = [
+        FigureId::VelocityMaps,
+        FigureId::EightTrajectories,
+        FigureId::EightErrorSpeed,
+        FigureId::ObstacleTrials,
+        FigureId::ObstacleRepeatability,
+        FigureId::Rho,
+        FigureId::Inputs,
+    ];
+
+    /// The paper's figure number.
+    pub fn number(self) -> u32 {
+        match self {
+            FigureId::VelocityMaps => 2,
+            FigureId::EightTrajectories => 5,
+            FigureId::EightErrorSpeed => 6,
+            FigureId::ObstacleTrials => 7,
+            FigureId::ObstacleRepeatability => 8,
+            FigureId::Rho => 9,
+            FigureId::Inputs => 10,
+        }
+    }
+
+    pub fn from_number(n: u32) -> Result<FigureId, ReportError> {
+        FigureId::ALL
+            .into_iter()
+            .find(|f| f.number() == n)
+            .ok_or(ReportError::UnknownFigure(n))
+    }
+
+    /// File stem under `<run>/figures/`.
+    pub fn file_stem(self) -> &'static str {
+        match self {
+            FigureId::VelocityMaps => "fig02_velocity_maps",
+            FigureId::EightTrajectories => "fig05_eight_trajectories",
+            FigureId::EightErrorSpeed => "fig06_error_speed",
+            FigureId::ObstacleTrials => "fig07_obstacle_trials",
+            FigureId::ObstacleRepeatability => "fig08_obstacle_repeatability",
+            FigureId::Rho => "fig09_rho",
+            FigureId::Inputs => "fig10_inputs",
+        }
+    }
+
+    /// One-line description (report.md captions).
+    pub fn caption(self) -> &'static str {
+        match self {
+            FigureId::VelocityMaps => "Velocity maps per axis and direction with the sweep points",
+            FigureId::EightTrajectories => {
+                "Eight-shape trajectories of all trials and repeatability"
+            }
+            FigureId::EightErrorSpeed => "Tracking error and speed over time, all trials",
+            FigureId::ObstacleTrials => {
+                "Obstacle trials with obstacle (r_c) and safety (r_s) circles"
+            }
+            FigureId::ObstacleRepeatability => {
+                "Repeatability of the obstacle trials near the obstacle"
+            }
+            FigureId::Rho => "Distance ρ from the tip to the obstacle centre, with r_s",
+            FigureId::Inputs => "Sawtooth inputs a_x, f_x, a_y, f_y with the bounds (15)",
+        }
+    }
+}
+
+/// Builds the description of figure `id` from the run's tables.
+pub fn build(run: &RunData, id: FigureId, bounds: &InputBounds) -> Result<FigureSpec, ReportError> {
+    match id {
+        FigureId::VelocityMaps => velocity_maps(run),
+        FigureId::EightTrajectories => eight_trajectories(run),
+        FigureId::EightErrorSpeed => error_speed(run),
+        FigureId::ObstacleTrials => obstacle_trials(run, false),
+        FigureId::ObstacleRepeatability => obstacle_trials(run, true),
+        FigureId::Rho => rho(run),
+        FigureId::Inputs => inputs(run, bounds),
+    }
+}
+
+fn unavailable<T>(id: FigureId, reason: impl Into<String>) -> Result<T, ReportError> {
+    Err(ReportError::FigureUnavailable {
+        figure: id.number(),
+        reason: reason.into(),
+    })
+}
+
+const REFERENCE: RGBColor = RGBColor(20, 20, 20);
+const BOUND: RGBColor = RGBColor(200, 30, 30);
+const OBSTACLE: RGBColor = RGBColor(240, 200, 40);
+const SAFETY: RGBColor = RGBColor(200, 30, 30);
+const MAP_SAMPLES: usize = 120;
+/// Legends list trials one by one up to this many; beyond it one entry says how many.
+const MAX_TRIAL_LEGEND: usize = 10;
+
+fn trial_label(i: usize, n: usize, trial: i64) -> Option<String> {
+    if n <= MAX_TRIAL_LEGEND {
+        Some(format!("trial {trial}"))
+    } else if i == 0 {
+        Some(format!("{n} trials"))
+    } else {
+        None
+    }
+}
+
+fn zip(x: &[f64], y: &[f64]) -> Vec<(f64, f64)> {
+    x.iter().copied().zip(y.iter().copied()).collect()
+}
+
+/// Times relative to the first finite one.
+fn relative(t: &[f64]) -> Vec<f64> {
+    let t0 = t.iter().copied().find(|v| v.is_finite()).unwrap_or(0.0);
+    t.iter().map(|v| v - t0).collect()
+}
+
+/// A value held from each instant to the next (staircase).
+fn staircase(t: &[f64], v: &[f64]) -> Vec<(f64, f64)> {
+    let mut out = Vec::with_capacity(2 * t.len());
+    for i in 0..t.len() {
+        out.push((t[i], v[i]));
+        if let Some(&next) = t.get(i + 1) {
+            out.push((next, v[i]));
+        }
+    }
+    out
+}
+
+/// Per-trial frames of an experiment's trajectory: `trace` when it covers the experiment and has
+/// positions, else `steps`.
+fn trajectory_frames(
+    run: &RunData,
+    experiment: &str,
+    need: &[&str],
+) -> Result<Vec<(i64, DataFrame)>, ReportError> {
+    if let Some(trace) = &run.trace {
+        if need.iter().all(|c| has(trace, c)) {
+            let parts = per_trial(trace, experiment)?;
+            if !parts.is_empty() {
+                return Ok(parts);
+            }
+        }
+    }
+    match &run.steps {
+        Some(steps) => per_trial(steps, experiment),
+        None => Ok(Vec::new()),
+    }
+}
+
+/// True positions when recorded (simulation), else the controller's estimate.
+fn xy(df: &DataFrame) -> Option<Vec<(f64, f64)>> {
+    for (x, y) in [("x_true_um", "y_true_um"), ("x_um", "y_um")] {
+        if let (Some(xs), Some(ys)) = (f64s(df, x), f64s(df, y)) {
+            if xs.iter().any(|v| v.is_finite()) {
+                return Some(zip(&xs, &ys));
+            }
+        }
+    }
+    None
+}
+
+fn reference_line(run: &RunData, experiment: &str) -> Option<Line> {
+    run.path_of(experiment).map(|points| Line {
+        label: Some("reference".into()),
+        points,
+        color: REFERENCE,
+        width: 3,
+        stroke: Stroke::Solid,
+    })
+}
+
+fn obstacle_discs(run: &RunData, experiment: &str) -> Vec<Disc> {
+    let mut out = Vec::new();
+    for (i, o) in run.obstacles_of(experiment).iter().enumerate() {
+        out.push(Disc {
+            label: (i == 0).then(|| format!("obstacle r_c = {} µm", o[2])),
+            center: (o[0], o[1]),
+            radius: o[2],
+            color: OBSTACLE,
+            filled: true,
+            stroke: Stroke::Solid,
+        });
+        out.push(Disc {
+            label: (i == 0).then(|| format!("safety r_s = {} µm", o[3])),
+            center: (o[0], o[1]),
+            radius: o[3],
+            color: SAFETY,
+            filled: false,
+            stroke: Stroke::Dashed,
+        });
+    }
+    out
+}
+
+/// Fig. 2: measured velocity against frequency, one colour per amplitude, with the fitted map
+/// (lines) from the map file or `map_residuals`.
+fn velocity_maps(run: &RunData) -> Result<FigureSpec, ReportError> {
+    let id = FigureId::VelocityMaps;
+    let Some(sweep) = &run.sweep else {
+        return unavailable(id, "no `sweep` table in this run");
+    };
+    let (Some(axes), Some(dirs), Some(a), Some(f), Some(v)) = (
+        strs(sweep, "axis"),
+        strs(sweep, "direction"),
+        f64s(sweep, "amplitude_v"),
+        f64s(sweep, "frequency_hz"),
+        f64s(sweep, "velocity_um_s"),
+    ) else {
+        return unavailable(
+            id,
+            "table `sweep` lacks one of axis, direction, amplitude_v, frequency_hz, velocity_um_s",
+        );
+    };
+    let mut amplitudes: Vec<f64> = a.iter().copied().filter(|x| x.is_finite()).collect();
+    amplitudes.sort_by(f64::total_cmp);
+    amplitudes.dedup();
+    let f_lo = f.iter().copied().fold(f64::INFINITY, f64::min);
+    let f_hi = f.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let residuals = run.map_residuals.as_ref().filter(|r| {
+        [
+            "axis",
+            "direction",
+            "amplitude_v",
+            "frequency_hz",
+            "fitted_um_s",
+        ]
+        .iter()
+        .all(|c| has(r, c))
+    });
+    let mut panels = Vec::new();
+    let mut source = "points only: no map file or `map_residuals` table".to_string();
+    for axis in Axis::ALL {
+        for dir in Direction::BOTH {
+            let rows: Vec<usize> = (0..sweep.height())
+                .filter(|&i| axes[i] == axis.as_str() && dirs[i] == dir.as_str())
+                .collect();
+            if rows.is_empty() {
+                continue;
+            }
+            let mut panel = Panel {
+                title: format!("{axis} axis, {dir}"),
+                x_label: "frequency f [Hz]".into(),
+                y_label: format!("velocity v_{axis} [µm/s]"),
+                legend_lower: dir == Direction::Backward,
+                ..Default::default()
+            };
+            for (k, &amp) in amplitudes.iter().enumerate() {
+                let pts: Vec<(f64, f64)> = rows
+                    .iter()
+                    .filter(|&&i| a[i] == amp)
+                    .map(|&i| (f[i], v[i]))
+                    .collect();
+                if pts.is_empty() {
+                    continue;
+                }
+                panel.markers.push(Markers {
+                    label: Some(format!("{amp} V")),
+                    points: pts,
+                    color: color(k),
+                    size: 4,
+                });
+                let curve: Option<Vec<(f64, f64)>> = if let Some(m) = &run.maps {
+                    m.maps.get(axis, dir).map(|_| {
+                        (0..=MAP_SAMPLES)
+                            .map(|j| {
+                                let fq = f_lo + (f_hi - f_lo) * j as f64 / MAP_SAMPLES as f64;
+                                (fq, m.maps.velocity_um_s(axis, dir, amp, fq))
+                            })
+                            .collect()
+                    })
+                } else {
+                    residuals.and_then(|r| {
+                        let (ra, rd) = (strs(r, "axis")?, strs(r, "direction")?);
+                        let (rampl, rf, rv) = (
+                            f64s(r, "amplitude_v")?,
+                            f64s(r, "frequency_hz")?,
+                            f64s(r, "fitted_um_s")?,
+                        );
+                        let mut pts: Vec<(f64, f64)> = (0..r.height())
+                            .filter(|&i| {
+                                ra[i] == axis.as_str() && rd[i] == dir.as_str() && rampl[i] == amp
+                            })
+                            .map(|i| (rf[i], rv[i]))
+                            .collect();
+                        pts.sort_by(|p, q| p.0.total_cmp(&q.0));
+                        pts.dedup_by(|p, q| p.0 == q.0);
+                        (!pts.is_empty()).then_some(pts)
+                    })
+                };
+                if let Some(points) = curve {
+                    panel.lines.push(Line {
+                        label: None,
+                        points,
+                        color: color(k),
+                        width: 2,
+                        stroke: Stroke::Solid,
+                    });
+                }
+            }
+            panels.push(panel);
+        }
+    }
+    if let Some(m) = &run.maps {
+        source = format!("lines: map from {}", m.file);
+    } else if residuals.is_some() {
+        source = "lines: fitted values from `map_residuals`".into();
+    }
+    Ok(FigureSpec {
+        number: id.number(),
+        title: format!("Fig. 2 — velocity maps (points: sweep; {source})"),
+        columns: 2,
+        panel_size: (820, 560),
+        panels,
+    })
+}
+
+/// Eight-shape experiments, or every experiment without obstacles when none is an eight.
+fn path_experiments(run: &RunData) -> Vec<String> {
+    let eight = run.eight_experiments();
+    if !eight.is_empty() {
+        return eight;
+    }
+    let obstacle = run.obstacle_experiments();
+    run.experiments()
+        .into_iter()
+        .filter(|e| !obstacle.contains(e))
+        .collect()
+}
+
+/// Fig. 5: (a) trajectories over the reference; (b) tracking error along the path, every trial.
+fn eight_trajectories(run: &RunData) -> Result<FigureSpec, ReportError> {
+    let id = FigureId::EightTrajectories;
+    if run.steps.is_none() {
+        return unavailable(id, "no `steps` table in this run");
+    }
+    let experiments = path_experiments(run);
+    if experiments.is_empty() {
+        return unavailable(
+            id,
+            "no path-following experiment (without obstacles) in `steps`",
+        );
+    }
+    let mut panels = Vec::new();
+    for exp in &experiments {
+        let frames = trajectory_frames(run, exp, &["x_true_um", "y_true_um"])?;
+        let mut traj = Panel {
+            title: format!("(a) {exp}: trajectories"),
+            x_label: "x [µm]".into(),
+            y_label: "y [µm]".into(),
+            equal_aspect: true,
+            ..Default::default()
+        };
+        traj.lines.extend(reference_line(run, exp));
+        let n = frames.len();
+        for (i, (trial, df)) in frames.iter().enumerate() {
+            if let Some(points) = xy(df) {
+                traj.lines.push(Line {
+                    label: trial_label(i, n, *trial),
+                    points,
+                    color: color(i),
+                    width: 1,
+                    stroke: Stroke::Solid,
+                });
+            }
+        }
+        let mut rep = Panel {
+            title: format!("(b) {exp}: repeatability, error along the path"),
+            x_label: "arclength s [µm]".into(),
+            y_label: "tracking error e [µm]".into(),
+            ..Default::default()
+        };
+        let steps = per_trial(run.steps.as_ref().expect("checked"), exp)?;
+        let n = steps.len();
+        for (i, (trial, df)) in steps.iter().enumerate() {
+            if let (Some(s), Some(e)) = (f64s(df, "s_um"), f64s(df, "err_um")) {
+                rep.lines.push(Line {
+                    label: trial_label(i, n, *trial),
+                    points: zip(&s, &e),
+                    color: color(i),
+                    width: 1,
+                    stroke: Stroke::Solid,
+                });
+            }
+        }
+        panels.push(traj);
+        panels.push(rep);
+    }
+    Ok(FigureSpec {
+        number: id.number(),
+        title: "Fig. 5 — path following: trajectories (true tip) and repeatability".into(),
+        columns: 2,
+        panel_size: (900, 640),
+        panels,
+    })
+}
+
+/// Fig. 6: (a) tracking error against time, (b) speed ‖v‖ against time, every trial.
+fn error_speed(run: &RunData) -> Result<FigureSpec, ReportError> {
+    let id = FigureId::EightErrorSpeed;
+    let Some(steps) = &run.steps else {
+        return unavailable(id, "no `steps` table in this run");
+    };
+    let experiments = path_experiments(run);
+    if experiments.is_empty() {
+        return unavailable(
+            id,
+            "no path-following experiment (without obstacles) in `steps`",
+        );
+    }
+    let metrics = trial_metrics(run, &InputBounds::PAPER)?;
+    let mut panels = Vec::new();
+    for exp in &experiments {
+        let mut err = Panel {
+            title: format!("(a) {exp}: tracking error"),
+            x_label: "time t [s]".into(),
+            y_label: "tracking error e [µm]".into(),
+            ..Default::default()
+        };
+        let frames = trajectory_frames(run, exp, &["err_um"])?;
+        let n = frames.len();
+        for (i, (trial, df)) in frames.iter().enumerate() {
+            if let (Some(t), Some(e)) = (f64s(df, "t_s"), f64s(df, "err_um")) {
+                err.lines.push(Line {
+                    label: trial_label(i, n, *trial),
+                    points: zip(&relative(&t), &e),
+                    color: color(i),
+                    width: 1,
+                    stroke: Stroke::Solid,
+                });
+            }
+        }
+        let mut speed = Panel {
+            title: format!("(b) {exp}: speed ‖v‖ (map at applied inputs)"),
+            x_label: "time t [s]".into(),
+            y_label: "speed ‖v‖ [µm/s]".into(),
+            legend_lower: true,
+            ..Default::default()
+        };
+        let parts = per_trial(steps, exp)?;
+        let n = parts.len();
+        for (i, (trial, df)) in parts.iter().enumerate() {
+            if let (Some(t), Some(v)) = (f64s(df, "t_s"), f64s(df, "speed_um_s")) {
+                speed.lines.push(Line {
+                    label: trial_label(i, n, *trial),
+                    points: staircase(&relative(&t), &v),
+                    color: color(i),
+                    width: 1,
+                    stroke: Stroke::Solid,
+                });
+            }
+        }
+        let true_speeds: Vec<f64> = metrics
+            .iter()
+            .filter(|m| &m.experiment == exp)
+            .filter_map(|m| m.mean_speed_um_s)
+            .collect();
+        if !true_speeds.is_empty() {
+            let mean = true_speeds.iter().sum::<f64>() / true_speeds.len() as f64;
+            speed.hlines.push(HLine {
+                label: Some(format!("mean true ‖v‖ = {mean:.2} µm/s")),
+                y: mean,
+                color: BLACK,
+                stroke: Stroke::Dashed,
+            });
+        }
+        panels.push(err);
+        panels.push(speed);
+    }
+    Ok(FigureSpec {
+        number: id.number(),
+        title: "Fig. 6 — tracking error and speed over time".into(),
+        columns: 2,
+        panel_size: (900, 520),
+        panels,
+    })
+}
+
+fn obstacle_list(run: &RunData, id: FigureId) -> Result<Vec<String>, ReportError> {
+    if run.steps.is_none() {
+        return unavailable(id, "no `steps` table in this run");
+    }
+    let e = run.obstacle_experiments();
+    if e.is_empty() {
+        return unavailable(
+            id,
+            "no obstacle experiment (no `obstacles` table rows, no experiment named *obstacle*)",
+        );
+    }
+    Ok(e)
+}
+
+/// Fig. 7 (first trial, whole path) and Fig. 8 (all trials, zoomed on the obstacles).
+fn obstacle_trials(run: &RunData, repeatability: bool) -> Result<FigureSpec, ReportError> {
+    let id = if repeatability {
+        FigureId::ObstacleRepeatability
+    } else {
+        FigureId::ObstacleTrials
+    };
+    let experiments = obstacle_list(run, id)?;
+    let mut panels = Vec::new();
+    for (k, exp) in experiments.iter().enumerate() {
+        let letter = (b'a' + (k % 26) as u8) as char;
+        let frames = trajectory_frames(run, exp, &["x_true_um", "y_true_um"])?;
+        let discs = obstacle_discs(run, exp);
+        let mut panel = Panel {
+            title: if repeatability {
+                format!(
+                    "({letter}) {exp}: {} trials near the obstacle",
+                    frames.len()
+                )
+            } else {
+                format!(
+                    "({letter}) {exp}: trial {}",
+                    frames.first().map_or(0, |f| f.0)
+                )
+            },
+            x_label: "x [µm]".into(),
+            y_label: "y [µm]".into(),
+            equal_aspect: true,
+            discs: discs.clone(),
+            ..Default::default()
+        };
+        panel.lines.extend(reference_line(run, exp));
+        let shown = if repeatability {
+            frames.len()
+        } else {
+            1.min(frames.len())
+        };
+        for (i, (trial, df)) in frames.iter().take(shown).enumerate() {
+            if let Some(points) = xy(df) {
+                panel.lines.push(Line {
+                    label: if repeatability {
+                        trial_label(i, shown, *trial)
+                    } else {
+                        Some("tip (true)".into())
+                    },
+                    points,
+                    color: color(i),
+                    width: if repeatability { 1 } else { 2 },
+                    stroke: Stroke::Solid,
+                });
+            }
+        }
+        if repeatability && !discs.is_empty() {
+            // Window: the obstacles' safety discs widened to the outer avoidance circle r_h1 = 3 r_c.
+            let obs = run.obstacles_of(exp);
+            let reach = |o: &[f64; 4]| (3.0 * o[2]).max(o[3]) * 1.3;
+            let x0 = obs
+                .iter()
+                .map(|o| o[0] - reach(o))
+                .fold(f64::INFINITY, f64::min);
+            let x1 = obs
+                .iter()
+                .map(|o| o[0] + reach(o))
+                .fold(f64::NEG_INFINITY, f64::max);
+            let y0 = obs
+                .iter()
+                .map(|o| o[1] - reach(o))
+                .fold(f64::INFINITY, f64::min);
+            let y1 = obs
+                .iter()
+                .map(|o| o[1] + reach(o))
+                .fold(f64::NEG_INFINITY, f64::max);
+            panel.x_range = Some((x0, x1));
+            panel.y_range = Some((y0, y1));
+        }
+        panels.push(panel);
+    }
+    let title = if repeatability {
+        "Fig. 8 — obstacle avoidance repeatability (all trials)"
+    } else {
+        "Fig. 7 — obstacle avoidance: obstacle (r_c, filled) and safety circle (r_s, dashed)"
+    };
+    Ok(FigureSpec {
+        number: id.number(),
+        title: title.into(),
+        columns: experiments.len().min(2),
+        panel_size: (900, 680),
+        panels,
+    })
+}
+
+/// Fig. 9: ρ(t) of every trial, with r_s (and r_c).
+fn rho(run: &RunData) -> Result<FigureSpec, ReportError> {
+    let id = FigureId::Rho;
+    let experiments = obstacle_list(run, id)?;
+    let mut panels = Vec::new();
+    for (k, exp) in experiments.iter().enumerate() {
+        let letter = (b'a' + (k % 26) as u8) as char;
+        let frames = trajectory_frames(run, exp, &["rho_true_um"])?;
+        let mut panel = Panel {
+            title: format!("({letter}) {exp}"),
+            x_label: "time t [s]".into(),
+            y_label: "distance ρ [µm]".into(),
+            ..Default::default()
+        };
+        let n = frames.len();
+        for (i, (trial, df)) in frames.iter().enumerate() {
+            let Some(name) = first_present(df, &["rho_true_um", "rho_um"]) else {
+                continue;
+            };
+            if let (Some(t), Some(r)) = (f64s(df, "t_s"), f64s(df, name)) {
+                panel.lines.push(Line {
+                    label: trial_label(i, n, *trial),
+                    points: zip(&relative(&t), &r),
+                    color: color(i),
+                    width: 1,
+                    stroke: Stroke::Solid,
+                });
+            }
+        }
+        let mut radii: Vec<(f64, f64)> =
+            run.obstacles_of(exp).iter().map(|o| (o[3], o[2])).collect();
+        radii.sort_by(|a, b| a.0.total_cmp(&b.0));
+        radii.dedup();
+        for (rs, rc) in radii {
+            panel.hlines.push(HLine {
+                label: Some(format!("r_s = {rs} µm")),
+                y: rs,
+                color: SAFETY,
+                stroke: Stroke::Dashed,
+            });
+            panel.hlines.push(HLine {
+                label: Some(format!("r_c = {rc} µm")),
+                y: rc,
+                color: RGBColor(120, 90, 0),
+                stroke: Stroke::Dotted,
+            });
+        }
+        if panel.lines.is_empty() {
+            return unavailable(
+                id,
+                format!("experiment `{exp}` has no ρ column (rho_true_um, rho_um)"),
+            );
+        }
+        panels.push(panel);
+    }
+    Ok(FigureSpec {
+        number: id.number(),
+        title: "Fig. 9 — distance ρ between the tip and the obstacle centre".into(),
+        columns: experiments.len().min(2),
+        panel_size: (900, 520),
+        panels,
+    })
+}
+
+/// Fig. 10: a_x, f_x, a_y, f_y of every trial (applied steps) with the bounds (15).
+fn inputs(run: &RunData, b: &InputBounds) -> Result<FigureSpec, ReportError> {
+    let id = FigureId::Inputs;
+    let Some(steps) = &run.steps else {
+        return unavailable(id, "no `steps` table in this run");
+    };
+    let cols = [
+        "amplitude_x_v",
+        "frequency_x_hz",
+        "amplitude_y_v",
+        "frequency_y_hz",
+    ];
+    if let Some(c) = cols.iter().find(|c| !has(steps, c)) {
+        return unavailable(id, format!("table `steps` lacks column `{c}`"));
+    }
+    let mut experiments = run.obstacle_experiments();
+    if experiments.is_empty() {
+        experiments = run.experiments();
+    }
+    let meta = [
+        ("a_x", "amplitude a_x [V]", b.amplitude_x_v),
+        ("f_x", "frequency f_x [Hz]", b.frequency_x_hz),
+        ("a_y", "amplitude a_y [V]", b.amplitude_y_v),
+        ("f_y", "frequency f_y [Hz]", b.frequency_y_hz),
+    ];
+    let mut panels = Vec::new();
+    let mut letter = b'a';
+    for exp in &experiments {
+        let parts = per_trial(steps, exp)?;
+        let n = parts.len();
+        for (c, (name, ylabel, (lo, hi))) in cols.iter().zip(meta) {
+            let mut panel = Panel {
+                title: format!("({}) {exp}: {name}", letter as char),
+                x_label: "time t [s]".into(),
+                y_label: ylabel.into(),
+                legend_lower: true,
+                ..Default::default()
+            };
+            letter = letter.saturating_add(1);
+            for (i, (trial, df)) in parts.iter().enumerate() {
+                let (Some(t), Some(mut v)) = (f64s(df, "t_s"), f64s(df, c)) else {
+                    continue;
+                };
+                if let Some(stopped) = f64s(df, "stopped") {
+                    // A stopped axis applies no sawtooth: break the line there.
+                    for (x, s) in v.iter_mut().zip(stopped) {
+                        if s != 0.0 {
+                            *x = f64::NAN;
+                        }
+                    }
+                }
+                panel.lines.push(Line {
+                    label: if i == 0 {
+                        Some(if n == 1 {
+                            format!("trial {trial}")
+                        } else {
+                            format!("{n} trials")
+                        })
+                    } else {
+                        None
+                    },
+                    points: staircase(&relative(&t), &v),
+                    color: color(i),
+                    width: 1,
+                    stroke: Stroke::Solid,
+                });
+            }
+            panel.hlines.push(HLine {
+                label: Some(format!("bounds (15): [{lo}, {hi}]")),
+                y: lo,
+                color: BOUND,
+                stroke: Stroke::Dashed,
+            });
+            panel.hlines.push(HLine {
+                label: None,
+                y: hi,
+                color: BOUND,
+                stroke: Stroke::Dashed,
+            });
+            panels.push(panel);
+        }
+    }
+    Ok(FigureSpec {
+        number: id.number(),
+        title: format!(
+            "Fig. 10 — sawtooth inputs with bounds (15); |Δa| ≤ {} V, |Δf| ≤ {} Hz per step",
+            b.max_amplitude_step_v, b.max_frequency_step_hz
+        ),
+        columns: 4,
+        panel_size: (560, 400),
+        panels,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn figure_numbers_round_trip() {
+        for f in FigureId::ALL {
+            assert_eq!(FigureId::from_number(f.number()).unwrap(), f);
+        }
+        assert!(matches!(
+            FigureId::from_number(3),
+            Err(ReportError::UnknownFigure(3))
+        ));
+    }
+
+    #[test]
+    fn staircase_holds_each_value_until_the_next_instant() {
+        let s = staircase(&[0.0, 2.0, 5.0], &[1.0, 3.0, 4.0]);
+        assert_eq!(
+            s,
+            vec![(0.0, 1.0), (2.0, 1.0), (2.0, 3.0), (5.0, 3.0), (5.0, 4.0)]
+        );
+    }
+}

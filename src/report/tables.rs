@@ -1,0 +1,351 @@
+//! Loading a run for analysis: the manifest, the tables the report uses (each optional), the
+//! fitted velocity maps, and column access helpers that tolerate missing columns and any numeric
+//! type. Missing or unreadable tables become notes, never errors.
+
+use super::ReportError;
+use crate::store::{self, parquet, Manifest};
+use crate::velocity_map::{MapFile, MapSet};
+use polars::prelude::*;
+use std::path::{Path, PathBuf};
+
+/// Label of the `experiment` column filled in when a table has none.
+pub const DEFAULT_EXPERIMENT: &str = "all";
+
+/// The fitted maps found in a run folder.
+#[derive(Debug, Clone)]
+pub struct LoadedMaps {
+    /// File name relative to the run folder.
+    pub file: String,
+    pub maps: MapSet,
+}
+
+/// Everything the report reads from one run folder.
+#[derive(Debug)]
+pub struct RunData {
+    pub dir: PathBuf,
+    pub manifest: Manifest,
+    pub sweep: Option<DataFrame>,
+    /// Sorted by experiment, trial, k (or t_s); `experiment` String and `trial` Int64 guaranteed.
+    pub steps: Option<DataFrame>,
+    /// Optional fine true trajectory (`trial, t_s, x_true_um, y_true_um, err_um, rho_true_um`),
+    /// normalized like `steps`.
+    pub trace: Option<DataFrame>,
+    /// Normalized like `steps` (experiment, trial).
+    pub trials: Option<DataFrame>,
+    pub obstacles: Option<DataFrame>,
+    pub paths: Option<DataFrame>,
+    pub map_residuals: Option<DataFrame>,
+    pub maps: Option<LoadedMaps>,
+    /// What was missing or unusable, in the order found.
+    pub notes: Vec<String>,
+}
+
+/// Whether `df` has a column `name`.
+pub fn has(df: &DataFrame, name: &str) -> bool {
+    df.schema().contains(name)
+}
+
+/// Column `name` as f64 (any numeric or boolean type; nulls become NaN), or None when the column
+/// is missing or not numeric.
+pub fn f64s(df: &DataFrame, name: &str) -> Option<Vec<f64>> {
+    let c = df.column(name).ok()?;
+    if c.dtype() == &DataType::String {
+        return None;
+    }
+    let c = c.cast(&DataType::Float64).ok()?;
+    Some(
+        c.f64()
+            .ok()?
+            .iter()
+            .map(|v| v.unwrap_or(f64::NAN))
+            .collect(),
+    )
+}
+
+/// Column `name` as text (any type is rendered), or None when missing.
+pub fn strs(df: &DataFrame, name: &str) -> Option<Vec<String>> {
+    let c = df.column(name).ok()?;
+    let c = c.cast(&DataType::String).ok()?;
+    Some(
+        c.str()
+            .ok()?
+            .iter()
+            .map(|v| v.unwrap_or("").to_string())
+            .collect(),
+    )
+}
+
+/// The first of `names` present in `df`.
+pub fn first_present<'a>(df: &DataFrame, names: &[&'a str]) -> Option<&'a str> {
+    names.iter().copied().find(|n| has(df, n))
+}
+
+fn table_path(dir: &Path, m: &Manifest, name: &str) -> Option<PathBuf> {
+    if let Some(rec) = m.tables.get(name) {
+        return Some(if rec.partition_by.is_some() {
+            dir.join(name)
+        } else {
+            dir.join(&rec.files[0])
+        });
+    }
+    // Tables written by hand (or by an older version) without a manifest record.
+    let file = dir.join(format!("{name}.parquet"));
+    if file.is_file() {
+        return Some(file);
+    }
+    let folder = dir.join(name);
+    (folder.is_dir()
+        && parquet::table_files(&folder)
+            .map(|f| !f.is_empty())
+            .unwrap_or(false))
+    .then_some(folder)
+}
+
+fn load_table(dir: &Path, m: &Manifest, name: &str, notes: &mut Vec<String>) -> Option<DataFrame> {
+    let path = table_path(dir, m, name)?;
+    match parquet::read_table(&path) {
+        Ok(df) => Some(df),
+        Err(e) => {
+            notes.push(format!(
+                "table `{name}` could not be read ({e}); it is ignored"
+            ));
+            None
+        }
+    }
+}
+
+/// Adds `experiment` (String) when absent, casts `trial` to Int64 (0 when absent) and sorts by
+/// experiment, trial and the first of `order` present.
+fn normalize(
+    df: DataFrame,
+    name: &str,
+    order: &[&str],
+    notes: &mut Vec<String>,
+) -> Result<DataFrame, ReportError> {
+    let mut lf = df.clone().lazy();
+    if has(&df, "experiment") {
+        lf = lf.with_column(col("experiment").cast(DataType::String));
+    } else {
+        notes.push(format!(
+            "table `{name}` has no `experiment` column: its rows are grouped as experiment \
+             `{DEFAULT_EXPERIMENT}`"
+        ));
+        lf = lf.with_column(lit(DEFAULT_EXPERIMENT).alias("experiment"));
+    }
+    if has(&df, "trial") {
+        lf = lf.with_column(col("trial").cast(DataType::Int64));
+    } else {
+        notes.push(format!(
+            "table `{name}` has no `trial` column: its rows are one trial (0)"
+        ));
+        lf = lf.with_column(lit(0i64).alias("trial"));
+    }
+    let mut by = vec![col("experiment"), col("trial")];
+    if let Some(o) = first_present(&df, order) {
+        by.push(col(o));
+    }
+    let df = lf
+        .sort_by_exprs(by, SortMultipleOptions::default().with_maintain_order(true))
+        .collect()
+        .map_err(|e| ReportError::Table {
+            table: name.into(),
+            reason: e.to_string(),
+        })?;
+    Ok(df)
+}
+
+fn find_maps(dir: &Path, notes: &mut Vec<String>) -> Option<LoadedMaps> {
+    let mut candidates = vec![dir.join("maps.json")];
+    if let Ok(rd) = std::fs::read_dir(dir) {
+        let mut other: Vec<PathBuf> = rd
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| {
+                p.extension().is_some_and(|x| x == "json")
+                    && p.file_name()
+                        .is_some_and(|n| n != "manifest.json" && n != "maps.json")
+            })
+            .collect();
+        other.sort();
+        candidates.extend(other);
+    }
+    for path in candidates.into_iter().filter(|p| p.is_file()) {
+        let is_map = std::fs::read_to_string(&path)
+            .map(|t| t.contains(crate::velocity_map::MAP_FORMAT))
+            .unwrap_or(false);
+        if !is_map {
+            continue;
+        }
+        let file = path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        match MapFile::load(&path).and_then(|f| f.map_set()) {
+            Ok(maps) => return Some(LoadedMaps { file, maps }),
+            Err(e) => notes.push(format!("map file `{file}` could not be loaded: {e}")),
+        }
+    }
+    None
+}
+
+impl RunData {
+    /// Opens `dir`: its manifest must be readable; every table is optional.
+    pub fn load(dir: &Path) -> Result<RunData, ReportError> {
+        if !dir.is_dir() {
+            return Err(ReportError::NotARun {
+                path: dir.display().to_string(),
+                reason: "no such folder".into(),
+            });
+        }
+        let (manifest, _status) = store::open_manifest(dir).map_err(|e| match e {
+            store::StoreError::NotARun { path, reason } => ReportError::NotARun {
+                path,
+                reason: format!("no readable manifest.json ({reason})"),
+            },
+            other => ReportError::Store(other),
+        })?;
+        let mut notes = Vec::new();
+        let sweep = load_table(dir, &manifest, "sweep", &mut notes);
+        let mut steps = load_table(dir, &manifest, "steps", &mut notes);
+        let mut trace = load_table(dir, &manifest, "trace", &mut notes);
+        let mut trials = load_table(dir, &manifest, "trials", &mut notes);
+        let obstacles = load_table(dir, &manifest, "obstacles", &mut notes);
+        let paths = load_table(dir, &manifest, "paths", &mut notes);
+        let map_residuals = load_table(dir, &manifest, "map_residuals", &mut notes);
+        if let Some(df) = steps.take() {
+            steps = Some(normalize(df, "steps", &["k", "t_s"], &mut notes)?);
+        }
+        if let Some(df) = trace.take() {
+            trace = Some(normalize(df, "trace", &["t_s"], &mut notes)?);
+        }
+        if let Some(df) = trials.take() {
+            trials = Some(normalize(df, "trials", &[], &mut notes)?);
+        }
+        let maps = find_maps(dir, &mut notes);
+        Ok(RunData {
+            dir: dir.to_path_buf(),
+            manifest,
+            sweep,
+            steps,
+            trace,
+            trials,
+            obstacles,
+            paths,
+            map_residuals,
+            maps,
+            notes,
+        })
+    }
+
+    /// Experiments in `steps` (sorted), or in `trials` when there are no steps.
+    pub fn experiments(&self) -> Vec<String> {
+        let df = self.steps.as_ref().or(self.trials.as_ref());
+        let mut out: Vec<String> = df.and_then(|d| strs(d, "experiment")).unwrap_or_default();
+        out.sort();
+        out.dedup();
+        out
+    }
+
+    /// Obstacles of an experiment: (cx, cy, r_c, r_s) [µm].
+    pub fn obstacles_of(&self, experiment: &str) -> Vec<[f64; 4]> {
+        let Some(df) = &self.obstacles else {
+            return Vec::new();
+        };
+        let cols: Vec<Option<Vec<f64>>> = ["cx_um", "cy_um", "r_c_um", "r_s_um"]
+            .iter()
+            .map(|c| f64s(df, c))
+            .collect();
+        let (Some(cx), Some(cy), Some(rc), Some(rs)) = (&cols[0], &cols[1], &cols[2], &cols[3])
+        else {
+            return Vec::new();
+        };
+        let exp = strs(df, "experiment");
+        (0..df.height())
+            .filter(|&i| exp.as_ref().is_none_or(|e| e[i] == experiment))
+            .map(|i| [cx[i], cy[i], rc[i], rs[i]])
+            .collect()
+    }
+
+    /// Sampled reference path of an experiment (x, y) [µm], in arclength order.
+    pub fn path_of(&self, experiment: &str) -> Option<Vec<(f64, f64)>> {
+        let df = self.paths.as_ref()?;
+        let x = f64s(df, "x_um")?;
+        let y = f64s(df, "y_um")?;
+        let s = f64s(df, "s_um");
+        let exp = strs(df, "experiment");
+        let mut pts: Vec<(f64, f64, f64)> = (0..df.height())
+            .filter(|&i| exp.as_ref().is_none_or(|e| e[i] == experiment))
+            .map(|i| (s.as_ref().map_or(i as f64, |s| s[i]), x[i], y[i]))
+            .collect();
+        if pts.is_empty() {
+            return None;
+        }
+        pts.sort_by(|a, b| a.0.total_cmp(&b.0));
+        Some(pts.into_iter().map(|p| (p.1, p.2)).collect())
+    }
+
+    /// Path kind of an experiment from the `trials` table (`path` column), if any.
+    pub fn path_kind_of(&self, experiment: &str) -> Option<String> {
+        let df = self.trials.as_ref()?;
+        let exp = strs(df, "experiment")?;
+        let kind = strs(df, "path")?;
+        exp.iter()
+            .zip(kind)
+            .find(|(e, _)| e.as_str() == experiment)
+            .map(|(_, k)| k)
+    }
+
+    /// Experiments tracking an eight-shape (name contains "eight" or path kind `eight`).
+    pub fn eight_experiments(&self) -> Vec<String> {
+        self.experiments()
+            .into_iter()
+            .filter(|e| {
+                e.to_ascii_lowercase().contains("eight")
+                    || self.path_kind_of(e).is_some_and(|k| k == "eight")
+            })
+            .collect()
+    }
+
+    /// Experiments with obstacles (rows in `obstacles`, or "obstacle" in the name).
+    pub fn obstacle_experiments(&self) -> Vec<String> {
+        self.experiments()
+            .into_iter()
+            .filter(|e| {
+                !self.obstacles_of(e).is_empty() || e.to_ascii_lowercase().contains("obstacle")
+            })
+            .collect()
+    }
+
+    /// Step-response experiments (name contains "step", no obstacle).
+    pub fn step_experiments(&self) -> Vec<String> {
+        let obstacle = self.obstacle_experiments();
+        self.experiments()
+            .into_iter()
+            .filter(|e| e.to_ascii_lowercase().contains("step") && !obstacle.contains(e))
+            .collect()
+    }
+}
+
+/// Rows of `df` whose `experiment` equals `experiment`, split per trial (ascending).
+pub fn per_trial(df: &DataFrame, experiment: &str) -> Result<Vec<(i64, DataFrame)>, ReportError> {
+    let sub = df
+        .clone()
+        .lazy()
+        .filter(col("experiment").eq(lit(experiment)))
+        .collect()?;
+    if sub.height() == 0 {
+        return Ok(Vec::new());
+    }
+    let mut parts = Vec::new();
+    for part in sub.partition_by_stable(["trial"], true)? {
+        let trial = part
+            .column("trial")?
+            .cast(&DataType::Int64)?
+            .i64()?
+            .get(0)
+            .unwrap_or(0);
+        parts.push((trial, part));
+    }
+    parts.sort_by_key(|p| p.0);
+    Ok(parts)
+}
