@@ -83,6 +83,16 @@ pub struct HLine {
     pub stroke: Stroke,
 }
 
+/// Where a panel's legend goes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Corner {
+    #[default]
+    UpperRight,
+    UpperLeft,
+    LowerRight,
+    LowerLeft,
+}
+
 /// One chart of a figure.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Panel {
@@ -98,8 +108,8 @@ pub struct Panel {
     /// Fixed ranges; None: fitted to the data with a margin.
     pub x_range: Option<(f64, f64)>,
     pub y_range: Option<(f64, f64)>,
-    /// Legend in the lower right instead of the upper right.
-    pub legend_lower: bool,
+    /// Corner of the legend.
+    pub legend: Corner,
 }
 
 /// A figure: a title over a grid of panels.
@@ -411,10 +421,11 @@ where
     if labelled {
         chart
             .configure_series_labels()
-            .position(if p.legend_lower {
-                SeriesLabelPosition::LowerRight
-            } else {
-                SeriesLabelPosition::UpperRight
+            .position(match p.legend {
+                Corner::UpperRight => SeriesLabelPosition::UpperRight,
+                Corner::UpperLeft => SeriesLabelPosition::UpperLeft,
+                Corner::LowerRight => SeriesLabelPosition::LowerRight,
+                Corner::LowerLeft => SeriesLabelPosition::LowerLeft,
             })
             .label_font((font::FAMILY, LEGEND_PX))
             .background_style(WHITE.mix(0.85))

@@ -16,7 +16,7 @@ mod markdown;
 mod metrics;
 mod tables;
 
-pub use canvas::{Disc, FigureSpec, HLine, ImageFormat, Line, Markers, Panel, Stroke};
+pub use canvas::{Corner, Disc, FigureSpec, HLine, ImageFormat, Line, Markers, Panel, Stroke};
 pub use error::ReportError;
 pub use figures::FigureId;
 pub use metrics::{ExperimentMetrics, FitQuality, InputBounds, TrialMetrics, BOUND_TOL};
