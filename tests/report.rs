@@ -590,3 +590,140 @@ fn bad_run_dir_is_a_clear_error() {
     let e = report::plot(tmp.path(), 2, ImageFormat::Png).unwrap_err();
     assert!(matches!(e, ReportError::NotARun { .. }), "{e}");
 }
+
+#[test]
+fn trace_residual_table_and_experiment_partitions() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut run = Run::create(tmp.path(), spec("mixed")).unwrap();
+    // steps partitioned by experiment; trial numbers unique across experiments.
+    let mut st = Steps::default();
+    for (exp, trials) in [("eight", [0u64, 1]), ("obstacle_sine", [2, 3])] {
+        for trial in trials {
+            for k in 0..N_STEPS {
+                let p = line_point(trial, k);
+                st.push(
+                    exp,
+                    trial,
+                    k,
+                    p,
+                    p.0,
+                    99.0,
+                    3.0,
+                    smooth_inputs(k),
+                    99.0,
+                    false,
+                );
+            }
+        }
+    }
+    let mut sdf = st.frame();
+    run.write_partitioned("steps", "steps", &mut sdf, "experiment")
+        .unwrap();
+    // trace (no experiment column): 10 samples per control interval.
+    const TRACE_DT_S: f64 = 0.2;
+    let (mut tr, mut tt, mut tx, mut ty, mut te, mut trho) =
+        (vec![], vec![], vec![], vec![], vec![], vec![]);
+    for trial in 0..4u64 {
+        for i in 0..=290 {
+            let t = 10.0 + i as f64 * TRACE_DT_S;
+            tr.push(trial);
+            tt.push(t);
+            tx.push(i as f64 * 0.6);
+            ty.push(0.0);
+            te.push(0.01 * (i % 7) as f64 + trial as f64);
+            trho.push(if trial >= 2 {
+                30.0 + (i as f64 - 100.0).abs() * 0.1
+            } else {
+                f64::NAN
+            });
+        }
+    }
+    let mut trace = df!(
+        "trial" => &tr, "t_s" => &tt, "x_true_um" => &tx, "y_true_um" => &ty,
+        "err_um" => &te, "rho_true_um" => &trho,
+    )
+    .unwrap();
+    run.write_table("trace", "trace", &mut trace).unwrap();
+    let mut trials = df!(
+        "trial" => [0u64, 1, 2, 3],
+        "outcome" => ["completed", "completed", "collision", "completed"],
+    )
+    .unwrap();
+    run.write_table("trials", "trials", &mut trials).unwrap();
+    // Sweep and residual table, no map file.
+    let rows = sweep_rows();
+    run.write_table("sweep", "sweep", &mut sweep_frame(&rows))
+        .unwrap();
+    let fit = fit_sweep(&rows, &FitSettings::fixed(1, 1)).unwrap();
+    let res = fit.residual_rows();
+    let mut rdf = df!(
+        "axis" => res.iter().map(|r| r.axis.as_str()).collect::<Vec<_>>(),
+        "direction" => res.iter().map(|r| r.direction.as_str()).collect::<Vec<_>>(),
+        "row" => res.iter().map(|r| r.row as u64).collect::<Vec<_>>(),
+        "amplitude_v" => res.iter().map(|r| r.amplitude_v).collect::<Vec<_>>(),
+        "frequency_hz" => res.iter().map(|r| r.frequency_hz).collect::<Vec<_>>(),
+        "velocity_um_s" => res.iter().map(|r| r.velocity_um_s).collect::<Vec<_>>(),
+        "fitted_um_s" => res.iter().map(|r| r.fitted_um_s).collect::<Vec<_>>(),
+        "residual_um_s" => res.iter().map(|r| r.residual_um_s).collect::<Vec<_>>(),
+    )
+    .unwrap();
+    run.write_table("map_residuals", "fit", &mut rdf).unwrap();
+    let dir = run.dir().to_path_buf();
+    run.finish(RunStatus::Completed, None).unwrap();
+
+    let r = report::build_report(&dir).unwrap();
+    assert_eq!(r.trials.len(), 4, "{:?}", r.trials);
+    for m in &r.trials {
+        let exp = if m.trial < 2 {
+            "eight"
+        } else {
+            "obstacle_sine"
+        };
+        assert_eq!(
+            m.experiment, exp,
+            "experiment of trial {} from steps",
+            m.trial
+        );
+        assert_eq!(m.source, "trace");
+        let i_trial = tr.iter().enumerate().filter(|(_, &t)| t as i64 == m.trial);
+        let errs: Vec<f64> = i_trial.clone().map(|(i, _)| te[i]).collect();
+        let mean = errs.iter().sum::<f64>() / errs.len() as f64;
+        assert!(close(m.mean_error_um.unwrap(), mean));
+        assert!(close(m.max_error_um.unwrap(), 0.06 + m.trial as f64));
+        assert!(close(m.duration_s.unwrap(), 290.0 * TRACE_DT_S));
+        assert!(close(m.mean_speed_um_s.unwrap(), 0.6 / TRACE_DT_S));
+        if m.trial >= 2 {
+            assert!(close(m.min_rho_um.unwrap(), 30.0));
+        } else {
+            assert_eq!(m.min_rho_um, None);
+        }
+    }
+    assert_eq!(r.trials[2].outcome.as_deref(), Some("collision"));
+    let sine = r
+        .experiments
+        .iter()
+        .find(|e| e.experiment == "obstacle_sine")
+        .unwrap();
+    assert_eq!(sine.completed, Some(1));
+    // Residual statistics from the table, recomputed here.
+    for q in &r.fits {
+        let e: Vec<f64> = res
+            .iter()
+            .filter(|x| x.axis.as_str() == q.axis && x.direction.as_str() == q.direction)
+            .map(|x| x.residual_um_s)
+            .collect();
+        let rmse = (e.iter().map(|v| v * v).sum::<f64>() / e.len() as f64).sqrt();
+        assert!(close(q.rmse_um_s.unwrap(), rmse));
+        assert_eq!(q.map_source.as_deref(), Some("map_residuals"));
+        assert_eq!(q.degree, None, "no map file");
+    }
+    let drawn: Vec<u32> = r.figures.iter().map(|f| f.id.number()).collect();
+    // No `obstacles` table, but the experiment name says obstacle: 7–9 drawn without circles.
+    assert_eq!(drawn, vec![2, 5, 6, 7, 8, 9, 10], "notes: {:?}", r.notes);
+    let fig2 = report::figure_spec(&dir, 2).unwrap();
+    assert!(fig2.title.contains("map_residuals"), "{}", fig2.title);
+    assert!(
+        fig2.panels.iter().all(|p| p.lines.len() == 5),
+        "a curve per amplitude"
+    );
+}

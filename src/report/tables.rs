@@ -120,11 +120,28 @@ fn normalize(
     df: DataFrame,
     name: &str,
     order: &[&str],
+    steps: Option<&DataFrame>,
     notes: &mut Vec<String>,
 ) -> Result<DataFrame, ReportError> {
+    let table_err = |e: PolarsError| ReportError::Table {
+        table: name.into(),
+        reason: e.to_string(),
+    };
     let mut lf = df.clone().lazy();
     if has(&df, "experiment") {
         lf = lf.with_column(col("experiment").cast(DataType::String));
+    } else if let Some(lookup) = steps
+        .filter(|_| has(&df, "trial"))
+        .map(experiment_of_trial)
+        .transpose()
+        .map_err(table_err)?
+        .flatten()
+    {
+        // Trial numbers are unique across experiments in `steps`: take the experiment from there.
+        lf = lf
+            .with_column(col("trial").cast(DataType::Int64))
+            .left_join(lookup.lazy(), col("trial"), col("trial"))
+            .with_column(col("experiment").fill_null(lit(DEFAULT_EXPERIMENT)));
     } else {
         notes.push(format!(
             "table `{name}` has no `experiment` column: its rows are grouped as experiment \
@@ -147,11 +164,25 @@ fn normalize(
     let df = lf
         .sort_by_exprs(by, SortMultipleOptions::default().with_maintain_order(true))
         .collect()
-        .map_err(|e| ReportError::Table {
-            table: name.into(),
-            reason: e.to_string(),
-        })?;
+        .map_err(table_err)?;
     Ok(df)
+}
+
+/// `trial → experiment` from the normalized `steps` when every trial number belongs to one
+/// experiment (None when trial numbers repeat across experiments).
+fn experiment_of_trial(steps: &DataFrame) -> PolarsResult<Option<DataFrame>> {
+    let map = steps
+        .clone()
+        .lazy()
+        .group_by([col("trial")])
+        .agg([
+            col("experiment").first(),
+            col("experiment").n_unique().alias("__n"),
+        ])
+        .collect()?;
+    let counts = map.column("__n")?.cast(&DataType::UInt64)?;
+    let unique = counts.u64()?.iter().all(|n| n.unwrap_or(0) <= 1);
+    Ok(unique.then(|| map.drop("__n")).transpose()?)
 }
 
 fn find_maps(dir: &Path, notes: &mut Vec<String>) -> Option<LoadedMaps> {
@@ -213,13 +244,19 @@ impl RunData {
         let paths = load_table(dir, &manifest, "paths", &mut notes);
         let map_residuals = load_table(dir, &manifest, "map_residuals", &mut notes);
         if let Some(df) = steps.take() {
-            steps = Some(normalize(df, "steps", &["k", "t_s"], &mut notes)?);
+            steps = Some(normalize(df, "steps", &["k", "t_s"], None, &mut notes)?);
         }
         if let Some(df) = trace.take() {
-            trace = Some(normalize(df, "trace", &["t_s"], &mut notes)?);
+            trace = Some(normalize(
+                df,
+                "trace",
+                &["t_s"],
+                steps.as_ref(),
+                &mut notes,
+            )?);
         }
         if let Some(df) = trials.take() {
-            trials = Some(normalize(df, "trials", &[], &mut notes)?);
+            trials = Some(normalize(df, "trials", &[], steps.as_ref(), &mut notes)?);
         }
         let maps = find_maps(dir, &mut notes);
         Ok(RunData {
