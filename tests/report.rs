@@ -485,6 +485,16 @@ fn full_run_metrics_match_hand_computed_values() {
     let md = std::fs::read_to_string(dir.join("report.md")).unwrap();
     assert!(md.contains("![Fig. 9](figures/fig09_rho.png)"), "{md}");
     assert!(md.contains("| obstacle_line | 3 | 3 |"), "{md}");
+    assert!(md.contains("## Paper vs. this run"), "{md}");
+    let paper = r.paper_comparison();
+    let step_row = paper
+        .iter()
+        .find(|p| p.experiment == "step")
+        .expect("step compared with the paper's 33 s");
+    assert_eq!(step_row.run, format!("{:.1}", (N_STEPS - 1) as f64 * DT_S));
+    assert!(paper
+        .iter()
+        .any(|p| p.experiment == "map y backward" && p.paper == "-22.96"));
     let summary = r.summary_table();
     assert!(summary.contains("obstacle_line"), "{summary}");
     assert!(summary.contains("22.00 (r_s 20) ok"), "{summary}");

@@ -194,6 +194,94 @@ fn fit_table(r: &Report) -> Table {
     t
 }
 
+/// One line of the paper-versus-run comparison.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct PaperRow {
+    pub experiment: String,
+    pub quantity: String,
+    /// As stated in the paper (its pixel values are µm at the simulated 1 µm/px).
+    pub paper: String,
+    pub run: String,
+}
+
+/// The paper's reported results (§III, §VII; DESIGN §5) beside this run's, for the experiments
+/// of the paper scripts (names `eight`, `obstacle_*`, `step`) and the y-axis map.
+pub fn paper_rows(r: &Report) -> Vec<PaperRow> {
+    let mut out = Vec::new();
+    let mut row = |e: &str, q: &str, paper: &str, run: String| {
+        out.push(PaperRow {
+            experiment: e.into(),
+            quantity: q.into(),
+            paper: paper.into(),
+            run,
+        })
+    };
+    for e in &r.experiments {
+        let name = e.experiment.to_ascii_lowercase();
+        let viol = compliance(e.bound_violations, e.increment_violations, e.applied_steps);
+        if name.contains("eight") {
+            row(
+                &e.experiment,
+                "mean tracking error [µm]",
+                "2.5",
+                f(e.mean_error_um, 2),
+            );
+            row(
+                &e.experiment,
+                "worst tracking error [µm]",
+                "< 10",
+                f(e.max_error_um, 2),
+            );
+            row(
+                &e.experiment,
+                "mean speed ‖v‖ [µm/s]",
+                "≈ 3",
+                f(e.mean_speed_um_s, 2),
+            );
+        } else if name.contains("obstacle") {
+            row(
+                &e.experiment,
+                "min ρ [µm]",
+                "≥ 20 always",
+                f(e.min_rho_um, 2),
+            );
+            row(
+                &e.experiment,
+                "completed trials",
+                "10 of 10",
+                format!("{} of {}", u(e.completed), e.trials),
+            );
+            row(
+                &e.experiment,
+                "input violations (15)+(13) / applied",
+                "globally respected",
+                viol,
+            );
+        } else if name.contains("step") {
+            row(
+                &e.experiment,
+                "step completion time [s]",
+                "≈ 33",
+                f(e.mean_duration_s, 1),
+            );
+        }
+    }
+    for q in r.fits.iter().filter(|q| q.axis == "y") {
+        let paper = if q.direction == "forward" {
+            "17.23"
+        } else {
+            "-22.96"
+        };
+        row(
+            &format!("map y {}", q.direction),
+            "extreme velocity [µm/s]",
+            paper,
+            f(q.extreme_velocity_um_s, 2),
+        );
+    }
+    out
+}
+
 /// The text `nanompc report` prints.
 pub fn terminal_summary(r: &Report) -> String {
     let mut s = format!("run {}\n\n", r.run_id);
@@ -265,6 +353,16 @@ pub fn report_markdown(r: &Report, run: &RunData) -> String {
         s.push_str("No sweep in this run.\n\n");
     } else {
         s.push_str(&fit_table(r).markdown());
+        s.push('\n');
+    }
+    let paper = paper_rows(r);
+    if !paper.is_empty() {
+        s.push_str("## Paper vs. this run\n\n");
+        let mut t = Table::new(&["experiment", "quantity", "paper", "this run"]);
+        for p in paper {
+            t.rows.push(vec![p.experiment, p.quantity, p.paper, p.run]);
+        }
+        s.push_str(&t.markdown());
         s.push('\n');
     }
     s.push_str("## Figures\n\n");

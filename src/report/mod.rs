@@ -19,6 +19,7 @@ mod tables;
 pub use canvas::{Corner, Disc, FigureSpec, HLine, ImageFormat, Line, Markers, Panel, Stroke};
 pub use error::ReportError;
 pub use figures::FigureId;
+pub use markdown::PaperRow;
 pub use metrics::{ExperimentMetrics, FitQuality, InputBounds, TrialMetrics, BOUND_TOL};
 pub use tables::{LoadedMaps, RunData, DEFAULT_EXPERIMENT};
 
@@ -74,6 +75,12 @@ impl Report {
     /// The per-experiment summary and fit-quality tables as aligned text (for the terminal).
     pub fn summary_table(&self) -> String {
         markdown::terminal_summary(self)
+    }
+
+    /// The paper's reported results beside this run's (experiments named like the paper
+    /// scripts': `eight`, `obstacle_*`, `step`; the y-axis map extremes).
+    pub fn paper_comparison(&self) -> Vec<PaperRow> {
+        markdown::paper_rows(self)
     }
 }
 
