@@ -737,3 +737,50 @@ fn trace_residual_table_and_experiment_partitions() {
         "a curve per amplitude"
     );
 }
+
+#[test]
+fn cli_report_and_plot() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = full_run(tmp.path());
+    let exe = env!("CARGO_BIN_EXE_nanompc");
+    let out = std::process::Command::new(exe)
+        .arg("report")
+        .arg(&dir)
+        .arg("--svg")
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        stdout.contains("obstacle_line") && stdout.contains("report:"),
+        "{stdout}"
+    );
+    assert!(dir.join("figures/fig05_eight_trajectories.svg").is_file());
+    let out = std::process::Command::new(exe)
+        .args(["plot"])
+        .arg(&dir)
+        .args(["--figure", "6", "--format", "svg"])
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    assert!(String::from_utf8_lossy(&out.stdout).contains("fig06_error_speed.svg"));
+    let out = std::process::Command::new(exe)
+        .args(["plot"])
+        .arg(&dir)
+        .args(["--figure", "4"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no figure 4"));
+    let out = std::process::Command::new(exe)
+        .arg("report")
+        .arg(tmp.path().join("missing"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("is not a nanompc run folder"));
+}
