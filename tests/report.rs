@@ -784,3 +784,31 @@ fn cli_report_and_plot() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("is not a nanompc run folder"));
 }
+
+#[test]
+fn unmatched_trace_is_ignored_with_a_note() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = full_run(tmp.path());
+    // A trace without `experiment`, while trial numbers repeat across experiments in `steps`.
+    let mut trace = df!(
+        "trial" => [0u64, 0, 1],
+        "t_s" => [0.0, 0.1, 0.0],
+        "err_um" => [50.0, 60.0, 70.0],
+    )
+    .unwrap();
+    let file = std::fs::File::create(dir.join("trace.parquet")).unwrap();
+    ParquetWriter::new(file).finish(&mut trace).unwrap();
+    let r = report::build_report(&dir).unwrap();
+    assert!(
+        r.notes
+            .iter()
+            .any(|n| n.contains("table `trace` has no `experiment` column and its trials cannot")),
+        "{:?}",
+        r.notes
+    );
+    assert!(r
+        .trials
+        .iter()
+        .all(|m| m.experiment != "all" && m.source == "steps"));
+    assert!(r.trials.iter().all(|m| m.max_error_um.unwrap() < 50.0));
+}

@@ -122,7 +122,7 @@ fn normalize(
     order: &[&str],
     steps: Option<&DataFrame>,
     notes: &mut Vec<String>,
-) -> Result<DataFrame, ReportError> {
+) -> Result<Option<DataFrame>, ReportError> {
     let table_err = |e: PolarsError| ReportError::Table {
         table: name.into(),
         reason: e.to_string(),
@@ -142,6 +142,13 @@ fn normalize(
             .with_column(col("trial").cast(DataType::Int64))
             .left_join(lookup.lazy(), col("trial"), col("trial"))
             .with_column(col("experiment").fill_null(lit(DEFAULT_EXPERIMENT)));
+    } else if steps.is_some() {
+        // Rows that cannot be matched to the experiments of `steps` would mix experiments.
+        notes.push(format!(
+            "table `{name}` has no `experiment` column and its trials cannot be matched to the \
+             experiments of `steps` (trial numbers repeat across experiments): it is ignored"
+        ));
+        return Ok(None);
     } else {
         notes.push(format!(
             "table `{name}` has no `experiment` column: its rows are grouped as experiment \
@@ -165,7 +172,7 @@ fn normalize(
         .sort_by_exprs(by, SortMultipleOptions::default().with_maintain_order(true))
         .collect()
         .map_err(table_err)?;
-    Ok(df)
+    Ok(Some(df))
 }
 
 /// `trial → experiment` from the normalized `steps` when every trial number belongs to one
@@ -244,19 +251,13 @@ impl RunData {
         let paths = load_table(dir, &manifest, "paths", &mut notes);
         let map_residuals = load_table(dir, &manifest, "map_residuals", &mut notes);
         if let Some(df) = steps.take() {
-            steps = Some(normalize(df, "steps", &["k", "t_s"], None, &mut notes)?);
+            steps = normalize(df, "steps", &["k", "t_s"], None, &mut notes)?;
         }
         if let Some(df) = trace.take() {
-            trace = Some(normalize(
-                df,
-                "trace",
-                &["t_s"],
-                steps.as_ref(),
-                &mut notes,
-            )?);
+            trace = normalize(df, "trace", &["t_s"], steps.as_ref(), &mut notes)?;
         }
         if let Some(df) = trials.take() {
-            trials = Some(normalize(df, "trials", &[], steps.as_ref(), &mut notes)?);
+            trials = normalize(df, "trials", &[], steps.as_ref(), &mut notes)?;
         }
         let maps = find_maps(dir, &mut notes);
         Ok(RunData {
