@@ -5,6 +5,7 @@
 use super::font;
 use super::ReportError;
 use plotters::coord::Shift;
+use plotters::element::DashedPathElement;
 use plotters::prelude::*;
 use std::error::Error;
 use std::path::Path;
@@ -86,12 +87,30 @@ pub struct HLine {
 /// Where a panel's legend goes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Corner {
+    /// The candidate position covering the fewest data points.
     #[default]
+    Auto,
     UpperRight,
     UpperLeft,
+    UpperMiddle,
     LowerRight,
     LowerLeft,
+    LowerMiddle,
 }
+
+/// Candidate legend positions of [`Corner::Auto`], in order of preference on ties.
+const AUTO_CORNERS: [Corner; 6] = [
+    Corner::UpperRight,
+    Corner::UpperLeft,
+    Corner::LowerRight,
+    Corner::LowerLeft,
+    Corner::UpperMiddle,
+    Corner::LowerMiddle,
+];
+/// Approximate legend geometry [px]: per character of the longest label, per entry, frame.
+const LEGEND_CHAR_PX: f64 = 8.5;
+const LEGEND_ENTRY_PX: f64 = 20.0;
+const LEGEND_FRAME_PX: f64 = 48.0;
 
 /// One chart of a figure.
 #[derive(Debug, Clone, PartialEq, Default)]
@@ -320,6 +339,146 @@ fn segments(points: &[(f64, f64)]) -> Vec<Vec<(f64, f64)>> {
     out
 }
 
+/// Picks the legend position covering the fewest drawn points (segments are sampled so long
+/// straight pieces count too). `labels` are the legend entries; ranges and pixel size of the plot.
+fn auto_corner(
+    p: &Panel,
+    labels: &[&str],
+    (x0, x1): (f64, f64),
+    (y0, y1): (f64, f64),
+    plot_px: (f64, f64),
+) -> Corner {
+    let longest = labels.iter().map(|l| l.chars().count()).max().unwrap_or(0) as f64;
+    let w = ((longest * LEGEND_CHAR_PX + LEGEND_FRAME_PX) / plot_px.0.max(1.0)).min(1.0);
+    let h = ((labels.len() as f64 * LEGEND_ENTRY_PX + 12.0) / plot_px.1.max(1.0)).min(1.0);
+    let region = |c: Corner| -> ((f64, f64), (f64, f64)) {
+        let xs = match c {
+            Corner::UpperLeft | Corner::LowerLeft => (0.0, w),
+            Corner::UpperMiddle | Corner::LowerMiddle => (0.5 - w / 2.0, 0.5 + w / 2.0),
+            _ => (1.0 - w, 1.0),
+        };
+        let ys = match c {
+            Corner::LowerLeft | Corner::LowerRight | Corner::LowerMiddle => (0.0, h),
+            _ => (1.0 - h, 1.0),
+        };
+        (xs, ys)
+    };
+    let mut pts: Vec<(f64, f64)> = Vec::new();
+    let norm = |(x, y): (f64, f64)| ((x - x0) / (x1 - x0), (y - y0) / (y1 - y0));
+    let mut add_line = |points: &[(f64, f64)]| {
+        for seg in segments(points) {
+            for w2 in seg.windows(2) {
+                let (a, b) = (norm(w2[0]), norm(w2[1]));
+                let n = (((b.0 - a.0).abs() + (b.1 - a.1).abs()) * 40.0)
+                    .ceil()
+                    .max(1.0) as usize;
+                for i in 0..n {
+                    let t = i as f64 / n as f64;
+                    pts.push((a.0 + t * (b.0 - a.0), a.1 + t * (b.1 - a.1)));
+                }
+            }
+            if let Some(&last) = seg.last() {
+                pts.push(norm(last));
+            }
+        }
+    };
+    for l in &p.lines {
+        add_line(&l.points);
+    }
+    for d in &p.discs {
+        add_line(&circle_points(d));
+    }
+    for h in &p.hlines {
+        add_line(&[(x0, h.y), (x1, h.y)]);
+    }
+    for m in &p.markers {
+        pts.extend(m.points.iter().map(|&q| norm(q)));
+    }
+    let count = |c: Corner| {
+        let ((a, b), (lo, hi)) = region(c);
+        pts.iter()
+            .filter(|q| q.0 >= a && q.0 <= b && q.1 >= lo && q.1 <= hi)
+            .count()
+    };
+    AUTO_CORNERS
+        .into_iter()
+        .min_by_key(|&c| count(c))
+        .unwrap_or(Corner::UpperRight)
+}
+
+/// Clips a segment to the box (Liang–Barsky); None when it lies outside.
+fn clip_segment(
+    a: (f64, f64),
+    b: (f64, f64),
+    (x0, x1): (f64, f64),
+    (y0, y1): (f64, f64),
+) -> Option<((f64, f64), (f64, f64))> {
+    let (dx, dy) = (b.0 - a.0, b.1 - a.1);
+    let (mut t0, mut t1) = (0.0f64, 1.0f64);
+    for (p, q) in [
+        (-dx, a.0 - x0),
+        (dx, x1 - a.0),
+        (-dy, a.1 - y0),
+        (dy, y1 - a.1),
+    ] {
+        if p == 0.0 {
+            if q < 0.0 {
+                return None;
+            }
+        } else {
+            let r = q / p;
+            if p < 0.0 {
+                t0 = t0.max(r);
+            } else {
+                t1 = t1.min(r);
+            }
+        }
+    }
+    (t0 <= t1).then(|| {
+        (
+            (a.0 + t0 * dx, a.1 + t0 * dy),
+            (a.0 + t1 * dx, a.1 + t1 * dy),
+        )
+    })
+}
+
+/// Pieces of a polyline inside the box (plotters would pin outside points to the border).
+fn clip_polyline(points: &[(f64, f64)], xr: (f64, f64), yr: (f64, f64)) -> Vec<Vec<(f64, f64)>> {
+    let mut out: Vec<Vec<(f64, f64)>> = Vec::new();
+    for seg in segments(points) {
+        if seg.len() == 1 {
+            let p = seg[0];
+            if p.0 >= xr.0 && p.0 <= xr.1 && p.1 >= yr.0 && p.1 <= yr.1 {
+                out.push(seg);
+            }
+            continue;
+        }
+        let mut cur: Vec<(f64, f64)> = Vec::new();
+        for w in seg.windows(2) {
+            match clip_segment(w[0], w[1], xr, yr) {
+                Some((a, b)) => {
+                    if cur.last() != Some(&a) {
+                        if !cur.is_empty() {
+                            out.push(std::mem::take(&mut cur));
+                        }
+                        cur.push(a);
+                    }
+                    cur.push(b);
+                }
+                None => {
+                    if !cur.is_empty() {
+                        out.push(std::mem::take(&mut cur));
+                    }
+                }
+            }
+        }
+        if !cur.is_empty() {
+            out.push(cur);
+        }
+    }
+    out
+}
+
 fn draw_panel<DB: DrawingBackend>(
     area: &DrawingArea<DB, Shift>,
     p: &Panel,
@@ -385,7 +544,7 @@ where
     for line in p.lines.iter().chain(stroked.iter()) {
         let style = style_of(line.color, line.width);
         let mut first = true;
-        for seg in segments(&line.points) {
+        for seg in clip_polyline(&line.points, (x0, x1), (y0, y1)) {
             let ann = match line.stroke {
                 Stroke::Solid => chart.draw_series(LineSeries::new(seg, style))?,
                 Stroke::Dashed => chart.draw_series(DashedLineSeries::new(seg, 9, 6, style))?,
@@ -394,9 +553,19 @@ where
             if first {
                 if let Some(l) = &line.label {
                     labelled = true;
-                    let (color, w) = (line.color, line.width.max(2));
+                    let (color, w, stroke) = (line.color, line.width.max(2), line.stroke);
                     ann.label(l.as_str()).legend(move |(x, y)| {
-                        PathElement::new(vec![(x, y), (x + 20, y)], style_of(color, w))
+                        let (dash, gap) = match stroke {
+                            Stroke::Solid => (20, 0),
+                            Stroke::Dashed => (6, 3),
+                            Stroke::Dotted => (2, 3),
+                        };
+                        DashedPathElement::new(
+                            vec![(x, y), (x + 21, y)].into_iter(),
+                            dash,
+                            gap,
+                            style_of(color, w),
+                        )
                     });
                 }
             }
@@ -419,13 +588,27 @@ where
         }
     }
     if labelled {
+        let labels: Vec<&str> = p
+            .lines
+            .iter()
+            .filter_map(|l| l.label.as_deref())
+            .chain(p.markers.iter().filter_map(|m| m.label.as_deref()))
+            .chain(p.discs.iter().filter_map(|d| d.label.as_deref()))
+            .chain(p.hlines.iter().filter_map(|h| h.label.as_deref()))
+            .collect();
+        let corner = match p.legend {
+            Corner::Auto => auto_corner(p, &labels, (x0, x1), (y0, y1), plot_px),
+            c => c,
+        };
         chart
             .configure_series_labels()
-            .position(match p.legend {
-                Corner::UpperRight => SeriesLabelPosition::UpperRight,
+            .position(match corner {
                 Corner::UpperLeft => SeriesLabelPosition::UpperLeft,
+                Corner::UpperMiddle => SeriesLabelPosition::UpperMiddle,
                 Corner::LowerRight => SeriesLabelPosition::LowerRight,
                 Corner::LowerLeft => SeriesLabelPosition::LowerLeft,
+                Corner::LowerMiddle => SeriesLabelPosition::LowerMiddle,
+                Corner::UpperRight | Corner::Auto => SeriesLabelPosition::UpperRight,
             })
             .label_font((font::FAMILY, LEGEND_PX))
             .background_style(WHITE.mix(0.85))
@@ -435,12 +618,13 @@ where
     Ok(())
 }
 
-/// Ten distinguishable colours (matplotlib's tab10) for trials and amplitudes.
+/// Ten distinguishable colours (matplotlib's tab10, red swapped) for trials and amplitudes.
 pub const PALETTE: [RGBColor; 10] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
     RGBColor(44, 160, 44),
-    RGBColor(214, 39, 40),
+    // tab10's red is replaced by teal: red marks bounds and safety circles.
+    RGBColor(0, 128, 128),
     RGBColor(148, 103, 189),
     RGBColor(140, 86, 75),
     RGBColor(227, 119, 194),
@@ -462,6 +646,40 @@ mod tests {
     fn segments_break_at_nan() {
         let s = segments(&[(0.0, 1.0), (1.0, f64::NAN), (2.0, 2.0), (3.0, 3.0)]);
         assert_eq!(s, vec![vec![(0.0, 1.0)], vec![(2.0, 2.0), (3.0, 3.0)]]);
+    }
+
+    #[test]
+    fn polylines_are_clipped_to_the_view() {
+        let pieces = clip_polyline(
+            &[(-1.0, 0.5), (0.5, 0.5), (2.0, 0.5), (2.0, 0.7), (0.5, 0.7)],
+            (0.0, 1.0),
+            (0.0, 1.0),
+        );
+        assert_eq!(
+            pieces,
+            vec![
+                vec![(0.0, 0.5), (0.5, 0.5), (1.0, 0.5)],
+                vec![(1.0, 0.7), (0.5, 0.7)]
+            ]
+        );
+        assert!(clip_polyline(&[(2.0, 2.0), (3.0, 3.0)], (0.0, 1.0), (0.0, 1.0)).is_empty());
+    }
+
+    #[test]
+    fn auto_legend_avoids_the_data() {
+        // Data along the top edge and down the right side: the lower left is free.
+        let p = Panel {
+            lines: vec![Line {
+                label: Some("trial 0".into()),
+                points: vec![(0.0, 10.0), (10.0, 10.0), (10.0, 0.0)],
+                color: BLACK,
+                width: 1,
+                stroke: Stroke::Solid,
+            }],
+            ..Default::default()
+        };
+        let c = auto_corner(&p, &["trial 0"], (0.0, 10.0), (0.0, 10.0), (600.0, 400.0));
+        assert_eq!(c, Corner::LowerLeft);
     }
 
     #[test]

@@ -4,7 +4,7 @@
 //! with r_s, Fig. 10 the sawtooth inputs with the bounds (15). Each builder returns a
 //! [`FigureSpec`] or [`ReportError::FigureUnavailable`] naming what is missing.
 
-use super::canvas::{color, Corner, Disc, FigureSpec, HLine, Line, Markers, Panel, Stroke};
+use super::canvas::{color, Disc, FigureSpec, HLine, Line, Markers, Panel, Stroke};
 use super::metrics::{trial_metrics, InputBounds};
 use super::tables::{f64s, first_present, has, per_trial, strs, RunData};
 use super::ReportError;
@@ -270,12 +270,6 @@ fn velocity_maps(run: &RunData) -> Result<FigureSpec, ReportError> {
                 title: format!("{axis} axis, {dir}"),
                 x_label: "frequency f [Hz]".into(),
                 y_label: format!("velocity v_{axis} [µm/s]"),
-                // The empty corner: forward lines rise to the right, backward ones fall.
-                legend: if dir == Direction::Backward {
-                    Corner::LowerLeft
-                } else {
-                    Corner::UpperLeft
-                },
                 ..Default::default()
             };
             for (k, &amp) in amplitudes.iter().enumerate() {
@@ -467,7 +461,6 @@ fn error_speed(run: &RunData) -> Result<FigureSpec, ReportError> {
             title: format!("(b) {exp}: speed ‖v‖ (map at applied inputs)"),
             x_label: "time t [s]".into(),
             y_label: "speed ‖v‖ [µm/s]".into(),
-            legend: Corner::LowerRight,
             ..Default::default()
         };
         let parts = per_trial(steps, exp)?;
@@ -713,7 +706,6 @@ fn inputs(run: &RunData, b: &InputBounds) -> Result<FigureSpec, ReportError> {
                 title: format!("({}) {exp}: {name}", letter as char),
                 x_label: "time t [s]".into(),
                 y_label: ylabel.into(),
-                legend: Corner::LowerRight,
                 ..Default::default()
             };
             letter = letter.saturating_add(1);
@@ -745,6 +737,15 @@ fn inputs(run: &RunData, b: &InputBounds) -> Result<FigureSpec, ReportError> {
                     stroke: Stroke::Solid,
                 });
             }
+            // Bounds and data in view, with headroom above for the legend.
+            let (dmin, dmax) = panel
+                .lines
+                .iter()
+                .flat_map(|l| l.points.iter().map(|p| p.1))
+                .filter(|v| v.is_finite())
+                .fold((lo, hi), |(a, b), v| (a.min(v), b.max(v)));
+            let span = (dmax - dmin).max(1e-9);
+            panel.y_range = Some((dmin - 0.08 * span, dmax + 0.30 * span));
             panel.hlines.push(HLine {
                 label: Some(format!("bounds (15): [{lo}, {hi}]")),
                 y: lo,
