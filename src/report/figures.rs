@@ -410,6 +410,15 @@ fn eight_trajectories(run: &RunData) -> Result<FigureSpec, ReportError> {
                 });
             }
         }
+        if let Some(mean) = binned_mean(&rep.lines, REPEAT_BINS) {
+            rep.lines.push(Line {
+                label: Some("mean over trials".into()),
+                points: mean,
+                color: BLACK,
+                width: 3,
+                stroke: Stroke::Solid,
+            });
+        }
         panels.push(traj);
         panels.push(rep);
     }
@@ -420,6 +429,55 @@ fn eight_trajectories(run: &RunData) -> Result<FigureSpec, ReportError> {
         panel_size: (900, 640),
         panels,
     })
+}
+
+/// Arclength bins of the across-trial mean in Fig. 5(b).
+const REPEAT_BINS: usize = 120;
+
+/// Mean over lines of each line's mean y in `bins` equal x bins (bins no line reaches are
+/// skipped); None with fewer than two lines.
+fn binned_mean(lines: &[Line], bins: usize) -> Option<Vec<(f64, f64)>> {
+    if lines.len() < 2 || bins == 0 {
+        return None;
+    }
+    let xs = lines
+        .iter()
+        .flat_map(|l| l.points.iter())
+        .filter(|p| p.0.is_finite() && p.1.is_finite());
+    let (lo, hi) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| {
+        (a.min(p.0), b.max(p.0))
+    });
+    if !(hi > lo) {
+        return None;
+    }
+    let width = (hi - lo) / bins as f64;
+    let mut total = vec![(0.0f64, 0usize); bins];
+    for l in lines {
+        let mut per = vec![(0.0f64, 0usize); bins];
+        for &(x, y) in l
+            .points
+            .iter()
+            .filter(|p| p.0.is_finite() && p.1.is_finite())
+        {
+            let b = (((x - lo) / width) as usize).min(bins - 1);
+            per[b].0 += y;
+            per[b].1 += 1;
+        }
+        for (t, p) in total.iter_mut().zip(per) {
+            if p.1 > 0 {
+                t.0 += p.0 / p.1 as f64;
+                t.1 += 1;
+            }
+        }
+    }
+    Some(
+        total
+            .iter()
+            .enumerate()
+            .filter(|(_, t)| t.1 > 0)
+            .map(|(i, t)| (lo + (i as f64 + 0.5) * width, t.0 / t.1 as f64))
+            .collect(),
+    )
 }
 
 /// Fig. 6: (a) tracking error against time, (b) speed ‖v‖ against time, every trial.
@@ -786,6 +844,27 @@ mod tests {
             FigureId::from_number(3),
             Err(ReportError::UnknownFigure(3))
         ));
+    }
+
+    #[test]
+    fn binned_mean_averages_trials_per_bin() {
+        let line = |pts: Vec<(f64, f64)>| Line {
+            label: None,
+            points: pts,
+            color: BLACK,
+            width: 1,
+            stroke: Stroke::Solid,
+        };
+        let lines = [
+            line(vec![(0.0, 1.0), (0.4, 3.0), (1.0, 5.0)]),
+            line(vec![(0.1, 3.0), (0.9, 7.0)]),
+        ];
+        // Bin 0 = [0, 0.5): trial means 2 and 3 → 2.5; bin 1: 5 and 7 → 6.
+        assert_eq!(
+            binned_mean(&lines, 2).unwrap(),
+            vec![(0.25, 2.5), (0.75, 6.0)]
+        );
+        assert!(binned_mean(&lines[..1], 2).is_none());
     }
 
     #[test]
