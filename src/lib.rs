@@ -6,6 +6,7 @@ pub mod feedback;
 pub mod geometry;
 pub mod mpc;
 pub mod plant;
+pub mod report;
 pub mod script;
 pub mod store;
 pub mod velocity_map;
