@@ -24,6 +24,7 @@ mod resolver;
 pub mod session;
 pub mod stage;
 pub mod trial;
+pub mod vision;
 
 pub use self::core::{
     column_array, from_json_exact, stream_seed, to_json_exact, to_json_plain, Frame, TableHandle,

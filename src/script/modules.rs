@@ -10,5 +10,6 @@ pub fn modules() -> Vec<Box<dyn ScriptModule>> {
         Box::new(super::stage::StageModule),
         Box::new(super::characterize::CharacterizeModule),
         Box::new(super::trial::TrialModule),
+        Box::new(super::vision::VisionModule),
     ]
 }
