@@ -243,8 +243,13 @@ pub struct StepRecord {
     pub solve_us: f64,
     pub step_us: f64,
     pub measurement_age_s: f64,
-    /// Axes stopped (safe stop or path end).
+    /// Both axes stopped (safe stop or path end).
     pub stopped: bool,
+    /// Axis x / y not driven at this step: stopped as above, or switched off by the upper layer
+    /// (direction "0", `MpcConfig::axis_switch_off`). Its amplitude is then the stop amplitude
+    /// (below the dead zone) and its velocity 0.
+    pub stopped_x: bool,
+    pub stopped_y: bool,
     /// Online map-gain factors (dimensionless, 1 = map as fitted).
     pub map_gain_x: f64,
     pub map_gain_y: f64,
@@ -419,7 +424,9 @@ pub fn run_closed_loop(
     let mut trace: Vec<TracePoint> = Vec::new();
     let mut next_sample_s = t_begin;
     let outcome;
-    let mut prev_cmd: Option<[f64; 4]> = None;
+    // Previous driven (a, f) per axis; None after the axis was stopped (a restart from the
+    // optimizer floor is not an increment, as after a safe stop).
+    let mut prev_cmd: [Option<[f64; 2]>; 2] = [None; 2];
     let mut violations = 0u64;
     let mut safe_stops = 0u64;
     let mut fallbacks = 0u64;
@@ -464,7 +471,8 @@ pub fn run_closed_loop(
             last_true = Some(q);
         }
         // Input checks against (13) and (15).
-        let stopped = step.command[0].stopped;
+        let axis_stopped = [step.command[0].stopped, step.command[1].stopped];
+        let stopped = axis_stopped[0] && axis_stopped[1];
         if step.status == StepStatus::SafeStop {
             safe_stops += 1;
         }
@@ -474,33 +482,22 @@ pub fn run_closed_loop(
         ) {
             fallbacks += 1;
         }
-        if !stopped {
-            let cmd = [
-                step.command[0].amplitude_v,
-                step.command[0].frequency_hz,
-                step.command[1].amplitude_v,
-                step.command[1].frequency_hz,
-            ];
-            let mut bad = !(limits.contains(0, cmd[0], cmd[1], LIMIT_TOL)
-                && limits.contains(1, cmd[2], cmd[3], LIMIT_TOL));
-            if let Some(p) = prev_cmd {
-                for c in 0..4 {
-                    let max = if c % 2 == 0 {
-                        limits.max_amplitude_step_v
-                    } else {
-                        limits.max_frequency_step_hz
-                    };
-                    if (cmd[c] - p[c]).abs() > max + LIMIT_TOL {
-                        bad = true;
-                    }
-                }
+        let mut bad = false;
+        for h in 0..2 {
+            if axis_stopped[h] {
+                prev_cmd[h] = None;
+                continue;
             }
-            if bad {
-                violations += 1;
+            let cmd = [step.command[h].amplitude_v, step.command[h].frequency_hz];
+            bad |= !limits.contains(h, cmd[0], cmd[1], LIMIT_TOL);
+            if let Some(p) = prev_cmd[h] {
+                bad |= (cmd[0] - p[0]).abs() > limits.max_amplitude_step_v + LIMIT_TOL;
+                bad |= (cmd[1] - p[1]).abs() > limits.max_frequency_step_hz + LIMIT_TOL;
             }
-            prev_cmd = Some(cmd);
-        } else {
-            prev_cmd = None;
+            prev_cmd[h] = Some(cmd);
+        }
+        if bad {
+            violations += 1;
         }
         solve_sum += step.solve_us;
         solve_max = solve_max.max(step.solve_us);
@@ -538,6 +535,8 @@ pub fn run_closed_loop(
             step_us: step.step_us,
             measurement_age_s: step.measurement_age_s,
             stopped,
+            stopped_x: axis_stopped[0],
+            stopped_y: axis_stopped[1],
             map_gain_x: step.map_gain[0],
             map_gain_y: step.map_gain[1],
         });

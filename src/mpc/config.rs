@@ -114,6 +114,22 @@ pub struct MpcConfig {
     pub map_gain_adaptation: f64,
     pub map_gain_range: [f64; 2],
     pub map_gain_min_displacement_um: f64,
+    /// Minor-axis switch-off (an addition to the paper's upper layer, docs/mpc.md): in case 1,
+    /// far from every obstacle, an axis whose desired velocity component
+    /// w_h = V_d·v_s,h + (PP_s)_h / `axis_off_error_time_s` is below `axis_off_ratio` times the
+    /// axis' minimum speed (the map at the optimizer floor: a_min, f_min) gets direction "0":
+    /// its drive is stopped below the dead zone and the lower layer holds v_h = 0 over the
+    /// horizon. It is switched on again when |w_h| reaches `axis_on_ratio` times that minimum
+    /// (hysteresis). Without it, an axis that should barely move still moves at ≥ v_min
+    /// (≈ 2 µm/s on the fitted maps) and ‖v‖ sits above V_d on the near-straight parts.
+    /// `false` gives the paper's rule (both axes always driven).
+    pub axis_switch_off: bool,
+    /// Off threshold |w_h| < ratio · v_min,h (dimensionless, 0 < off < on).
+    pub axis_off_ratio: f64,
+    /// On threshold |w_h| ≥ ratio · v_min,h (dimensionless).
+    pub axis_on_ratio: f64,
+    /// Time over which the position error to the path is to be closed in w_h [s].
+    pub axis_off_error_time_s: f64,
     /// Clarabel iteration limit and tolerances.
     pub solver_max_iter: u32,
     pub solver_tol: f64,
@@ -149,6 +165,10 @@ impl Default for MpcConfig {
             map_gain_adaptation: 0.1,
             map_gain_range: [0.6, 1.6],
             map_gain_min_displacement_um: 1.0,
+            axis_switch_off: true,
+            axis_off_ratio: 0.5,
+            axis_on_ratio: 0.8,
+            axis_off_error_time_s: 4.0,
             solver_max_iter: 100,
             solver_tol: 1e-7,
             solver_iterative_refinement: false,
@@ -337,6 +357,27 @@ impl MpcConfig {
             c.map_gain_min_displacement_um,
             c.map_gain_min_displacement_um > 0.0,
             "greater than 0 µm".into(),
+        )?;
+        range(
+            "axis_off_ratio",
+            c.axis_off_ratio,
+            c.axis_off_ratio > 0.0 && c.axis_off_ratio < c.axis_on_ratio,
+            format!(
+                "greater than 0 and below axis_on_ratio = {}",
+                c.axis_on_ratio
+            ),
+        )?;
+        range(
+            "axis_on_ratio",
+            c.axis_on_ratio,
+            c.axis_on_ratio > 0.0 && c.axis_on_ratio <= 10.0,
+            "greater than 0 and at most 10".into(),
+        )?;
+        range(
+            "axis_off_error_time_s",
+            c.axis_off_error_time_s,
+            c.axis_off_error_time_s > 0.0,
+            "greater than 0 s".into(),
         )?;
         range(
             "solver_max_iter",

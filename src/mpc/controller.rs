@@ -15,7 +15,7 @@ use std::sync::Arc;
 
 use super::config::MpcConfig;
 use super::qp::{LtvQp, QpData, SolveInfo};
-use super::upper::{self, AvoidanceMemory, UpperDecision};
+use super::upper::{self, AvoidanceMemory, AxisSwitchMemory, UpperDecision};
 use super::MpcError;
 use crate::axis::{Axis, Direction, VelocityModel};
 use crate::geometry::path::{add, norm, scale, sub, Projection, Vec2};
@@ -45,7 +45,8 @@ pub struct AxisCommand {
     pub amplitude_v: f64,
     pub frequency_hz: f64,
     pub direction: Direction,
-    /// Safe stop: drive below the dead zone (the loop stops the axis).
+    /// Axis not driven (the loop stops it, below the dead zone): a safe stop, or the axis is
+    /// switched off by the upper layer (direction "0", [`UpperDecision::axis_on`]).
     pub stopped: bool,
 }
 
@@ -115,7 +116,11 @@ pub struct Controller {
     /// Inputs in effect [a_x, f_x, a_y, f_y] and directions.
     applied: [f64; 4],
     directions: [Direction; 2],
+    /// Safe stop in effect (both axes).
     stopped: bool,
+    /// Per axis: not driven (safe stop or switched off); a restarted axis starts at once.
+    axis_stopped: [bool; 2],
+    switch_memory: AxisSwitchMemory,
     plan: Vec<f64>,
     plan_age: usize,
     plan_valid: bool,
@@ -234,6 +239,8 @@ impl Controller {
             applied,
             directions: [Direction::Forward; 2],
             stopped: true,
+            axis_stopped: [true; 2],
+            switch_memory: AxisSwitchMemory::default(),
             plan: vec![0.0; 4 * n],
             plan_age: 0,
             plan_valid: false,
@@ -388,6 +395,13 @@ impl Controller {
                     * self
                         .model
                         .velocity_um_s(PLANE[h], dirs[h], dr[2 * h], dr[2 * h + 1]);
+                if !dec.axis_on[h] {
+                    // Direction "0": the drive is stopped, v_h = 0 whatever U_h (Tikhonov
+                    // keeps U_h = 0, the parked inputs stay at the optimizer floor).
+                    bj[2 * h] = 0.0;
+                    bj[2 * h + 1] = 0.0;
+                    vj[h] = 0.0;
+                }
             }
             d.b[j] = bj;
             self.nom_vel[j] = vj;
@@ -476,14 +490,46 @@ impl Controller {
         };
         self.s_prev = Some(proj.s_um);
         let frame = self.path.frame_at(proj.s_um);
-        let dec = upper::decide(&self.cfg, p0, &frame, &self.obstacles, &mut self.memory);
+        let mut dec = upper::decide(&self.cfg, p0, &frame, &self.obstacles, &mut self.memory);
         let th = dec.th_s;
         let n = self.cfg.horizon_steps;
+        // Minor-axis switch-off against each axis' slowest driven speed (map at the floor).
+        let mut v_min = [[0.0; 2]; 2];
+        for (h, vm) in v_min.iter_mut().enumerate() {
+            for (i, d) in Direction::BOTH.into_iter().enumerate() {
+                vm[i] = self
+                    .sample(
+                        h,
+                        d,
+                        self.data.state_min[2 * h],
+                        self.data.state_min[2 * h + 1],
+                    )
+                    .velocity_um_s
+                    .abs()
+                    .max(1e-6);
+            }
+        }
+        upper::switch_axes(
+            &self.cfg,
+            &mut dec,
+            p0,
+            &frame,
+            &self.obstacles,
+            v_min,
+            &mut self.switch_memory,
+        );
 
         // Previous inputs (restart from the optimizer minimum after a stop).
         if self.stopped {
             self.applied = self.data.state_min;
             self.plan_valid = false;
+        }
+        for h in 0..2 {
+            if !dec.axis_on[h] || self.axis_stopped[h] {
+                // Off, or restarting after being off: parked at the optimizer floor.
+                self.applied[2 * h] = self.data.state_min[2 * h];
+                self.applied[2 * h + 1] = self.data.state_min[2 * h + 1];
+            }
         }
         for c in 0..4 {
             self.applied[c] = self.applied[c].clamp(self.data.state_min[c], self.data.state_max[c]);
@@ -504,9 +550,12 @@ impl Controller {
         }
         let mut v_init = [0.0; 2];
         for h in 0..2 {
-            v_init[h] = self
-                .sample(h, dirs[h], self.applied[2 * h], self.applied[2 * h + 1])
-                .velocity_um_s;
+            v_init[h] = if dec.axis_on[h] {
+                self.sample(h, dirs[h], self.applied[2 * h], self.applied[2 * h + 1])
+                    .velocity_um_s
+            } else {
+                0.0
+            };
         }
         self.data.v_init_um_s = v_init;
         // p_s|k+m: where a tip moving along Γ at V_d from the current projection would be
@@ -643,12 +692,18 @@ impl Controller {
         // Apply the first increment of the plan.
         let mut new_inputs = [0.0; 4];
         for c in 0..4 {
-            let inc = self.plan[c].clamp(-self.data.inc_max[c], self.data.inc_max[c]);
+            let inc = if dec.axis_on[c / 2] {
+                self.plan[c].clamp(-self.data.inc_max[c], self.data.inc_max[c])
+            } else {
+                0.0
+            };
             new_inputs[c] =
                 (self.applied[c] + inc).clamp(self.data.state_min[c], self.data.state_max[c]);
         }
         self.plan_valid = true;
-        self.commit(now_s, new_inputs, dec.directions, false);
+        let off = [!dec.axis_on[0], !dec.axis_on[1]];
+        self.commit(now_s, new_inputs, dec.directions, off);
+        self.stopped = false;
         let mut command = [AxisCommand {
             amplitude_v: 0.0,
             frequency_hz: 0.0,
@@ -657,6 +712,15 @@ impl Controller {
         }; 2];
         let mut vel = [0.0; 2];
         for h in 0..2 {
+            if off[h] {
+                command[h] = AxisCommand {
+                    amplitude_v: self.cfg.safe_stop_amplitude_v,
+                    frequency_hz: new_inputs[2 * h + 1],
+                    direction: dec.directions[h],
+                    stopped: true,
+                };
+                continue;
+            }
             command[h] = AxisCommand {
                 amplitude_v: new_inputs[2 * h],
                 frequency_hz: new_inputs[2 * h + 1],
@@ -692,14 +756,15 @@ impl Controller {
 
     /// Records the new drive: inputs, and the velocity segment used by the estimator. A new
     /// drive takes effect at the next period boundary, on average half a period later.
-    fn commit(&mut self, now_s: f64, inputs: [f64; 4], dirs: [Direction; 2], stopped: bool) {
+    /// `off[h]`: axis h is not driven (stopped below the dead zone).
+    fn commit(&mut self, now_s: f64, inputs: [f64; 4], dirs: [Direction; 2], off: [bool; 2]) {
         for h in 0..2 {
-            let latency = if self.stopped {
+            let latency = if self.axis_stopped[h] {
                 0.0
             } else {
                 0.5 / self.applied[2 * h + 1].max(1e-3)
             };
-            let v = if stopped {
+            let v = if off[h] {
                 0.0
             } else {
                 // Segments hold the unscaled map velocity; the estimator applies the gain.
@@ -715,7 +780,7 @@ impl Controller {
         }
         self.applied = inputs;
         self.directions = dirs;
-        self.stopped = stopped;
+        self.axis_stopped = off;
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -736,8 +801,10 @@ impl Controller {
         let f = self.cfg.limits.frequency_min_hz;
         self.plan_valid = false;
         let dirs = self.directions;
-        self.commit(now_s, [a, f[0], a, f[1]], dirs, true);
+        self.commit(now_s, [a, f[0], a, f[1]], dirs, [true; 2]);
+        self.stopped = true;
         self.memory = AvoidanceMemory::default();
+        self.switch_memory = AxisSwitchMemory::default();
         let command = [0, 1].map(|h| AxisCommand {
             amplitude_v: a,
             frequency_hz: f[h],

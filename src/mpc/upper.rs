@@ -33,8 +33,12 @@ impl Case {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct UpperDecision {
     pub case: Case,
-    /// (d_x, d_y).
+    /// (d_x, d_y): the paper's signs of v + δ j.
     pub directions: [Direction; 2],
+    /// Per axis: driven (`true`) or switched off, the direction "0" of [`switch_axes`]
+    /// (drive stopped below the dead zone, v_h = 0 over the horizon). The paper always drives
+    /// both axes; `decide` returns both on.
+    pub axis_on: [bool; 2],
     /// The vector v + δ j whose component signs gave d.
     pub direction_vector: Vec2,
     pub delta: f64,
@@ -95,6 +99,7 @@ pub fn decide(
         return UpperDecision {
             case: Case::One,
             directions: [Direction::from_sign(dv[0]), Direction::from_sign(dv[1])],
+            axis_on: [true; 2],
             direction_vector: dv,
             delta,
             th_s: cfg.th_min_s,
@@ -138,12 +143,71 @@ pub fn decide(
     UpperDecision {
         case,
         directions: [Direction::from_sign(dv[0]), Direction::from_sign(dv[1])],
+        axis_on: [true; 2],
         direction_vector: dv,
         delta,
         th_s,
         obstacle: Some(oi),
         rho_um: rho,
     }
+}
+
+/// Per-axis on/off state of the minor-axis switch-off, kept across control steps for the
+/// hysteresis.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct AxisSwitchMemory {
+    off: [bool; 2],
+}
+
+/// Minor-axis switch-off (addition to §VI, [`MpcConfig::axis_switch_off`]): sets
+/// `dec.axis_on`. Applies only in case 1 with every obstacle beyond r_h1 + N·T_h^min·V_d
+/// (nearer, the paper's rule, both axes driven, is kept and the memory is reset). The desired velocity is
+/// w = V_d·v_s + PP_s/τ; axis h goes off when |w_h| < r_off·v_min,h and back on when
+/// |w_h| ≥ r_on·v_min,h, with v_min,h the axis' slowest driven speed in the direction of w_h
+/// (`v_min_um_s[h][0]` forward, `[1]` backward, both > 0). At least one axis stays on.
+pub fn switch_axes(
+    cfg: &MpcConfig,
+    dec: &mut UpperDecision,
+    p_um: Vec2,
+    frame_s: &Frame,
+    obstacles: &[ObstacleFrame],
+    v_min_um_s: [[f64; 2]; 2],
+    memory: &mut AxisSwitchMemory,
+) {
+    // Near an obstacle (within r_h1 plus the horizon's preview N·T_h^min·V_d) both axes are
+    // driven: with an axis off the QP cannot steer round an obstacle entering the horizon.
+    let preview_um = cfg.horizon_steps as f64 * cfg.th_min_s * cfg.desired_speed_um_s;
+    let near = obstacles
+        .iter()
+        .any(|o| o.obstacle.rho_um(p_um) <= o.obstacle.r_h1_um() + preview_um);
+    if !cfg.axis_switch_off || dec.case != Case::One || near {
+        memory.off = [false; 2];
+        dec.axis_on = [true; 2];
+        return;
+    }
+    // w = V_d v_s + PP_s / τ: along the path at V_d, closing the error to P_s in τ.
+    let pp_s = sub(frame_s.origin_um, p_um);
+    let w = add(
+        scale(frame_s.tangent, cfg.desired_speed_um_s),
+        scale(pp_s, 1.0 / cfg.axis_off_error_time_s),
+    );
+    let mut rel = [0.0; 2];
+    for h in 0..2 {
+        let v_min = v_min_um_s[h][if w[h] < 0.0 { 1 } else { 0 }];
+        rel[h] = w[h].abs() / v_min;
+        let thr = if memory.off[h] {
+            cfg.axis_on_ratio
+        } else {
+            cfg.axis_off_ratio
+        };
+        memory.off[h] = rel[h] < thr;
+    }
+    if memory.off[0] && memory.off[1] {
+        // Never both: keep the axis with the larger relative demand.
+        let keep = if rel[0] >= rel[1] { 0 } else { 1 };
+        memory.off[keep] = false;
+    }
+    dec.axis_on = [!memory.off[0], !memory.off[1]];
 }
 
 #[cfg(test)]
