@@ -25,7 +25,29 @@ fn run(
     step_variation: f64,
     loss: f64,
 ) -> TrialRun {
-    let model = AnalyticVelocityModel::paper_like();
+    run_with_model(
+        AnalyticVelocityModel::paper_like(),
+        path,
+        obstacles,
+        cfg,
+        seed,
+        start,
+        step_variation,
+        loss,
+    )
+}
+
+#[allow(clippy::too_many_arguments)]
+fn run_with_model(
+    model: AnalyticVelocityModel,
+    path: Path,
+    obstacles: &[Obstacle],
+    cfg: MpcConfig,
+    seed: u64,
+    start: [f64; 2],
+    step_variation: f64,
+    loss: f64,
+) -> TrialRun {
     let mut stage = KinematicStage::new(model.clone(), start)
         .with_step_variation(step_variation, seed ^ 0x5eed);
     let mut sensor = IdealSensor::new(FRAME_INTERVAL_S, NOISE_UM, seed)
@@ -41,24 +63,32 @@ fn run(
     run_closed_loop(&mut stage, &mut sensor, &mut ctl, &lc).unwrap()
 }
 
+/// (15) on every driven axis. A stopped axis (safe stop, path end, or switched off by the
+/// upper layer: direction "0") is below the dead zone and not driven, so it is not checked,
+/// exactly as the whole step is not checked during a safe stop.
 fn assert_inputs_in_limits(run: &TrialRun) {
     assert_eq!(run.summary.constraint_violations, 0, "{:?}", run.summary);
     for s in &run.steps {
-        if !s.stopped {
+        if !s.stopped_x {
             assert!(
                 (34.0..=80.0).contains(&s.amplitude_x_v),
                 "k {}: a_x {}",
                 s.k,
                 s.amplitude_x_v
             );
+            assert!((5.0..=20.0).contains(&s.frequency_x_hz));
+        }
+        if !s.stopped_y {
             assert!(
                 (30.0..=80.0).contains(&s.amplitude_y_v),
                 "k {}: a_y {}",
                 s.k,
                 s.amplitude_y_v
             );
-            assert!((5.0..=20.0).contains(&s.frequency_x_hz));
             assert!((5.0..=20.0).contains(&s.frequency_y_hz));
+        }
+        if s.stopped_x || s.stopped_y {
+            assert_eq!(s.stopped, s.stopped_x && s.stopped_y);
         }
     }
 }
@@ -419,5 +449,71 @@ fn obstacle_clearance_survives_a_biased_map() {
             r.summary
         );
         assert!(r.summary.min_rho_um >= 20.0, "{:?}", r.summary);
+    }
+}
+
+/// Bilinear model whose slowest driven speeds at the optimizer floor (35 V, 5 Hz) are those of
+/// the shipped fitted maps of the physics stage: x +2.25/−1.9 µm/s, y +2.0/−2.7 µm/s (the
+/// paper-like model has 1.35–1.8 µm/s there).
+fn high_floor_model() -> AnalyticVelocityModel {
+    // v(35 V, 5 Hz) = g·5·(35 − 10) = 125·g.
+    let g = |v_floor: f64| v_floor / 125.0;
+    AnalyticVelocityModel {
+        gain_um_per_v: [[g(2.25), g(1.9)], [g(2.0), g(2.7)], [g(2.0), g(2.0)]],
+        dead_zone_v: 10.0,
+    }
+}
+
+/// Accepted deviation of the mean ‖v‖ from V_d with the minor-axis switch-off [µm/s]: the
+/// issue's aim band 2.85–3.15 µm/s.
+const SPEED_AIM_TOL_UM_S: f64 = 0.15;
+
+#[test]
+fn minor_axis_switch_off_keeps_speed_at_vd_when_the_speed_floor_is_high() {
+    // Regression for the physics-stage finding: with both axes always driven, an axis that
+    // should barely move still moves at ≥ v_min ≈ 2 µm/s, so ‖v‖ ≥ √(v_major² + v_min²)
+    // sits above V_d. The switch-off (direction "0") brings ‖v‖ back to V_d; the paper's
+    // rule, kept as `axis_switch_off: false`, shows the effect.
+    let path = Path::eight([0.0, 0.0], 300.0, 150.0).unwrap();
+    for seed in 0..2 {
+        let r = run_with_model(
+            high_floor_model(),
+            path.clone(),
+            &[],
+            MpcConfig::default(),
+            seed,
+            [0.0, 0.0],
+            0.0,
+            0.0,
+        );
+        let s = &r.summary;
+        assert_eq!(s.outcome, TrialOutcome::Completed, "{s:?}");
+        assert!(s.mean_error_um <= 2.5, "{s:?}");
+        assert!(s.max_error_um < 10.0, "{s:?}");
+        assert!(
+            (s.mean_speed_um_s - 3.0).abs() <= SPEED_AIM_TOL_UM_S,
+            "{s:?}"
+        );
+        assert_inputs_in_limits(&r);
+        assert!(r.steps.iter().any(|x| x.stopped_x != x.stopped_y));
+        let paper = run_with_model(
+            high_floor_model(),
+            path.clone(),
+            &[],
+            MpcConfig {
+                axis_switch_off: false,
+                ..MpcConfig::default()
+            },
+            seed,
+            [0.0, 0.0],
+            0.0,
+            0.0,
+        );
+        let p = &paper.summary;
+        assert!(
+            p.mean_speed_um_s > 3.0 + SPEED_AIM_TOL_UM_S,
+            "paper rule {p:?}"
+        );
+        assert!(paper.steps.iter().all(|x| x.stopped_x == x.stopped_y));
     }
 }

@@ -855,10 +855,79 @@ mod tests {
     /// Pure floating-point tolerance of the propagated estimate [µm].
     const EST_TOL_UM: f64 = 1e-9;
 
+    /// Controller on a line along x with both axes always driven (the paper's rule): these
+    /// tests check the estimator and the map gain on both axes, which the minor-axis
+    /// switch-off would leave with a stopped y axis on this path.
     fn controller(obstacles: &[Obstacle]) -> Controller {
+        let cfg = MpcConfig {
+            axis_switch_off: false,
+            ..MpcConfig::default()
+        };
+        controller_with(obstacles, cfg)
+    }
+
+    fn controller_with(obstacles: &[Obstacle], cfg: MpcConfig) -> Controller {
         let path = Arc::new(Path::line([0.0, 0.0], [200.0, 0.0]).unwrap());
         let model: Arc<dyn VelocityModel> = Arc::new(AnalyticVelocityModel::paper_like());
-        Controller::new(MpcConfig::default(), path, obstacles, model).unwrap()
+        Controller::new(cfg, path, obstacles, model).unwrap()
+    }
+
+    #[test]
+    fn minor_axis_switches_off_and_back_on_with_hysteresis() {
+        // Line along x: on the path the desired y component is 0, so y is stopped (direction
+        // "0") and the estimate does not move in y; x alone carries V_d.
+        let mut c = controller_with(&[], MpcConfig::default());
+        c.observe(SensorReading::Measured {
+            position_um: [1.0, 0.0],
+            timestamp_s: 0.0,
+        });
+        let out = c.step(0.0);
+        assert_eq!(out.decision.axis_on, [true, false]);
+        assert!(out.command[1].stopped && !out.command[0].stopped);
+        assert!(out.command[1].amplitude_v < 10.0, "below the dead zone");
+        assert_eq!(out.velocity_um_s[1], 0.0);
+        assert!(
+            (out.velocity_um_s[0] - 3.0).abs() < 0.3,
+            "{:?}",
+            out.velocity_um_s
+        );
+        let (p, _) = c.estimate_um(2.0).unwrap();
+        assert_eq!(p[1], 0.0);
+        // v_min,y at (35 V, 5 Hz): forward 1.35 µm/s, backward 1.79 µm/s; τ = 4 s.
+        // Error 4 µm below the path: |w_y| = 1.0 < 0.8·1.35 = 1.08, still off (hysteresis).
+        c.observe(SensorReading::Measured {
+            position_um: [7.0, -4.0],
+            timestamp_s: 2.0,
+        });
+        let out = c.step(2.0);
+        assert_eq!(out.decision.axis_on, [true, false]);
+        // Error 5 µm: |w_y| = 1.25 ≥ 1.08: y is driven again, forward, from the optimizer floor.
+        c.observe(SensorReading::Measured {
+            position_um: [13.0, -5.0],
+            timestamp_s: 4.0,
+        });
+        let out = c.step(4.0);
+        assert_eq!(out.decision.axis_on, [true, true]);
+        assert_eq!(out.command[1].direction, Direction::Forward);
+        assert!(!out.command[1].stopped);
+        assert!((35.0..=36.0).contains(&out.command[1].amplitude_v));
+        assert!(out.velocity_um_s[1] > 0.0);
+        // Back near the path: |w_y| = 0.5 < 0.5·1.35 → off again.
+        c.observe(SensorReading::Measured {
+            position_um: [19.0, -2.0],
+            timestamp_s: 6.0,
+        });
+        let out = c.step(6.0);
+        assert_eq!(out.decision.axis_on, [true, false]);
+        // The paper's rule keeps both axes driven.
+        let mut c = controller(&[]);
+        c.observe(SensorReading::Measured {
+            position_um: [1.0, 0.0],
+            timestamp_s: 0.0,
+        });
+        let out = c.step(0.0);
+        assert_eq!(out.decision.axis_on, [true, true]);
+        assert!(!out.command[1].stopped);
     }
 
     #[test]
