@@ -89,18 +89,21 @@ fn assert_inputs_within_bounds(run: &Path, experiment: &str) {
         .collect()
         .unwrap();
     assert!(steps.height() > 0);
-    let stopped: Vec<bool> = steps
-        .column("stopped")
-        .unwrap()
-        .bool()
-        .unwrap()
-        .iter()
-        .map(|v| v.unwrap_or(false))
-        .collect();
+    let flags = |c: &str| -> Vec<bool> {
+        steps
+            .column(c)
+            .unwrap()
+            .bool()
+            .unwrap()
+            .iter()
+            .map(|v| v.unwrap_or(false))
+            .collect()
+    };
     let trial = f64s(&steps, "trial");
-    for (col_a, col_f, a_min) in [
-        ("amplitude_x_v", "frequency_x_hz", 34.0),
-        ("amplitude_y_v", "frequency_y_hz", 30.0),
+    // An axis that is stopped (safe stop, path end, or switched off) is not driven: exempt.
+    for (col_a, col_f, a_min, stopped) in [
+        ("amplitude_x_v", "frequency_x_hz", 34.0, flags("stopped_x")),
+        ("amplitude_y_v", "frequency_y_hz", 30.0, flags("stopped_y")),
     ] {
         let a = f64s(&steps, col_a);
         let f = f64s(&steps, col_f);
@@ -145,6 +148,9 @@ fn eight_shape_tracks_the_path_like_the_paper() {
     // Paper: mean tracking error 2.5 px (1 px = 1 µm), worst case below 10 µm.
     assert!(mean <= 2.5, "mean tracking error {mean} µm");
     assert!(worst < 10.0, "worst tracking error {worst} µm");
+    // Paper Fig. 6b: the speed ‖v‖ fluctuates around V_d = 3 µm/s; accepted 3 ± 0.3 µm/s.
+    let speed = f64s(&t, "mean_speed_um_s").iter().sum::<f64>() / 10.0;
+    assert!((speed - 3.0).abs() <= 0.3, "mean speed {speed} µm/s");
     assert_eq!(f64s(&t, "violations").iter().sum::<f64>(), 0.0);
     assert_inputs_within_bounds(&run, "eight");
 }

@@ -209,6 +209,8 @@ fn step_frame(exp: &str, rows: &[StepRecord]) -> PolarsResult<DataFrame> {
         "step_us" => col!(step_us),
         "measurement_age_s" => col!(measurement_age_s),
         "stopped" => col!(stopped),
+        "stopped_x" => col!(stopped_x),
+        "stopped_y" => col!(stopped_y),
         "map_gain_x" => col!(map_gain_x),
         "map_gain_y" => col!(map_gain_y),
     )

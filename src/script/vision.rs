@@ -77,9 +77,9 @@ fn make_sem(session: &SessionRef, opts: Map) -> RhaiResult<SemHandle> {
     let mut cfg_map = opts.clone();
     let mut particles = Vec::new();
     if let Some(v) = cfg_map.remove("particles") {
-        let arr = v
-            .into_array()
-            .or_else(|_| fail("sem(): option `particles` must be an array of [x_um, y_um, r_um]"))?;
+        let arr = v.into_array().or_else(|_| {
+            fail("sem(): option `particles` must be an array of [x_um, y_um, r_um]")
+        })?;
         for (i, p) in arr.iter().enumerate() {
             let q = p
                 .clone()
@@ -97,10 +97,13 @@ fn make_sem(session: &SessionRef, opts: Map) -> RhaiResult<SemHandle> {
         None => derived_seed(run_seed, "scene"),
     };
     if !cfg_map.contains_key("seed") {
-        cfg_map.insert("seed".into(), (derived_seed(run_seed, "sem") as i64 & i64::MAX).into());
+        cfg_map.insert(
+            "seed".into(),
+            (derived_seed(run_seed, "sem") as i64 & i64::MAX).into(),
+        );
     }
-    let json = super::to_json_plain(&Dynamic::from_map(cfg_map))
-        .map_err(|t| format!("sem(): {t}"))?;
+    let json =
+        super::to_json_plain(&Dynamic::from_map(cfg_map)).map_err(|t| format!("sem(): {t}"))?;
     let cfg: SemConfig = serde_json::from_value(json).map_err(|e| {
         format!(
             "sem(): {e} (options are the SemConfig fields of docs/vision.md, plus {})",
@@ -123,11 +126,10 @@ fn localize(
     img: &ImageHandle,
     predicted: Option<[f64; 2]>,
 ) -> RhaiResult<Map> {
-    let m = l
-        .0
-        .borrow_mut()
-        .localize_um(&img.0, predicted)
-        .map_err(lib_err("localize"))?;
+    let m =
+        l.0.borrow_mut()
+            .localize_um(&img.0, predicted)
+            .map_err(lib_err("localize"))?;
     let df = localization_frame(&m).map_err(lib_err("localize"))?;
     session
         .borrow_mut()
@@ -181,7 +183,9 @@ impl ScriptModule for VisionModule {
             engine,
             "sem",
             ["options: map", "Sem"],
-            move |opts: Map| -> RhaiResult<SemHandle> { make_sem(&s.upgrade().expect("session"), opts) }
+            move |opts: Map| -> RhaiResult<SemHandle> {
+                make_sem(&s.upgrade().expect("session"), opts)
+            }
         );
         reg!(
             engine,
@@ -189,11 +193,10 @@ impl ScriptModule for VisionModule {
             ["sem: Sem", "stage: Stage", "Image"],
             |m: &mut SemHandle, st: StageHandle| -> RhaiResult<ImageHandle> {
                 let mut stage = st.stage.borrow_mut();
-                let f = m
-                    .0
-                    .borrow_mut()
-                    .acquire(stage.as_mut())
-                    .map_err(lib_err("capture"))?;
+                let f =
+                    m.0.borrow_mut()
+                        .acquire(stage.as_mut())
+                        .map_err(lib_err("capture"))?;
                 Ok(ImageHandle(Rc::new(f)))
             }
         );
@@ -209,11 +212,10 @@ impl ScriptModule for VisionModule {
                     args::num(&xy[0], "render", "stage_xy_um")?,
                     args::num(&xy[1], "render", "stage_xy_um")?,
                 ];
-                let f = m
-                    .0
-                    .borrow_mut()
-                    .render_static(p, 0.0)
-                    .map_err(lib_err("render"))?;
+                let f =
+                    m.0.borrow_mut()
+                        .render_static(p, 0.0)
+                        .map_err(lib_err("render"))?;
                 Ok(ImageHandle(Rc::new(f)))
             }
         );
@@ -223,12 +225,12 @@ impl ScriptModule for VisionModule {
             ["sem: Sem", "Localizer"],
             |m: &mut SemHandle| -> RhaiResult<LocalizerHandle> {
                 let size = crate::feedback::TEMPLATE_SIZE_PX;
-                let t = m
-                    .0
-                    .borrow_mut()
-                    .probe_template(size, size)
-                    .map_err(lib_err("localizer"))?;
-                let l = Localizer::new(t, LocalizerConfig::default()).map_err(lib_err("localizer"))?;
+                let t =
+                    m.0.borrow_mut()
+                        .probe_template(size, size)
+                        .map_err(lib_err("localizer"))?;
+                let l =
+                    Localizer::new(t, LocalizerConfig::default()).map_err(lib_err("localizer"))?;
                 Ok(LocalizerHandle(Rc::new(RefCell::new(l))))
             }
         );
@@ -237,17 +239,24 @@ impl ScriptModule for VisionModule {
             "localizer",
             ["image: Image", "options: map", "Localizer"],
             |img: &mut ImageHandle, opts: Map| -> RhaiResult<LocalizerHandle> {
-                let o = Options::new(&opts, "localizer", &["x_px", "y_px", "width_px", "height_px"])?;
+                let o = Options::new(
+                    &opts,
+                    "localizer",
+                    &["x_px", "y_px", "width_px", "height_px"],
+                )?;
                 let (w, h) = (img.0.width() as f64, img.0.height() as f64);
                 let x = o.num_or("x_px", f64::NAN, 0.0, w, "px")?;
                 let y = o.num_or("y_px", f64::NAN, 0.0, h, "px")?;
                 if x.is_nan() || y.is_nan() {
-                    return fail("localizer(): options `x_px` and `y_px` (the clicked tip) are required");
+                    return fail(
+                        "localizer(): options `x_px` and `y_px` (the clicked tip) are required",
+                    );
                 }
                 let tw = o.count_or("width_px", 41, 10_000)?;
                 let th = o.count_or("height_px", 41, 10_000)?;
                 let t = Template::around(&img.0, [x, y], tw, th).map_err(lib_err("localizer"))?;
-                let l = Localizer::new(t, LocalizerConfig::default()).map_err(lib_err("localizer"))?;
+                let l =
+                    Localizer::new(t, LocalizerConfig::default()).map_err(lib_err("localizer"))?;
                 Ok(LocalizerHandle(Rc::new(RefCell::new(l))))
             }
         );
@@ -288,7 +297,12 @@ impl ScriptModule for VisionModule {
         reg!(
             engine,
             "localize",
-            ["localizer: Localizer", "image: Image", "predicted_um: array", "map"],
+            [
+                "localizer: Localizer",
+                "image: Image",
+                "predicted_um: array",
+                "map"
+            ],
             move |l: &mut LocalizerHandle, img: ImageHandle, p: Array| -> RhaiResult<Map> {
                 if p.len() != 2 {
                     return fail("localize(): `predicted_um` must be [x_um, y_um]");
@@ -316,7 +330,9 @@ impl ScriptModule for VisionModule {
                 if let Some(dir) = p.parent() {
                     std::fs::create_dir_all(dir).map_err(lib_err("save_png"))?;
                 }
-                img.0.save_png(&p, BitDepth::Eight).map_err(lib_err("save_png"))
+                img.0
+                    .save_png(&p, BitDepth::Eight)
+                    .map_err(lib_err("save_png"))
             }
         );
         let s = Rc::downgrade(session);
@@ -327,15 +343,29 @@ impl ScriptModule for VisionModule {
             move |path: &str| -> RhaiResult<ImageHandle> {
                 let sess = s.upgrade().expect("session");
                 let p = sess.borrow().resolve_path(path);
-                let f = Frame::load(&p, 1.0, [0.0, 0.0], 0.0, 0.0).map_err(lib_err("load_image"))?;
+                let f =
+                    Frame::load(&p, 1.0, [0.0, 0.0], 0.0, 0.0).map_err(lib_err("load_image"))?;
                 Ok(ImageHandle(Rc::new(f)))
             }
         );
-        reg!(engine, "width", ["image: Image", "int"], |i: &mut ImageHandle| i.0.width() as i64);
-        reg!(engine, "height", ["image: Image", "int"], |i: &mut ImageHandle| i.0.height() as i64);
-        reg!(engine, "t_start_s", ["image: Image", "float"], |i: &mut ImageHandle| i
-            .0
-            .t_start_s());
+        reg!(
+            engine,
+            "width",
+            ["image: Image", "int"],
+            |i: &mut ImageHandle| i.0.width() as i64
+        );
+        reg!(
+            engine,
+            "height",
+            ["image: Image", "int"],
+            |i: &mut ImageHandle| i.0.height() as i64
+        );
+        reg!(
+            engine,
+            "t_start_s",
+            ["image: Image", "float"],
+            |i: &mut ImageHandle| i.0.t_start_s()
+        );
         let s = Rc::downgrade(session);
         reg!(
             engine,
@@ -344,17 +374,26 @@ impl ScriptModule for VisionModule {
             move |folder: &str| -> RhaiResult<ReplayHandle> {
                 let sess = s.upgrade().expect("session");
                 let p = sess.borrow().resolve_path(folder);
-                let r = ReplayFolder::open(&p, ReplayConfig::default()).map_err(lib_err("replay"))?;
+                let r =
+                    ReplayFolder::open(&p, ReplayConfig::default()).map_err(lib_err("replay"))?;
                 Ok(ReplayHandle(Rc::new(RefCell::new(r))))
             }
         );
-        reg!(engine, "len", ["replay: Replay", "int"], |r: &mut ReplayHandle| r.0.borrow().len() as i64);
+        reg!(
+            engine,
+            "len",
+            ["replay: Replay", "int"],
+            |r: &mut ReplayHandle| r.0.borrow().len() as i64
+        );
         reg!(
             engine,
             "next_image",
             ["replay: Replay", "Image"],
             |r: &mut ReplayHandle| -> RhaiResult<ImageHandle> {
-                let f = r.0.borrow_mut().next_frame().map_err(lib_err("next_image"))?;
+                let f =
+                    r.0.borrow_mut()
+                        .next_frame()
+                        .map_err(lib_err("next_image"))?;
                 Ok(ImageHandle(Rc::new(f)))
             }
         );
@@ -363,7 +402,8 @@ impl ScriptModule for VisionModule {
             "detect_obstacles",
             ["image: Image", "r_s_margin_um: number", "array"],
             |img: &mut ImageHandle, margin: Dynamic| -> RhaiResult<Array> {
-                let margin = args::num_in(&margin, "detect_obstacles", "r_s_margin_um", 0.0, 1e4, "µm")?;
+                let margin =
+                    args::num_in(&margin, "detect_obstacles", "r_s_margin_um", 0.0, 1e4, "µm")?;
                 let found = detect_obstacles(&img.0, &DetectionConfig::default())
                     .map_err(lib_err("detect_obstacles"))?;
                 found
@@ -386,11 +426,17 @@ impl ScriptModule for VisionModule {
                 vec![c[0].into(), c[1].into()]
             }
         );
-        reg!(engine, "r_c_um", ["obstacle: Obstacle", "float"], |o: &mut ObstacleHandle| o
-            .0
-            .r_c_um());
-        reg!(engine, "r_s_um", ["obstacle: Obstacle", "float"], |o: &mut ObstacleHandle| o
-            .0
-            .r_s_um());
+        reg!(
+            engine,
+            "r_c_um",
+            ["obstacle: Obstacle", "float"],
+            |o: &mut ObstacleHandle| o.0.r_c_um()
+        );
+        reg!(
+            engine,
+            "r_s_um",
+            ["obstacle: Obstacle", "float"],
+            |o: &mut ObstacleHandle| o.0.r_s_um()
+        );
     }
 }
