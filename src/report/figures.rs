@@ -771,7 +771,13 @@ fn inputs(run: &RunData, b: &InputBounds) -> Result<FigureSpec, ReportError> {
                 let (Some(t), Some(mut v)) = (f64s(df, "t_s"), f64s(df, c)) else {
                     continue;
                 };
-                if let Some(stopped) = f64s(df, "stopped") {
+                // Per-axis stop flags (x columns: stopped_x, y columns: stopped_y) when present.
+                let flag = if c.contains("_x_") {
+                    "stopped_x"
+                } else {
+                    "stopped_y"
+                };
+                if let Some(stopped) = f64s(df, flag).or_else(|| f64s(df, "stopped")) {
                     // A stopped axis applies no sawtooth: break the line there.
                     for (x, s) in v.iter_mut().zip(stopped) {
                         if s != 0.0 {

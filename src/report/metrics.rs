@@ -215,55 +215,64 @@ fn step_aggregates(df: &DataFrame, b: &InputBounds) -> Result<DataFrame, ReportE
         "frequency_y_hz",
     ];
     if inputs.iter().all(|c| has(df, c)) {
-        let applied = if has(df, "stopped") {
-            col("stopped").cast(DataType::Boolean).not()
-        } else {
-            lit(true)
+        // An axis is driven unless it is stopped (safe stop, path end, or switched off): per-axis
+        // flags when the table has them, else the step-wide `stopped`.
+        let driven = |axis: &str| {
+            let per_axis = format!("stopped_{axis}");
+            if has(df, &per_axis) {
+                col(per_axis.as_str()).cast(DataType::Boolean).not()
+            } else if has(df, "stopped") {
+                col("stopped").cast(DataType::Boolean).not()
+            } else {
+                lit(true)
+            }
         };
-        lf = lf.with_column(applied.alias("__applied"));
-        let ranges = [
-            (inputs[0], b.amplitude_x_v),
-            (inputs[1], b.frequency_x_hz),
-            (inputs[2], b.amplitude_y_v),
-            (inputs[3], b.frequency_y_hz),
+        lf = lf.with_columns([driven("x").alias("__on_x"), driven("y").alias("__on_y")]);
+        let axes = [
+            (
+                "__on_x",
+                inputs[0],
+                b.amplitude_x_v,
+                inputs[1],
+                b.frequency_x_hz,
+            ),
+            (
+                "__on_y",
+                inputs[2],
+                b.amplitude_y_v,
+                inputs[3],
+                b.frequency_y_hz,
+            ),
         ];
         let mut outside = lit(false);
-        for (c, (lo, hi)) in ranges {
-            outside = outside
-                .or(col(c).lt(lit(lo - BOUND_TOL)))
-                .or(col(c).gt(lit(hi + BOUND_TOL)));
-        }
         let mut jump = lit(false);
-        for (c, max) in [
-            (inputs[0], b.max_amplitude_step_v),
-            (inputs[1], b.max_frequency_step_hz),
-            (inputs[2], b.max_amplitude_step_v),
-            (inputs[3], b.max_frequency_step_hz),
-        ] {
-            let d = col(c) - col(c).shift(lit(1));
-            jump = jump
-                .or(d.clone().gt(lit(max + BOUND_TOL)))
-                .or(d.lt(lit(-(max + BOUND_TOL))));
+        for (on, ca, (alo, ahi), cf, (flo, fhi)) in axes {
+            let out_axis = col(ca)
+                .lt(lit(alo - BOUND_TOL))
+                .or(col(ca).gt(lit(ahi + BOUND_TOL)))
+                .or(col(cf).lt(lit(flo - BOUND_TOL)))
+                .or(col(cf).gt(lit(fhi + BOUND_TOL)));
+            outside = outside.or(col(on).and(out_axis));
+            // (13) compares an applied input with the previous applied one (not across a stop).
+            let mut jump_axis = lit(false);
+            for (c, max) in [(ca, b.max_amplitude_step_v), (cf, b.max_frequency_step_hz)] {
+                let d = col(c) - col(c).shift(lit(1));
+                jump_axis = jump_axis
+                    .or(d.clone().gt(lit(max + BOUND_TOL)))
+                    .or(d.lt(lit(-(max + BOUND_TOL))));
+            }
+            jump = jump.or(col(on).and(col(on).shift(lit(1))).and(jump_axis));
         }
+        let applied = col("__on_x").or(col("__on_y"));
+        aggs.push(applied.cast(DataType::UInt32).sum().alias("applied_steps"));
         aggs.push(
-            col("__applied")
-                .cast(DataType::UInt32)
-                .sum()
-                .alias("applied_steps"),
-        );
-        aggs.push(
-            col("__applied")
-                .and(outside)
+            outside
                 .cast(DataType::UInt32)
                 .sum()
                 .alias("bound_violations"),
         );
-        // (13) compares an applied input with the previous applied one (not across a stop).
         aggs.push(
-            col("__applied")
-                .and(col("__applied").shift(lit(1)))
-                .and(jump)
-                .cast(DataType::UInt32)
+            jump.cast(DataType::UInt32)
                 .sum()
                 .alias("increment_violations"),
         );
