@@ -23,6 +23,8 @@ pub mod frame;
 pub mod localizer;
 pub mod matcher;
 pub mod obstacles;
+#[cfg(feature = "opencv")]
+pub mod opencv_matcher;
 pub mod scene;
 pub mod sem;
 pub mod source;
@@ -34,6 +36,8 @@ pub use localizer::{
 };
 pub use matcher::{PureRustMatcher, ScoreMap, SearchRegion, Template, TemplateMatcher};
 pub use obstacles::{detect_obstacles, CoveringDisc, DetectedObstacle, DetectionConfig};
+#[cfg(feature = "opencv")]
+pub use opencv_matcher::OpenCvMatcher;
 pub use scene::{Particle, ProbeConfig, SceneConfig, SubstrateConfig};
 pub use sem::{MaskBand, ScanMode, Sem, SemConfig};
 pub use source::{FrameRecorder, FrameSource, ReplayConfig, ReplayFolder};
@@ -91,6 +95,8 @@ pub enum VisionError {
     NoTruePosition,
     #[error("stage fault during the scan: {0}")]
     Stage(#[from] PlantError),
+    #[error("matching backend: {0}")]
+    Backend(String),
 }
 
 /// Checks that `value` is finite and inside `[lo, hi]`, naming `field` in the error.
