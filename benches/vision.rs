@@ -127,6 +127,24 @@ fn benches(c: &mut Criterion) {
             black_box(map.scores[0])
         })
     });
+    #[cfg(feature = "opencv")]
+    {
+        // `cargo bench --features opencv --bench vision`: the same full-frame search in OpenCV.
+        use nanompc::vision::OpenCvMatcher;
+        for (name, t) in [
+            ("match_full_frame_t40_opencv", &template),
+            ("match_full_frame_t40_opencv_unmasked", &unmasked),
+        ] {
+            c.bench_function(name, |b| {
+                b.iter(|| {
+                    OpenCvMatcher
+                        .match_region(&frame, t, full, &mut map)
+                        .unwrap();
+                    black_box(map.scores[0])
+                })
+            });
+        }
+    }
     c.bench_function("detect_obstacles_610x460", |b| {
         b.iter(|| black_box(detect_obstacles(&frame, &DetectionConfig::default()).unwrap()))
     });

@@ -14,6 +14,7 @@ fn options(experiment, path) {
         path: path,
         maps: maps(),
         sensor: param("sensor", "sem"),
+        scan_mode: param("scan_mode", 1),
         controller: #{ desired_speed_um_s: param("speed_um_s", 3.0) },
     }
 }
