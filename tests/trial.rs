@@ -219,3 +219,30 @@ fn trials_are_deterministic_and_independent_of_parallelism() {
     assert_eq!(ta, tb);
     assert_eq!(ta.height(), 3);
 }
+
+/// SEM localization error of a probe moving at ≈ 3 µm/s: the match averages lines scanned
+/// around the tip's line (≈ 0.14 µm lag bias, docs/vision.md) plus noise; 0.5 µm RMS bounds it.
+const MOVING_PROBE_RMS_UM: f64 = 0.5;
+
+#[test]
+fn sem_trials_record_every_frame_localization() {
+    let (_d, run) = run_paper("step.rhai", &[]);
+    let loc = parquet::read_table(&run.join("trial_localization")).unwrap();
+    // 34 s of scan mode 1 (1.3 s per frame) gives 26 frames or so.
+    assert!(loc.height() >= 20, "{} frames", loc.height());
+    let status = strs(&loc, "status");
+    assert!(status.iter().all(|s| s != "lost"), "{status:?}");
+    let (x, xt) = (f64s(&loc, "x_um"), f64s(&loc, "x_true_um"));
+    let (y, yt) = (f64s(&loc, "y_um"), f64s(&loc, "y_true_um"));
+    let n = x.len() as f64;
+    let rms = (x
+        .iter()
+        .zip(&xt)
+        .zip(y.iter().zip(&yt))
+        .map(|((a, b), (c, d))| (a - b).powi(2) + (c - d).powi(2))
+        .sum::<f64>()
+        / n)
+        .sqrt();
+    assert!(rms < MOVING_PROBE_RMS_UM, "localization RMS {rms} µm");
+    assert_eq!(strs(&loc, "experiment")[0], "step");
+}

@@ -10,12 +10,13 @@ use super::stage::{derived_seed, StageHandle, StageSpec};
 use super::{characterize::MapHandle, ScriptModule};
 use crate::geometry::{Obstacle, Path, PathSpec};
 use crate::mpc::{
-    run_trials, ClosedLoopConfig, Controller, IdealSensor, MpcConfig, MpcError, PositionSensor,
-    StepRecord, TracePoint, TrialRun, TrialSetup, TrialSummary,
+    run_closed_loop, ClosedLoopConfig, Controller, IdealSensor, MpcConfig, MpcError,
+    PositionSensor, StepRecord, TracePoint, TrialRun, TrialSummary,
 };
 use crate::plant::PlatformParams;
 use crate::velocity_map::{MapFile, MapSet};
 use polars::prelude::*;
+use rayon::prelude::*;
 use rhai::{Array, Dynamic, Engine, Map};
 use std::rc::Rc;
 use std::sync::{Arc, OnceLock};
@@ -88,12 +89,30 @@ fn centred_tip_offset_px(path: &Path, obstacles: &[Obstacle]) -> [f64; 2] {
     ]
 }
 
+/// A built sensor: kept concrete so that the SEM's localizations can be tabled after the trial.
+enum Sensor {
+    Ideal(IdealSensor),
+    Sem(Box<crate::feedback::SemSensor>),
+}
+
+impl Sensor {
+    fn as_dyn(&mut self) -> &mut dyn PositionSensor {
+        match self {
+            Sensor::Ideal(s) => s,
+            Sensor::Sem(s) => s.as_mut(),
+        }
+    }
+
+    fn localizations(&self) -> &[crate::vision::Measurement] {
+        match self {
+            Sensor::Ideal(_) => &[],
+            Sensor::Sem(s) => s.measurements(),
+        }
+    }
+}
+
 impl SensorSpec {
-    fn build(
-        &self,
-        seed: u64,
-        obstacles: &[Obstacle],
-    ) -> Result<Box<dyn PositionSensor + Send>, MpcError> {
+    fn build(&self, seed: u64, obstacles: &[Obstacle]) -> Result<Sensor, MpcError> {
         match *self {
             SensorSpec::Sem {
                 scan_mode,
@@ -119,14 +138,14 @@ impl SensorSpec {
                 };
                 let sensor = crate::feedback::SemSensor::new(cfg, scene, sample_every_lines)
                     .map_err(|e| MpcError::Solver(format!("SEM sensor: {e}")))?;
-                Ok(Box::new(sensor))
+                Ok(Sensor::Sem(Box::new(sensor)))
             }
             SensorSpec::Ideal {
                 interval_s,
                 noise_um,
                 latency_s,
                 loss_probability,
-            } => Ok(Box::new(
+            } => Ok(Sensor::Ideal(
                 IdealSensor::new(interval_s, noise_um, seed)?
                     .with_latency(latency_s)?
                     .with_loss_probability(loss_probability)?,
@@ -148,12 +167,17 @@ struct Experiment {
     closed_loop: ClosedLoopConfig,
 }
 
-fn setup(exp: &Experiment, trial: u64, seed: u64) -> Result<TrialSetup, MpcError> {
-    let stage = exp.stage.build_send(derived_seed(seed, "stage"))?;
-    let sensor = exp
+/// One trial: its run and the SEM localizations its sensor made (empty for the ideal sensor).
+type TrialOutput = (TrialRun, Vec<crate::vision::Measurement>);
+
+/// Builds and runs trial `trial` with `seed` (stage, sensor and controller are all built here, so
+/// trials are independent and can run on any thread).
+fn run_one(exp: &Experiment, trial: u64, seed: u64) -> Result<TrialOutput, MpcError> {
+    let mut stage = exp.stage.build_send(derived_seed(seed, "stage"))?;
+    let mut sensor = exp
         .sensor
         .build(derived_seed(seed, "sensor"), &exp.obstacles)?;
-    let controller = Controller::new(
+    let mut controller = Controller::new(
         exp.mpc.clone(),
         exp.path.clone(),
         &exp.obstacles,
@@ -162,12 +186,8 @@ fn setup(exp: &Experiment, trial: u64, seed: u64) -> Result<TrialSetup, MpcError
     let mut config = exp.closed_loop.clone();
     config.trial = trial;
     config.seed = seed;
-    Ok(TrialSetup {
-        stage,
-        sensor,
-        controller,
-        config,
-    })
+    let run = run_closed_loop(stage.as_mut(), sensor.as_dyn(), &mut controller, &config)?;
+    Ok((run, sensor.localizations().to_vec()))
 }
 
 fn step_frame(exp: &str, rows: &[StepRecord]) -> PolarsResult<DataFrame> {
@@ -453,18 +473,35 @@ fn record_geometry(session: &SessionRef, exp: &Experiment) -> RhaiResult<()> {
     Ok(())
 }
 
-fn append_run(session: &SessionRef, exp: &str, run: &TrialRun) -> RhaiResult<()> {
+fn append_run(
+    session: &SessionRef,
+    exp: &str,
+    run: &TrialRun,
+    trial: u64,
+    localizations: &[crate::vision::Measurement],
+) -> RhaiResult<()> {
     let steps = step_frame(exp, &run.steps).map_err(lib_err("trial"))?;
     let trace = trace_frame(exp, &run.trace).map_err(lib_err("trial"))?;
     let summary = summary_frame(exp, &run.summary).map_err(lib_err("trial"))?;
+    let mut tables = vec![("steps", steps), ("trace", trace), ("trials", summary)];
+    if !localizations.is_empty() {
+        let mut df = super::vision::localization_frame(localizations).map_err(lib_err("trial"))?;
+        let n = df.height();
+        df.insert_column(0, Column::new("trial".into(), vec![trial as i64; n]))
+            .and_then(|d| d.insert_column(0, Column::new("experiment".into(), vec![exp; n])))
+            .map_err(lib_err("trial"))?;
+        tables.push(("trial_localization", df));
+    }
     let mut s = session.borrow_mut();
-    for (name, df) in [("steps", steps), ("trace", trace), ("trials", summary)] {
+    for (name, df) in tables {
         s.append_frame(name, name, df).map_err(lib_err("trial"))?;
     }
-    s.set_partition("steps", "steps", "experiment")
-        .map_err(lib_err("trial"))?;
-    s.set_partition("trace", "trace", "experiment")
-        .map_err(lib_err("trial"))?;
+    for name in ["steps", "trace", "trial_localization"] {
+        if s.table_ref(name).is_some() {
+            s.set_partition(name, name, "experiment")
+                .map_err(lib_err("trial"))?;
+        }
+    }
     Ok(())
 }
 
@@ -496,20 +533,18 @@ fn run_experiment(session: &SessionRef, n: usize, opts: &Map, func: &str) -> Rha
             .iter()
             .map(|&i| derived_seed(run_seed, &keys[i]))
             .collect();
-        let runs = run_trials(&seeds, true, |seed| {
-            let i = batch[seeds
-                .iter()
-                .position(|&s| s == seed)
-                .expect("seed of the batch")];
-            setup(&exp, i as u64, seed)
-        });
-        for (&i, run) in batch.iter().zip(runs) {
-            let run = run.map_err(lib_err(func))?;
+        let runs: Vec<Result<TrialOutput, MpcError>> = batch
+            .par_iter()
+            .zip(&seeds)
+            .map(|(&i, &seed)| run_one(&exp, i as u64, seed))
+            .collect();
+        for (&i, out) in batch.iter().zip(runs) {
+            let (run, localizations) = out.map_err(lib_err(func))?;
             session
                 .borrow_mut()
                 .begin_unit(&keys[i])
                 .map_err(lib_err(func))?;
-            append_run(session, &exp.name, &run)?;
+            append_run(session, &exp.name, &run, i as u64, &localizations)?;
             let value = Dynamic::from_map(summary_map(&exp.name, &run.summary));
             let json = super::to_json_exact(&value).expect("plain summary");
             session

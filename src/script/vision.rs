@@ -36,17 +36,18 @@ pub struct ReplayHandle(pub Rc<RefCell<ReplayFolder>>);
 #[derive(Clone)]
 pub struct RecorderHandle(pub Rc<RefCell<crate::vision::FrameRecorder>>);
 
-fn localization_frame(m: &Measurement) -> PolarsResult<DataFrame> {
+/// Rows of the `localization` table (columns of `vision::LOCALIZATION_COLUMNS`).
+pub fn localization_frame(rows: &[Measurement]) -> PolarsResult<DataFrame> {
     df!(
-        "t_s" => [m.t_s],
-        "x_px" => [m.x_px],
-        "y_px" => [m.y_px],
-        "x_um" => [m.x_um],
-        "y_um" => [m.y_um],
-        "score" => [m.score],
-        "status" => [m.status.as_str()],
-        "x_true_um" => [m.x_true_um],
-        "y_true_um" => [m.y_true_um],
+        "t_s" => rows.iter().map(|m| m.t_s).collect::<Vec<_>>(),
+        "x_px" => rows.iter().map(|m| m.x_px).collect::<Vec<_>>(),
+        "y_px" => rows.iter().map(|m| m.y_px).collect::<Vec<_>>(),
+        "x_um" => rows.iter().map(|m| m.x_um).collect::<Vec<_>>(),
+        "y_um" => rows.iter().map(|m| m.y_um).collect::<Vec<_>>(),
+        "score" => rows.iter().map(|m| m.score).collect::<Vec<_>>(),
+        "status" => rows.iter().map(|m| m.status.as_str()).collect::<Vec<_>>(),
+        "x_true_um" => rows.iter().map(|m| m.x_true_um).collect::<Vec<_>>(),
+        "y_true_um" => rows.iter().map(|m| m.y_true_um).collect::<Vec<_>>(),
     )
 }
 
@@ -130,7 +131,7 @@ fn localize(
         l.0.borrow_mut()
             .localize_um(&img.0, predicted)
             .map_err(lib_err("localize"))?;
-    let df = localization_frame(&m).map_err(lib_err("localize"))?;
+    let df = localization_frame(std::slice::from_ref(&m)).map_err(lib_err("localize"))?;
     session
         .borrow_mut()
         .append_frame("localization", LOCALIZATION, df)
