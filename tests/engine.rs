@@ -658,3 +658,20 @@ fn stage_functions_check_their_arguments() {
         assert!(e.contains("s.rhai:"), "{e}");
     }
 }
+
+#[cfg(not(feature = "opencv"))]
+#[test]
+fn the_opencv_backend_without_the_feature_says_how_to_get_it() {
+    let d = tempfile::tempdir().unwrap();
+    let s = write(
+        d.path(),
+        "cv.rhai",
+        "let m = sem(#{});\nlet l = m.localizer(#{backend: \"opencv\"});\n",
+    );
+    let e = stderr(&run_script(d.path(), &s, &[]));
+    assert!(
+        e.contains("built without OpenCV") && e.contains("--features opencv"),
+        "{e}"
+    );
+    assert!(e.contains("cv.rhai:2:"), "{e}");
+}

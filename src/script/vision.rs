@@ -121,6 +121,31 @@ fn make_sem(session: &SessionRef, opts: Map) -> RhaiResult<SemHandle> {
     ))))
 }
 
+/// A localizer on `template` with the named matching backend (`rust`, or `opencv` in builds
+/// with the `opencv` feature).
+fn make_localizer(template: Template, backend: &str, func: &str) -> RhaiResult<LocalizerHandle> {
+    let cfg = LocalizerConfig::default();
+    let l = match backend {
+        "rust" => Localizer::new(template, cfg),
+        #[cfg(feature = "opencv")]
+        "opencv" => Localizer::with_matcher(template, Box::new(crate::vision::OpenCvMatcher), cfg),
+        #[cfg(not(feature = "opencv"))]
+        "opencv" => {
+            return fail(format!(
+                "{func}(): this nanompc was built without OpenCV; rebuild with \
+                 `cargo build --release --features opencv` (needs libopencv-dev clang libclang-dev)"
+            ))
+        }
+        other => {
+            return fail(format!(
+                "{func}(): option `backend` = `{other}` is unknown (expected rust or opencv)"
+            ))
+        }
+    }
+    .map_err(lib_err(func))?;
+    Ok(LocalizerHandle(Rc::new(RefCell::new(l))))
+}
+
 fn localize(
     session: &SessionRef,
     l: &LocalizerHandle,
@@ -280,9 +305,7 @@ impl ScriptModule for VisionModule {
                     return fail("load_template(): `anchor_px` must be [] or [x_px, y_px]");
                 };
                 let t = Template::load(&p, a).map_err(lib_err("load_template"))?;
-                let l = Localizer::new(t, LocalizerConfig::default())
-                    .map_err(lib_err("load_template"))?;
-                Ok(LocalizerHandle(Rc::new(RefCell::new(l))))
+                make_localizer(t, "rust", "load_template")
             }
         );
         let s = Rc::downgrade(session);
