@@ -255,9 +255,21 @@ impl ScriptModule for VisionModule {
                     m.0.borrow_mut()
                         .probe_template(size, size)
                         .map_err(lib_err("localizer"))?;
-                let l =
-                    Localizer::new(t, LocalizerConfig::default()).map_err(lib_err("localizer"))?;
-                Ok(LocalizerHandle(Rc::new(RefCell::new(l))))
+                make_localizer(t, "rust", "localizer")
+            }
+        );
+        reg!(
+            engine,
+            "localizer",
+            ["sem: Sem", "options: map", "Localizer"],
+            |m: &mut SemHandle, opts: Map| -> RhaiResult<LocalizerHandle> {
+                let o = Options::new(&opts, "localizer", &["backend"])?;
+                let size = crate::feedback::TEMPLATE_SIZE_PX;
+                let t =
+                    m.0.borrow_mut()
+                        .probe_template(size, size)
+                        .map_err(lib_err("localizer"))?;
+                make_localizer(t, &o.text_or("backend", "rust")?, "localizer")
             }
         );
         reg!(
@@ -268,7 +280,7 @@ impl ScriptModule for VisionModule {
                 let o = Options::new(
                     &opts,
                     "localizer",
-                    &["x_px", "y_px", "width_px", "height_px"],
+                    &["x_px", "y_px", "width_px", "height_px", "backend"],
                 )?;
                 let (w, h) = (img.0.width() as f64, img.0.height() as f64);
                 let x = o.num_or("x_px", f64::NAN, 0.0, w, "px")?;
@@ -281,9 +293,7 @@ impl ScriptModule for VisionModule {
                 let tw = o.count_or("width_px", 41, 10_000)?;
                 let th = o.count_or("height_px", 41, 10_000)?;
                 let t = Template::around(&img.0, [x, y], tw, th).map_err(lib_err("localizer"))?;
-                let l =
-                    Localizer::new(t, LocalizerConfig::default()).map_err(lib_err("localizer"))?;
-                Ok(LocalizerHandle(Rc::new(RefCell::new(l))))
+                make_localizer(t, &o.text_or("backend", "rust")?, "localizer")
             }
         );
         let s = Rc::downgrade(session);
