@@ -19,6 +19,22 @@ pub enum AvoidanceSide {
     AwayFromObstacle,
 }
 
+/// Which vector gives the direction d in cases 2–3 of the upper layer (§VI).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AvoidanceDirection {
+    /// The paper's literal rule: d from v_c + δ j_c, held until l_border. Past the point
+    /// abeam C the avoiding axis still has to move away from the path at least at its minimum
+    /// speed, so the tip swings wide (≈ 53 µm off a straight path, min ρ ≈ 28 µm; docs/mpc.md).
+    PaperHeld,
+    /// Before the tip is abeam C ((P − C)·v_c < 0) as the paper; from there on d from the
+    /// tangent of the circle round C at the tip's angle, oriented forward on side δ:
+    /// t = δ (n·j_c) v_c − δ (n·v_c) j_c with n = (P − C)/ρ. The avoiding axis then turns back
+    /// towards the path as soon as the tip has passed C and the QP follows the planning circle
+    /// down instead of moving away from it. Default.
+    SafetyCircleTangent,
+}
+
 /// Input limits of the paper's eq. (13)–(15), per axis `[x, y]`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct InputLimits {
@@ -100,6 +116,18 @@ pub struct MpcConfig {
     /// Exact-penalty weight of the L1 slack retry [cost per unit violation].
     pub slack_penalty: f64,
     pub avoidance_side: AvoidanceSide,
+    /// Direction vector of cases 2–3 ([`AvoidanceDirection`]).
+    pub avoidance_direction: AvoidanceDirection,
+    /// Avoiding-axis switch-off in cases 2–3 (an addition to §VI, docs/mpc.md, upper.rs
+    /// `bypass_axes`): the progress axis g is the one with the larger |v_c| component, the
+    /// avoiding axis h the other. Before the tip is abeam C, h goes off (direction "0") once
+    /// moving along g alone keeps every obstacle's planning radius at T_h^max plus
+    /// `bypass_axis_off_margin_um`; it stays off while that ray still clears every planning
+    /// radius, and past C until the direction vector's slope |d_h|/|d_g| reaches
+    /// v_min,h / (`bypass_axis_on_speed_ratio` · V_d). `false`: the paper's rule, both axes driven.
+    pub bypass_axis_off: bool,
+    pub bypass_axis_off_margin_um: f64,
+    pub bypass_axis_on_speed_ratio: f64,
     /// Projection window behind / ahead of the previous projection [µm]; the forward window is
     /// extended by 3·V_d·T_h.
     pub projection_back_um: f64,
@@ -159,6 +187,10 @@ impl Default for MpcConfig {
             relinearizations: 1,
             slack_penalty: 1e4,
             avoidance_side: AvoidanceSide::AwayFromObstacle,
+            avoidance_direction: AvoidanceDirection::SafetyCircleTangent,
+            bypass_axis_off: true,
+            bypass_axis_off_margin_um: 0.5,
+            bypass_axis_on_speed_ratio: 2.0,
             projection_back_um: 10.0,
             projection_forward_um: 20.0,
             safe_stop_amplitude_v: 0.0,
@@ -378,6 +410,18 @@ impl MpcConfig {
             c.axis_off_error_time_s,
             c.axis_off_error_time_s > 0.0,
             "greater than 0 s".into(),
+        )?;
+        range(
+            "bypass_axis_off_margin_um",
+            c.bypass_axis_off_margin_um,
+            c.bypass_axis_off_margin_um >= 0.0 && c.bypass_axis_off_margin_um <= 20.0,
+            "between 0 and 20 µm".into(),
+        )?;
+        range(
+            "bypass_axis_on_speed_ratio",
+            c.bypass_axis_on_speed_ratio,
+            c.bypass_axis_on_speed_ratio > 0.0 && c.bypass_axis_on_speed_ratio <= 10.0,
+            "greater than 0 and at most 10".into(),
         )?;
         range(
             "solver_max_iter",

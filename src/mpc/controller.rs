@@ -15,7 +15,7 @@ use std::sync::Arc;
 
 use super::config::MpcConfig;
 use super::qp::{LtvQp, QpData, SolveInfo};
-use super::upper::{self, AvoidanceMemory, AxisSwitchMemory, UpperDecision};
+use super::upper::{self, AvoidanceMemory, AxisSwitchMemory, BypassMemory, UpperDecision};
 use super::MpcError;
 use crate::axis::{Axis, Direction, VelocityModel};
 use crate::geometry::path::{add, norm, scale, sub, Projection, Vec2};
@@ -121,6 +121,7 @@ pub struct Controller {
     /// Per axis: not driven (safe stop or switched off); a restarted axis starts at once.
     axis_stopped: [bool; 2],
     switch_memory: AxisSwitchMemory,
+    bypass_memory: BypassMemory,
     plan: Vec<f64>,
     plan_age: usize,
     plan_valid: bool,
@@ -241,6 +242,7 @@ impl Controller {
             stopped: true,
             axis_stopped: [true; 2],
             switch_memory: AxisSwitchMemory::default(),
+            bypass_memory: BypassMemory::default(),
             plan: vec![0.0; 4 * n],
             plan_age: 0,
             plan_valid: false,
@@ -517,6 +519,14 @@ impl Controller {
             &self.obstacles,
             v_min,
             &mut self.switch_memory,
+        );
+        upper::bypass_axes(
+            &self.cfg,
+            &mut dec,
+            p0,
+            &self.obstacles,
+            v_min,
+            &mut self.bypass_memory,
         );
 
         // Previous inputs (restart from the optimizer minimum after a stop).
@@ -805,6 +815,7 @@ impl Controller {
         self.stopped = true;
         self.memory = AvoidanceMemory::default();
         self.switch_memory = AxisSwitchMemory::default();
+        self.bypass_memory = BypassMemory::default();
         let command = [0, 1].map(|h| AxisCommand {
             amplitude_v: a,
             frequency_hz: f[h],

@@ -15,7 +15,7 @@ pub use closed_loop::{
     run_closed_loop, run_trials, ClosedLoopConfig, IdealSensor, PositionSensor, StepRecord,
     TracePoint, TrialOutcome, TrialRun, TrialSetup, TrialSummary,
 };
-pub use config::{AvoidanceSide, InputLimits, MpcConfig};
+pub use config::{AvoidanceDirection, AvoidanceSide, InputLimits, MpcConfig};
 pub use controller::{AxisCommand, ControlStep, Controller, SensorReading, StepStatus};
 pub use upper::{Case, UpperDecision};
 

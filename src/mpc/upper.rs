@@ -7,7 +7,7 @@
 //! tip in case 2/3, so that overlapping safety discs are bypassed on one side instead of
 //! being weaved between (which the paper excludes and which could deadlock).
 
-use super::config::{AvoidanceSide, MpcConfig};
+use super::config::{AvoidanceDirection, AvoidanceSide, MpcConfig};
 use crate::axis::Direction;
 use crate::geometry::path::{add, dot, norm, scale, sub, Frame, Vec2};
 use crate::geometry::ObstacleFrame;
@@ -129,7 +129,21 @@ pub fn decide(
             }
         },
     };
-    let dv = add(v_c, scale(j_c, delta));
+    let c = o.obstacle.center_um();
+    let cp = sub(p_um, c);
+    let dv = match cfg.avoidance_direction {
+        AvoidanceDirection::SafetyCircleTangent if dot(cp, v_c) >= 0.0 && norm(cp) > 1e-9 => {
+            // Tangent of the circle round C at the tip, forward on side δ:
+            // t = δ (n·j_c) v_c − δ (n·v_c) j_c, n = (P − C)/ρ.
+            let n = scale(cp, 1.0 / norm(cp));
+            add(
+                scale(v_c, delta * dot(n, j_c)),
+                scale(j_c, -delta * dot(n, v_c)),
+            )
+        }
+        // The paper's v_c + δ j_c (also before the tip is abeam C in the tangent mode).
+        _ => add(v_c, scale(j_c, delta)),
+    };
     let (case, th_s) = if rho > r2 {
         // Case 2: T_h = T_min + (T_max − T_min)/(r_h1 − r_h2)·(r_h1 − ρ).
         (
@@ -208,6 +222,82 @@ pub fn switch_axes(
         memory.off[keep] = false;
     }
     dec.axis_on = [!memory.off[0], !memory.off[1]];
+}
+
+/// Avoiding-axis switch-off in cases 2–3 ([`MpcConfig::bypass_axis_off`]), remembered across
+/// steps.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct BypassMemory {
+    /// The avoiding axis currently switched off.
+    off: Option<usize>,
+}
+
+/// Smallest distance [µm] from C to the ray p + t·e, t ≥ 0 (e a unit axis vector).
+fn ray_clearance_um(p_um: Vec2, e: Vec2, c_um: Vec2) -> f64 {
+    let cp = sub(c_um, p_um);
+    let t = dot(cp, e).max(0.0);
+    norm(sub(cp, scale(e, t)))
+}
+
+/// Avoiding-axis switch-off in cases 2–3 (addition to §VI): sets `dec.axis_on` when
+/// `dec.case` is 2 or 3 and resets `memory` otherwise. The paper drives both axes, so the
+/// avoiding axis keeps moving away from the path at ≥ its minimum speed; here it is stopped
+/// as soon as moving along the progress axis alone clears every planning circle
+/// (r_s + margin at T_h^max), which makes the tip pass the obstacle at that clearance.
+/// `v_min_um_s[h][0]` forward, `[1]` backward, as in [`switch_axes`].
+pub fn bypass_axes(
+    cfg: &MpcConfig,
+    dec: &mut UpperDecision,
+    p_um: Vec2,
+    obstacles: &[ObstacleFrame],
+    v_min_um_s: [[f64; 2]; 2],
+    memory: &mut BypassMemory,
+) {
+    let Some(oi) = dec
+        .obstacle
+        .filter(|_| cfg.bypass_axis_off && dec.case != Case::One)
+    else {
+        memory.off = None;
+        return;
+    };
+    let o = &obstacles[oi];
+    let v_c = o.frame_c.tangent;
+    // Progress axis g: the larger |v_c| component; h the avoiding axis.
+    let g = if v_c[0].abs() >= v_c[1].abs() { 0 } else { 1 };
+    let h = 1 - g;
+    let dv = dec.direction_vector;
+    if dv[g] * v_c[g] <= 0.0 {
+        // The direction does not progress along g: both axes driven.
+        memory.off = None;
+        return;
+    }
+    let mut e = [0.0; 2];
+    e[g] = dv[g].signum();
+    // Clearance of the g-only ray, relative to each obstacle's planning radius at T_h^max.
+    let slack_um = obstacles
+        .iter()
+        .map(|ob| {
+            ray_clearance_um(p_um, e, ob.obstacle.center_um())
+                - cfg.planning_radius_um(ob.obstacle.r_s_um(), cfg.th_max_s)
+        })
+        .fold(f64::INFINITY, f64::min);
+    let abeam = dot(sub(p_um, o.obstacle.center_um()), v_c) >= 0.0;
+    let off = if memory.off == Some(h) {
+        // Stay off while the ray clears and, past C, until the slope of d is steep enough
+        // for the avoiding axis' minimum speed against a progress speed of ratio·V_d.
+        let v_min = v_min_um_s[h][if dv[h] < 0.0 { 1 } else { 0 }];
+        let steep = abeam
+            && dv[h].abs()
+                >= dv[g].abs() * v_min / (cfg.bypass_axis_on_speed_ratio * cfg.desired_speed_um_s);
+        slack_um >= 0.0 && !steep
+    } else {
+        !abeam && slack_um >= cfg.bypass_axis_off_margin_um
+    };
+    memory.off = if off { Some(h) } else { None };
+    dec.axis_on = [true; 2];
+    if off {
+        dec.axis_on[h] = false;
+    }
 }
 
 #[cfg(test)]
