@@ -7,8 +7,8 @@ use std::sync::Arc;
 use nanompc::geometry::{Obstacle, Path};
 use nanompc::mpc::testing::{AnalyticVelocityModel, KinematicStage};
 use nanompc::mpc::{
-    run_closed_loop, AvoidanceSide, ClosedLoopConfig, Controller, IdealSensor, MpcConfig,
-    StepStatus, TrialOutcome, TrialRun,
+    run_closed_loop, AvoidanceDirection, AvoidanceSide, ClosedLoopConfig, Controller, IdealSensor,
+    MpcConfig, StepStatus, TrialOutcome, TrialRun,
 };
 
 /// SEM scan mode 1 frame interval [s].
@@ -516,4 +516,52 @@ fn minor_axis_switch_off_keeps_speed_at_vd_when_the_speed_floor_is_high() {
         );
         assert!(paper.steps.iter().all(|x| x.stopped_x == x.stopped_y));
     }
+}
+
+/// Widest allowed swing off the straight path during the bypass [µm]: planning radius at
+/// T_h^max (r_s + 0.5 + 0.1·3·8 = 22.9 µm) plus one T_h^min of motion at V_d and the 0.5 µm
+/// switch-off margin. The paper's literal held direction swings ≈ 50 µm on this line.
+const MAX_BYPASS_DEVIATION_UM: f64 = 30.0;
+/// Upper end of the closest approach [µm]: planning radius at T_h^max (22.9 µm) + the 0.5 µm
+/// switch-off margin + one T_h^min (2 s) of the avoiding axis at ≈ its minimum speed
+/// (≈ 1.8 µm/s on this model) before it can be stopped = 27 µm, rounded up by 0.5 µm for the
+/// step variation. The literal rule passes at ≈ 28 µm or more.
+const MAX_CLOSEST_APPROACH_UM: f64 = 27.5;
+
+#[test]
+fn obstacle_bypass_hugs_the_safety_circle() {
+    let path = Path::line([0.0, 0.0], [300.0, 0.0]).unwrap();
+    let obs = [Obstacle::new([150.0, 0.0], 18.0, 20.0).unwrap()];
+    for seed in 0..3 {
+        let r = run(
+            path.clone(),
+            &obs,
+            MpcConfig::default(),
+            seed,
+            [0.0, 0.0],
+            0.05,
+            0.0,
+        );
+        let s = &r.summary;
+        assert_eq!(s.outcome, TrialOutcome::Completed, "{s:?}");
+        assert!(s.min_rho_um >= 20.0, "{s:?}");
+        assert!(s.min_rho_um <= MAX_CLOSEST_APPROACH_UM, "{s:?}");
+        assert!(s.max_error_um <= MAX_BYPASS_DEVIATION_UM, "{s:?}");
+        assert_inputs_in_limits(&r);
+    }
+    // The paper's literal rule (held v_c + δ j_c, both axes driven) stays available and is the
+    // wide detour this test guards against.
+    let paper = MpcConfig {
+        avoidance_direction: AvoidanceDirection::PaperHeld,
+        bypass_axis_off: false,
+        ..MpcConfig::default()
+    };
+    let r = run(path, &obs, paper, 0, [0.0, 0.0], 0.05, 0.0);
+    let s = &r.summary;
+    assert_eq!(s.outcome, TrialOutcome::Completed, "{s:?}");
+    assert!(s.min_rho_um >= 20.0, "{s:?}");
+    assert!(
+        s.max_error_um > MAX_BYPASS_DEVIATION_UM || s.min_rho_um > MAX_CLOSEST_APPROACH_UM,
+        "{s:?}"
+    );
 }

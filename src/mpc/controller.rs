@@ -493,7 +493,6 @@ impl Controller {
         self.s_prev = Some(proj.s_um);
         let frame = self.path.frame_at(proj.s_um);
         let mut dec = upper::decide(&self.cfg, p0, &frame, &self.obstacles, &mut self.memory);
-        let th = dec.th_s;
         let n = self.cfg.horizon_steps;
         // Minor-axis switch-off against each axis' slowest driven speed (map at the floor).
         let mut v_min = [[0.0; 2]; 2];
@@ -520,14 +519,21 @@ impl Controller {
             v_min,
             &mut self.switch_memory,
         );
+        let mut v_now = [0.0; 2];
+        for (h, v) in v_now.iter_mut().enumerate() {
+            let (a, f) = (self.applied[2 * h], self.applied[2 * h + 1]);
+            *v = self.sample(h, dec.directions[h], a, f).velocity_um_s;
+        }
         upper::bypass_axes(
             &self.cfg,
             &mut dec,
             p0,
             &self.obstacles,
             v_min,
+            v_now,
             &mut self.bypass_memory,
         );
+        let th = dec.th_s;
 
         // Previous inputs (restart from the optimizer minimum after a stop).
         if self.stopped {

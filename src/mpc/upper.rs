@@ -129,20 +129,11 @@ pub fn decide(
             }
         },
     };
-    let c = o.obstacle.center_um();
-    let cp = sub(p_um, c);
     let dv = match cfg.avoidance_direction {
-        AvoidanceDirection::SafetyCircleTangent if dot(cp, v_c) >= 0.0 && norm(cp) > 1e-9 => {
-            // Tangent of the circle round C at the tip, forward on side δ:
-            // t = δ (n·j_c) v_c − δ (n·v_c) j_c, n = (P − C)/ρ.
-            let n = scale(cp, 1.0 / norm(cp));
-            add(
-                scale(v_c, delta * dot(n, j_c)),
-                scale(j_c, -delta * dot(n, v_c)),
-            )
-        }
-        // The paper's v_c + δ j_c (also before the tip is abeam C in the tangent mode).
-        _ => add(v_c, scale(j_c, delta)),
+        AvoidanceDirection::SafetyCircleTangent => circle_tangent(p_um, obstacles, delta, j_c)
+            // The paper's v_c + δ j_c until the tip is abeam every obstacle in case 2/3.
+            .unwrap_or(add(v_c, scale(j_c, delta))),
+        AvoidanceDirection::PaperHeld => add(v_c, scale(j_c, delta)),
     };
     let (case, th_s) = if rho > r2 {
         // Case 2: T_h = T_min + (T_max − T_min)/(r_h1 − r_h2)·(r_h1 − ρ).
@@ -164,6 +155,41 @@ pub fn decide(
         obstacle: Some(oi),
         rho_um: rho,
     }
+}
+
+/// Whether obstacle `o` is in case 2/3 at `p` (ρ ≤ r_h1 and γ·v_b > 0).
+fn in_avoidance(o: &ObstacleFrame, p_um: Vec2) -> bool {
+    o.obstacle.rho_um(p_um) <= o.obstacle.r_h1_um() && o.gamma_dot_vb_um(p_um) > 0.0
+}
+
+/// Tangent of the circle round C at the tip's angle, oriented forward on side δ
+/// ([`AvoidanceDirection::SafetyCircleTangent`]): t = δ' (n·j) v − δ' (n·v) j with n = (P − C)/ρ
+/// in the obstacle's frame (v, j) and δ' = δ re-expressed in it. `None` while the tip is not
+/// yet abeam ((P − C)·v_c ≥ 0) every obstacle in case 2/3; otherwise the tangent of the one
+/// passed last (the shallowest turn back, which keeps clear of obstacles still overhead).
+fn circle_tangent(
+    p_um: Vec2,
+    obstacles: &[ObstacleFrame],
+    delta: f64,
+    j_gov: Vec2,
+) -> Option<Vec2> {
+    let mut best: Option<(f64, Vec2)> = None;
+    for o in obstacles.iter().filter(|o| in_avoidance(o, p_um)) {
+        let (v, j) = (o.frame_c.tangent, o.frame_c.normal);
+        let cp = sub(p_um, o.obstacle.center_um());
+        let along = dot(cp, v);
+        let r = norm(cp);
+        if along < 0.0 || r <= 1e-9 {
+            return None;
+        }
+        let d = delta * sgn(dot(j_gov, j));
+        let n = scale(cp, 1.0 / r);
+        let t = add(scale(v, d * dot(n, j)), scale(j, -d * dot(n, v)));
+        if best.is_none_or(|(a, _)| along < a) {
+            best = Some((along, t));
+        }
+    }
+    best.map(|(_, t)| t)
 }
 
 /// Per-axis on/off state of the minor-axis switch-off, kept across control steps for the
@@ -244,6 +270,9 @@ fn ray_clearance_um(p_um: Vec2, e: Vec2, c_um: Vec2) -> f64 {
 /// avoiding axis keeps moving away from the path at ≥ its minimum speed; here it is stopped
 /// as soon as moving along the progress axis alone clears every planning circle
 /// (r_s + margin at T_h^max), which makes the tip pass the obstacle at that clearance.
+/// While the avoiding axis is still on before the switch-off, T_h is shortened (not below
+/// T_h^min) to the time the avoiding axis needs at its current speed `v_now_um_s[h]` to make
+/// the ray clear, so that a long case-3 period does not carry the tip far beyond it.
 /// `v_min_um_s[h][0]` forward, `[1]` backward, as in [`switch_axes`].
 pub fn bypass_axes(
     cfg: &MpcConfig,
@@ -251,6 +280,7 @@ pub fn bypass_axes(
     p_um: Vec2,
     obstacles: &[ObstacleFrame],
     v_min_um_s: [[f64; 2]; 2],
+    v_now_um_s: [f64; 2],
     memory: &mut BypassMemory,
 ) {
     let Some(oi) = dec
@@ -281,7 +311,8 @@ pub fn bypass_axes(
                 - cfg.planning_radius_um(ob.obstacle.r_s_um(), cfg.th_max_s)
         })
         .fold(f64::INFINITY, f64::min);
-    let abeam = dot(sub(p_um, o.obstacle.center_um()), v_c) >= 0.0;
+    let abeam = cfg.avoidance_direction == AvoidanceDirection::SafetyCircleTangent
+        && circle_tangent(p_um, obstacles, dec.delta, o.frame_c.normal).is_some();
     let off = if memory.off == Some(h) {
         // Stay off while the ray clears and, past C, until the slope of d is steep enough
         // for the avoiding axis' minimum speed against a progress speed of ratio·V_d.
@@ -291,8 +322,17 @@ pub fn bypass_axes(
                 >= dv[g].abs() * v_min / (cfg.bypass_axis_on_speed_ratio * cfg.desired_speed_um_s);
         slack_um >= 0.0 && !steep
     } else {
-        !abeam && slack_um >= cfg.bypass_axis_off_margin_um
+        !abeam
+            && dot(sub(p_um, o.obstacle.center_um()), v_c) < 0.0
+            && slack_um >= cfg.bypass_axis_off_margin_um
     };
+    if !off && !abeam && slack_um < cfg.bypass_axis_off_margin_um {
+        // Time for the avoiding axis to make the ray clear at its current speed.
+        let v_floor = v_min_um_s[h][if dv[h] < 0.0 { 1 } else { 0 }];
+        let t_clear_s =
+            (cfg.bypass_axis_off_margin_um - slack_um) / v_now_um_s[h].abs().max(v_floor);
+        dec.th_s = dec.th_s.min(t_clear_s.max(cfg.th_min_s));
+    }
     memory.off = if off { Some(h) } else { None };
     dec.axis_on = [true; 2];
     if off {
