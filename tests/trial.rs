@@ -246,3 +246,45 @@ fn sem_trials_record_every_frame_localization() {
     assert!(rms < MOVING_PROBE_RMS_UM, "localization RMS {rms} µm");
     assert_eq!(strs(&loc, "experiment")[0], "step");
 }
+
+#[test]
+fn chosen_qps_are_exported_as_clarabel_json() {
+    let d = tempfile::tempdir().unwrap();
+    let script = d.path().join("qp.rhai");
+    std::fs::write(
+        &script,
+        "let p = path(#{ kind: \"line\", start_um: [0, 0], end_um: [20, 0] });\n\
+         trial(#{ experiment: \"qp\", path: p, sensor: \"ideal\", export_qp_steps: [0, 2] });\n",
+    )
+    .unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_nanompc"))
+        .arg("run")
+        .arg(&script)
+        .arg("--out")
+        .arg(d.path().join("runs"))
+        .arg("--quiet")
+        .output()
+        .unwrap();
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let run = std::fs::read_dir(d.path().join("runs"))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    for k in [0, 2] {
+        let f = run.join(format!("qp/qp/qp_trial0_k{k}.json"));
+        let text = std::fs::read_to_string(&f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
+        let json: serde_json::Value = serde_json::from_str(&text).unwrap();
+        // Clarabel's problem file: the QP data P, q, A, b and the cones.
+        for key in ["P", "q", "A", "b", "cones"] {
+            assert!(json.get(key).is_some(), "{key} missing in {}", f.display());
+        }
+    }
+    assert!(!run.join("qp/qp/qp_trial0_k1.json").exists());
+}

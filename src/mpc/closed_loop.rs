@@ -456,6 +456,8 @@ pub fn run_closed_loop(
         apply(stage, &step)?;
         if cfg.export_qp_steps.contains(&step.k) {
             if let Some(dir) = &cfg.export_dir {
+                std::fs::create_dir_all(dir)
+                    .map_err(|e| MpcError::Export(format!("{}: {e}", dir.display())))?;
                 controller
                     .save_last_qp(&dir.join(format!("qp_trial{}_k{}.json", cfg.trial, step.k)))?;
             }
