@@ -646,3 +646,46 @@ fn transient_settles_and_sliding_ends_quickly() {
         );
     }
 }
+
+/// Dead-zone end per axis and direction, by bisection on the amplitude (docs/plant.md §5): the
+/// smallest amplitude whose steady step per period (3rd period, 20 Hz, realism off) exceeds
+/// 1 pm and 1 nm. The documented values are asserted to 0.01 V.
+#[test]
+fn dead_zone_end_by_bisection() {
+    /// (axis, direction, first step > 1 pm [V], first step > 1 nm [V]) as in docs/plant.md.
+    const DOCUMENTED: [(Axis, Direction, f64, f64); 4] = [
+        (Axis::X, Direction::Forward, 8.77, 9.71),
+        (Axis::X, Direction::Backward, 8.69, 9.68),
+        (Axis::Y, Direction::Forward, 8.59, 9.56),
+        (Axis::Y, Direction::Backward, 8.54, 9.41),
+    ];
+    let p = quiet_platform();
+    let step = |axis: Axis, d: Direction, a: f64| -> f64 {
+        period_steps_um(&p, axis, drive(a, 20.0, d), 3, Integrator::EventDriven, 0).unwrap()[2]
+            * d.sign()
+    };
+    let bisect = |axis: Axis, d: Direction, threshold_um: f64| -> f64 {
+        let (mut lo, mut hi) = (5.0, 12.0);
+        assert!(step(axis, d, lo) <= threshold_um && step(axis, d, hi) > threshold_um);
+        while hi - lo > 1e-3 {
+            let mid = 0.5 * (lo + hi);
+            if step(axis, d, mid) > threshold_um {
+                hi = mid;
+            } else {
+                lo = mid;
+            }
+        }
+        hi
+    };
+    let mut table = String::new();
+    let mut off = Vec::new();
+    for (axis, d, pm_v, nm_v) in DOCUMENTED {
+        let (a_pm, a_nm) = (bisect(axis, d, 1e-6), bisect(axis, d, 1e-3));
+        table.push_str(&format!("| {axis}.{d} | {a_pm:.2} V | {a_nm:.2} V |\n"));
+        if (a_pm - pm_v).abs() > 0.01 || (a_nm - nm_v).abs() > 0.01 {
+            off.push(format!("{axis}.{d}: measured {a_pm:.3} / {a_nm:.3} V, documented {pm_v} / {nm_v} V"));
+        }
+    }
+    println!("{table}");
+    assert!(off.is_empty(), "dead-zone ends differ from docs/plant.md:\n{}", off.join("\n"));
+}

@@ -866,3 +866,27 @@ fn accuracy_substrate_report() {
         }
     }
 }
+
+/// docs/vision.md, "Templates": the default mask band covers about a fifth of the window, and a
+/// saved template (image, mask, JSON) reads back to the same template.
+#[test]
+fn default_template_mask_fraction_and_save_round_trip() {
+    let mut sem = sem_with_sigma(0.05, 3);
+    let t = sem.probe_template(TEMPLATE_PX, TEMPLATE_PX).unwrap();
+    let fraction = t.used_pixels() as f64 / (TEMPLATE_PX * TEMPLATE_PX) as f64;
+    println!("mask covers {:.1} % of the window", 100.0 * fraction);
+    assert!((0.17..=0.23).contains(&fraction), "mask fraction {fraction}");
+    let d = tempfile::tempdir().unwrap();
+    let files = t.save(&d.path().join("probe.png")).unwrap();
+    assert!(files.mask.as_deref().is_some_and(|m| m.exists()) && files.meta.exists());
+    let back = Template::load_saved(&files.image).unwrap();
+    assert_eq!(back.mask(), t.mask());
+    assert_eq!(back.anchor_px(), t.anchor_px());
+    let max_diff = back
+        .pixels()
+        .iter()
+        .zip(t.pixels())
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0_f32, f32::max);
+    assert!(max_diff <= 0.5 / 65535.0 + 1e-7, "16-bit round trip: {max_diff}");
+}

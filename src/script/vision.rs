@@ -372,6 +372,48 @@ impl ScriptModule for VisionModule {
         let s = Rc::downgrade(session);
         reg!(
             engine,
+            "save_template",
+            ["localizer: Localizer", "path: string", "map"],
+            move |l: &mut LocalizerHandle, path: &str| -> RhaiResult<Map> {
+                let sess = s.upgrade().expect("session");
+                // Like save_png: relative paths land in the run folder.
+                let p = if std::path::Path::new(path).is_absolute() {
+                    std::path::PathBuf::from(path)
+                } else {
+                    sess.borrow().run().dir().join(path)
+                };
+                let files = l
+                    .0
+                    .borrow()
+                    .template()
+                    .save(&p)
+                    .map_err(lib_err("save_template"))?;
+                let mut m = Map::new();
+                let s = |p: &std::path::Path| Dynamic::from(p.display().to_string());
+                m.insert("image".into(), s(&files.image));
+                m.insert(
+                    "mask".into(),
+                    files.mask.as_deref().map(s).unwrap_or(Dynamic::UNIT),
+                );
+                m.insert("meta".into(), s(&files.meta));
+                Ok(m)
+            }
+        );
+        let s = Rc::downgrade(session);
+        reg!(
+            engine,
+            "load_template",
+            ["path: string", "Localizer"],
+            move |path: &str| -> RhaiResult<LocalizerHandle> {
+                let sess = s.upgrade().expect("session");
+                let p = sess.borrow().resolve_path(path);
+                let t = Template::load_saved(&p).map_err(lib_err("load_template"))?;
+                make_localizer(t, "rust", "load_template")
+            }
+        );
+        let s = Rc::downgrade(session);
+        reg!(
+            engine,
             "load_image",
             ["path: string", "Image"],
             move |path: &str| -> RhaiResult<ImageHandle> {

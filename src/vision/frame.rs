@@ -187,21 +187,23 @@ impl Frame {
     pub fn save_png(&self, path: &Path, depth: BitDepth) -> Result<(), VisionError> {
         let w = self.width as u32;
         let h = self.height as u32;
-        let err = |e: image::ImageError| VisionError::Write {
+        let err = |reason: String| VisionError::Write {
             path: path.display().to_string(),
-            reason: e.to_string(),
+            reason,
         };
-        match depth {
+        // Encoded in memory, then written to a temporary name and renamed: a reader (a folder
+        // source, another tool) never sees a half-written image under the final name.
+        let mut png = std::io::Cursor::new(Vec::new());
+        let encoded = match depth {
             BitDepth::Eight => {
                 let data: Vec<u8> = self
                     .pixels
                     .iter()
                     .map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
                     .collect();
-                let img = ImageBuffer::<Luma<u8>, _>::from_raw(w, h, data)
-                    .expect("buffer length matches the frame size");
-                img.save_with_format(path, image::ImageFormat::Png)
-                    .map_err(err)
+                ImageBuffer::<Luma<u8>, _>::from_raw(w, h, data)
+                    .expect("buffer length matches the frame size")
+                    .write_to(&mut png, image::ImageFormat::Png)
             }
             BitDepth::Sixteen => {
                 let data: Vec<u16> = self
@@ -209,12 +211,13 @@ impl Frame {
                     .iter()
                     .map(|&v| (v.clamp(0.0, 1.0) * 65535.0).round() as u16)
                     .collect();
-                let img = ImageBuffer::<Luma<u16>, _>::from_raw(w, h, data)
-                    .expect("buffer length matches the frame size");
-                img.save_with_format(path, image::ImageFormat::Png)
-                    .map_err(err)
+                ImageBuffer::<Luma<u16>, _>::from_raw(w, h, data)
+                    .expect("buffer length matches the frame size")
+                    .write_to(&mut png, image::ImageFormat::Png)
             }
-        }
+        };
+        encoded.map_err(|e| err(e.to_string()))?;
+        crate::store::parquet::write_bytes_atomic(path, png.get_ref()).map_err(|e| err(e.to_string()))
     }
 }
 

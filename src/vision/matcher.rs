@@ -22,6 +22,33 @@ use super::VisionError;
 use rayon::prelude::*;
 use std::path::Path;
 
+/// The files written by [`Template::save`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct TemplateFiles {
+    pub image: std::path::PathBuf,
+    pub mask: Option<std::path::PathBuf>,
+    pub meta: std::path::PathBuf,
+}
+
+/// `<stem>.json` beside a saved template.
+#[derive(Debug, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TemplateMeta {
+    width_px: usize,
+    height_px: usize,
+    /// Tip point inside the template [px], pixel (0, 0) centre = (0, 0).
+    anchor_px: [f64; 2],
+    /// Image file name, beside the JSON file.
+    image: String,
+    /// Mask file name (255 = used), masked templates only.
+    mask: Option<String>,
+    used_pixels: usize,
+}
+
+fn file_name(p: &Path) -> String {
+    p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
+}
+
 /// A template with its anchor: the tip point's position inside the template, in template pixel
 /// coordinates (pixel (0, 0) centre = (0, 0)).
 ///
@@ -233,6 +260,88 @@ impl Template {
         let (w, h, px) = read_grey(path)?;
         let anchor = anchor_px.unwrap_or([(w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0]);
         Template::new(w, h, px, anchor)
+    }
+
+    /// Saves the template so other tools can check a localization: `path` gets the grey
+    /// pixels as a 16-bit PNG, `<stem>.mask.png` the mask (255 = used, masked templates only) and
+    /// `<stem>.json` the anchor and geometry. [`Template::load_saved`] reads the three back to
+    /// the same template. Each file is written to a temporary name and renamed.
+    pub fn save(&self, path: &Path) -> Result<TemplateFiles, VisionError> {
+        let stem = path.with_extension("");
+        let mask_path = self.mask.as_ref().map(|_| stem.with_extension("mask.png"));
+        let json_path = stem.with_extension("json");
+        self.to_frame().save_png(path, super::frame::BitDepth::Sixteen)?;
+        if let (Some(m), Some(mp)) = (&self.mask, &mask_path) {
+            let px: Vec<f32> = m.iter().map(|&u| if u { 1.0 } else { 0.0 }).collect();
+            Frame::new(self.width, self.height, px, 1.0, [0.0, 0.0], 0.0, 0.0)
+                .expect("mask has the template's size")
+                .save_png(mp, super::frame::BitDepth::Eight)?;
+        }
+        let meta = TemplateMeta {
+            width_px: self.width,
+            height_px: self.height,
+            anchor_px: self.anchor_px,
+            image: file_name(path),
+            mask: mask_path.as_deref().map(file_name),
+            used_pixels: self.count,
+        };
+        let text = serde_json::to_string_pretty(&meta).expect("plain data serializes");
+        crate::store::parquet::write_bytes_atomic(&json_path, text.as_bytes()).map_err(|e| {
+            VisionError::Write {
+                path: json_path.display().to_string(),
+                reason: e.to_string(),
+            }
+        })?;
+        Ok(TemplateFiles {
+            image: path.to_path_buf(),
+            mask: mask_path,
+            meta: json_path,
+        })
+    }
+
+    /// Reads a template written by [`Template::save`] from its `.json` file or its image path
+    /// (the `.json` beside it): pixels, anchor and mask exactly as saved (pixels to 16 bits).
+    pub fn load_saved(path: &Path) -> Result<Template, VisionError> {
+        let json_path = path.with_extension("json");
+        let text = std::fs::read_to_string(&json_path).map_err(|e| VisionError::UnreadableFrame {
+            path: json_path.display().to_string(),
+            reason: e.to_string(),
+        })?;
+        let meta: TemplateMeta =
+            serde_json::from_str(&text).map_err(|e| VisionError::Sidecar {
+                path: json_path.display().to_string(),
+                line: e.line(),
+                reason: e.to_string(),
+            })?;
+        let dir = json_path.parent().unwrap_or(Path::new("."));
+        let t = Template::load(&dir.join(&meta.image), Some(meta.anchor_px))?;
+        if (t.width, t.height) != (meta.width_px, meta.height_px) {
+            return Err(VisionError::InvalidSetting {
+                field: "template image".into(),
+                reason: format!(
+                    "{} is {} x {} px, {} says {} x {}",
+                    meta.image,
+                    t.width,
+                    t.height,
+                    json_path.display(),
+                    meta.width_px,
+                    meta.height_px
+                ),
+            });
+        }
+        match &meta.mask {
+            None => Ok(t),
+            Some(m) => {
+                let (w, h, px) = read_grey(&dir.join(m))?;
+                if (w, h) != (t.width, t.height) {
+                    return Err(VisionError::InvalidSetting {
+                        field: "template mask".into(),
+                        reason: format!("{m} is {w} x {h} px, the template {} x {}", t.width, t.height),
+                    });
+                }
+                t.with_mask(px.iter().map(|&v| v > 0.5).collect())
+            }
+        }
     }
 
     /// The template as a frame (scale 1, time 0), e.g. to save it with [`Frame::save_png`].
