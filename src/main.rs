@@ -1,16 +1,24 @@
-//! `nanompc`: the command-line experiment runner. Parses arguments, sets up logging and Ctrl-C,
+//! `nanompc`: the command-line experiment runner. Parses arguments, sets up logging and signals,
 //! opens a run in the store and hands the script to the engine; lists and shows past runs.
+//!
+//! Signals: SIGINT (Ctrl-C) and SIGTERM (`timeout`, `docker stop`, a Slurm time limit) raise the
+//! run's interrupt flag — the run stops at its next safe point, saves its completed tables and
+//! ends `interrupted` with exit 128 + signal (130, 143); a second one leaves at once. SIGXFSZ
+//! (file size limit) is caught so the write fails with EFBIG and the run ends `failed` instead
+//! of dying. SIGPIPE: a run ignores it (a closed stdout never ends a run; the log keeps its
+//! output); every other command dies of it quietly, like `ls | head`.
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use nanompc::report;
 use nanompc::script::{self, Limits, Outcome, RunOptions};
 use nanompc::store::{self, Run, RunSpec, RunStatus};
+use signal_hook::consts::{SIGINT, SIGPIPE, SIGTERM, SIGXFSZ};
 use std::fs::{File, OpenOptions};
 use std::io::{IsTerminal, Write};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicI32, Ordering};
 use std::sync::{Arc, Mutex};
 use tracing_subscriber::filter::{LevelFilter, Targets};
 use tracing_subscriber::prelude::*;
@@ -18,7 +26,18 @@ use tracing_subscriber::prelude::*;
 const EXIT_OK: u8 = 0;
 const EXIT_SCRIPT: u8 = 1;
 const EXIT_USAGE: u8 = 2;
-const EXIT_INTERRUPTED: u8 = 130;
+/// Exit status of a run stopped by `signal`: 128 + signal (SIGINT → 130, SIGTERM → 143).
+fn exit_interrupted(signal: i32) -> u8 {
+    let signal = if signal == 0 { SIGINT } else { signal };
+    (128 + signal).clamp(0, 255) as u8
+}
+
+/// Writes a line to stderr; a closed stderr is ignored (the run log has what matters).
+macro_rules! say {
+    ($($arg:tt)*) => {{
+        let _ = writeln!(std::io::stderr(), $($arg)*);
+    }};
+}
 
 /// Default seed of `nanompc run` when `--seed` is not given (recorded in the manifest).
 const DEFAULT_SEED: u64 = 20_240_601;
@@ -42,7 +61,8 @@ enum Command {
         nanompc run scripts/example.rhai --seed 7 --set trials=3 --set speed_um_s=2.5\n  \
         nanompc run scripts/example.rhai --resume data/runs/20261213T080000Z-example-1a2b3c")]
     Run(RunArgs),
-    /// Compile a script and its imports and report every syntax error, without running it.
+    /// Compile a script and its imports and report every syntax error and every call to an
+    /// unknown function or with a wrong number of arguments, without running it.
     #[command(after_help = "Example:\n  nanompc check scripts/example.rhai")]
     Check {
         /// The Rhai script.
@@ -55,10 +75,11 @@ enum Command {
         #[arg(default_value = store::DEFAULT_RUNS_DIR)]
         dir: PathBuf,
     },
-    /// Fit velocity maps F(a, f) per axis and direction to a `sweep` table (Parquet).
+    /// Fit velocity maps F(a, f) per axis and direction to a `sweep` table (Parquet or CSV).
     #[command(
         after_help = "Examples:\n  nanompc fit data/runs/RUN/sweep.parquet --out maps.json\n  \
-        nanompc fit sweep.parquet --degree 2,1 --dead-zone-v 35 --out maps.json"
+        nanompc fit sweep.parquet --degree 2,1 --dead-zone-v 35 --out maps.json\n  \
+        nanompc fit lab-sweep.csv --out maps.json"
     )]
     Fit(FitArgs),
     /// Show a run's manifest and, per table, its schema (with units) and row count.
@@ -95,8 +116,8 @@ enum Command {
 
 #[derive(Args)]
 struct FitArgs {
-    /// The sweep table (columns axis, direction, amplitude_v, frequency_hz, repeat,
-    /// velocity_um_s, velocity_se_um_s, r2, n_samples, window_s, source).
+    /// The sweep table, Parquet or CSV with a header row (columns axis, direction, amplitude_v,
+    /// frequency_hz, repeat, velocity_um_s, velocity_se_um_s, r2, n_samples, window_s, source).
     sweep: PathBuf,
     /// Fixed polynomial degrees in amplitude and frequency, e.g. `2,1` (each 0–3). Without it
     /// the degree is chosen by 5-fold cross-validation up to 3,3.
@@ -178,6 +199,7 @@ fn init_logging(quiet: bool, verbose: bool) -> LogSink {
                 .with_filter(
                     Targets::new()
                         .with_target("script", LevelFilter::OFF)
+                        .with_target("progress", LevelFilter::OFF)
                         .with_default(terminal),
                 ),
         )
@@ -301,19 +323,11 @@ fn cmd_run(args: RunArgs) -> Result<u8> {
     let params = params_to_rhai(&run.manifest().params)?;
 
     let interrupt = Arc::new(AtomicBool::new(false));
-    let presses = Arc::new(AtomicUsize::new(0));
-    {
-        let flag = interrupt.clone();
-        let presses = presses.clone();
-        ctrlc::set_handler(move || {
-            flag.store(true, Ordering::SeqCst);
-            if presses.fetch_add(1, Ordering::SeqCst) >= 1 {
-                // Second Ctrl-C: leave now. Saved tables are complete files already.
-                std::process::exit(EXIT_INTERRUPTED as i32);
-            }
-        })
-        .context("installing the Ctrl-C handler")?;
-    }
+    let signal = Arc::new(AtomicI32::new(0));
+    install_run_signals(&interrupt, &signal).context("installing the signal handlers")?;
+    // The bar needs a terminal on both streams (script output is printed above it); otherwise
+    // progress lines go to stderr every few seconds.
+    let terminal = std::io::stdout().is_terminal() && std::io::stderr().is_terminal();
     let options = RunOptions {
         limits: Limits {
             max_operations: args.max_ops,
@@ -321,8 +335,10 @@ fn cmd_run(args: RunArgs) -> Result<u8> {
             ..Limits::default()
         },
         quiet: args.quiet,
-        progress: !args.quiet && std::io::stdout().is_terminal(),
+        progress: !args.quiet && terminal,
+        progress_lines: !args.quiet && !terminal,
         interrupt,
+        interrupt_signal: signal.clone(),
     };
     let report = script::execute(&args.script, &script_text, run, params, &options)?;
     tracing::info!(
@@ -332,24 +348,60 @@ fn cmd_run(args: RunArgs) -> Result<u8> {
         "run ended"
     );
     if let Some(e) = report.outcome.error() {
-        eprint!("{e}");
+        let _ = write!(std::io::stderr(), "{e}");
+    }
+    if let Some(why) = &report.unrecorded {
+        tracing::error!("the run's end could not be recorded in its manifest: {why}");
+        say!(
+            "error: the run's end ({}) could not be recorded in its manifest: {why}",
+            report.outcome.status().as_str()
+        );
     }
     if !args.quiet || report.outcome != Outcome::Completed {
-        eprintln!(
+        say!(
             "run {} {} → {}",
             report.run_id,
             report.outcome.status().as_str(),
             report.run_dir.display()
         );
         for (name, rows) in &report.tables {
-            eprintln!("  {name}: {rows} rows");
+            say!("  {name}: {rows} rows");
         }
     }
     Ok(match report.outcome {
+        _ if report.unrecorded.is_some() => EXIT_SCRIPT,
         Outcome::Completed => EXIT_OK,
         Outcome::Failed(_) => EXIT_SCRIPT,
-        Outcome::Interrupted(_) => EXIT_INTERRUPTED,
+        Outcome::Interrupted(_) => exit_interrupted(signal.load(Ordering::SeqCst)),
     })
+}
+
+/// SIGINT and SIGTERM raise `interrupt` (recording which in `signal`); a second one leaves at
+/// once (saved tables are complete files already). SIGXFSZ is caught, so exceeding a file
+/// size limit fails the write with EFBIG, an ordinary error.
+fn install_run_signals(interrupt: &Arc<AtomicBool>, signal: &Arc<AtomicI32>) -> Result<()> {
+    let mut signals = signal_hook::iterator::Signals::new([SIGINT, SIGTERM])?;
+    let (flag, which) = (interrupt.clone(), signal.clone());
+    std::thread::Builder::new()
+        .name("signals".into())
+        .spawn(move || {
+            for sig in signals.forever() {
+                if which
+                    .compare_exchange(0, sig, Ordering::SeqCst, Ordering::SeqCst)
+                    .is_err()
+                {
+                    std::process::exit(exit_interrupted(sig) as i32);
+                }
+                flag.store(true, Ordering::SeqCst);
+                let name = signal_hook::low_level::signal_name(sig).unwrap_or("signal");
+                tracing::warn!(
+                    "{name}: stopping at the next safe point and saving the completed tables \
+                     (send it again to leave now)"
+                );
+            }
+        })?;
+    signal_hook::flag::register(SIGXFSZ, Arc::new(AtomicBool::new(false)))?;
+    Ok(())
 }
 
 fn cmd_fit(args: FitArgs) -> Result<u8> {
@@ -370,7 +422,7 @@ fn cmd_fit(args: FitArgs) -> Result<u8> {
         eprintln!("error: {e}");
         return Ok(EXIT_USAGE);
     }
-    let df = match store::parquet::read_file(&args.sweep) {
+    let df = match script::characterize::read_sweep_file(&args.sweep) {
         Ok(df) => df,
         Err(e) => {
             eprintln!("error: cannot read the sweep table: {e}");
@@ -417,12 +469,31 @@ fn cmd_check(path: &Path) -> Result<u8> {
     for e in &errors {
         eprint!("{e}");
     }
-    if errors.is_empty() {
-        println!("{}: no syntax errors", path.display());
-        Ok(EXIT_OK)
-    } else {
-        eprintln!("{}: {} syntax error(s)", path.display(), errors.len());
-        Ok(EXIT_SCRIPT)
+    let calls = errors
+        .iter()
+        .filter(|e| e.kind == script::ScriptErrorKind::Call)
+        .count();
+    let syntax = errors.len() - calls;
+    match (syntax, calls) {
+        (0, 0) => {
+            println!(
+                "{}: no syntax errors, every call names a known function",
+                path.display()
+            );
+            Ok(EXIT_OK)
+        }
+        (s, 0) => {
+            eprintln!("{}: {s} syntax error(s)", path.display());
+            Ok(EXIT_SCRIPT)
+        }
+        (s, c) => {
+            eprintln!(
+                "{}: {s} syntax error(s), {c} call(s) to unknown functions or with wrong \
+                 argument counts",
+                path.display()
+            );
+            Ok(EXIT_SCRIPT)
+        }
     }
 }
 
@@ -583,6 +654,14 @@ fn cmd_plot(dir: &Path, figure: u32, format: &str) -> Result<u8> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    if !matches!(cli.command, Command::Run(_)) {
+        // `nanompc runs | head -1`: end quietly on a closed pipe, as `ls` does. (Rust ignores
+        // SIGPIPE, so the write would fail and `println!` panic.)
+        let _ = signal_hook::flag::register_conditional_default(
+            SIGPIPE,
+            Arc::new(AtomicBool::new(true)),
+        );
+    }
     let result = match cli.command {
         Command::Run(args) => cmd_run(args),
         Command::Check { script } => cmd_check(&script),
@@ -599,7 +678,8 @@ fn main() -> ExitCode {
     match result {
         Ok(code) => ExitCode::from(code),
         Err(e) => {
-            eprintln!("error: {e:#}");
+            // Each cause once: thiserror messages often embed their `#[source]` already.
+            say!("error: {}", script::error::chain(e.as_ref()));
             ExitCode::from(EXIT_SCRIPT)
         }
     }

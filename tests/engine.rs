@@ -675,3 +675,485 @@ fn the_opencv_backend_without_the_feature_says_how_to_get_it() {
     );
     assert!(e.contains("cv.rhai:2:"), "{e}");
 }
+
+// ---- interrupts, signals, write errors, broken pipes, call checks, progress, CSV fits ----
+
+/// Asserts that `text` contains every one of `parts`.
+fn contains_all(text: &str, parts: &[&str]) {
+    for p in parts {
+        assert!(text.contains(p), "missing `{p}` in:\n{text}");
+    }
+}
+
+/// Whether an external tool a test needs is there; without it the test is skipped, unless
+/// `NANOMPC_REQUIRE_EXTERNAL=1` makes its absence a failure.
+fn external_available(ok: bool, why: &str) -> bool {
+    if ok {
+        return true;
+    }
+    if std::env::var("NANOMPC_REQUIRE_EXTERNAL").as_deref() == Ok("1") {
+        panic!("required external tool missing: {why}");
+    }
+    println!("skipped: {why}");
+    false
+}
+
+/// Runs `script` until `units` units are committed, sends `signal` (`INT`, `TERM`) and checks
+/// the run ended interrupted with exit `code`, naming the signal; returns the run folder and
+/// its manifest.
+fn interrupt_run(
+    d: &Path,
+    script: &Path,
+    units: usize,
+    signal: &str,
+    code: i32,
+) -> (PathBuf, serde_json::Value) {
+    let out = d.join("runs");
+    let mut child = bin()
+        .args(["run", script.to_str().unwrap(), "--quiet", "--out"])
+        .arg(&out)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let run = wait_for_units(&out, units, &mut child);
+    let status = Command::new("kill")
+        .args([&format!("-{signal}"), &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let o = child.wait_with_output().unwrap();
+    assert_eq!(o.status.code(), Some(code), "{}", stderr(&o));
+    let by = format!("interrupted by SIG{signal}");
+    assert!(stderr(&o).contains(&by), "{}", stderr(&o));
+    let m = manifest(&run);
+    assert_eq!(m["status"], "interrupted", "{m}");
+    assert!(m["error"]["message"].as_str().unwrap().contains(&by), "{m}");
+    assert!(!run.join(".lock").exists());
+    assert_eq!(
+        store::list_runs(&out).unwrap()[0].status,
+        RunStatus::Interrupted
+    );
+    (run, m)
+}
+
+fn units_committed(m: &serde_json::Value) -> usize {
+    m["units_completed"].as_u64().unwrap() as usize
+}
+
+#[test]
+fn sigint_during_a_sweep_is_an_interrupt_that_try_catch_cannot_swallow() {
+    let d = tempfile::tempdir().unwrap();
+    // `try`/`catch` around the sweep: an interrupt must still end the run as interrupted.
+    let s = write(
+        d.path(),
+        "sweep.rhai",
+        r#"
+try {
+    sweep(#{ axes: ["x", "y"], directions: ["forward", "backward"],
+             frequencies_hz: [4, 6, 8, 10, 12, 14, 16, 18, 19, 20],
+             amplitudes_v: [40, 60, 80, 90], settle_s: 0.2, window_s: 1 }, #{ rate_hz: 20 });
+} catch (e) {
+    table("caught").append(#{ message: `${e}` });
+}
+table("after").append(#{ x_um: 1.0 });
+"#,
+    );
+    let (run, m) = interrupt_run(d.path(), &s, 4, "INT", 130);
+    assert!(
+        !run.join("caught.parquet").exists(),
+        "the script caught the interrupt"
+    );
+    assert!(
+        !run.join("after.parquet").exists(),
+        "the script went on after the interrupt"
+    );
+    // The completed points are saved, exactly one row each.
+    let units = units_committed(&m);
+    assert!((4..160).contains(&units), "{units} units");
+    assert_eq!(frame(&run, "sweep").height(), units);
+    // One progress line per batch in the run log, even without a terminal and with --quiet.
+    let log = fs::read_to_string(run.join("run.log")).unwrap();
+    assert!(
+        log.contains("progress: ") && log.contains("/160 units"),
+        "{log}"
+    );
+}
+
+#[test]
+fn sigterm_during_trials_saves_the_completed_trials_and_exits_143() {
+    let d = tempfile::tempdir().unwrap();
+    let s = write(
+        d.path(),
+        "trials.rhai",
+        r#"
+let p = path(#{ kind: "line", start_um: [0, 0], end_um: [30, 0] });
+trials(400, #{ experiment: "term", path: p });
+"#,
+    );
+    let (run, m) = interrupt_run(d.path(), &s, 2, "TERM", 143);
+    let units = units_committed(&m);
+    assert!((2..400).contains(&units), "{units} units");
+    assert_eq!(frame(&run, "trials").height(), units);
+    assert!(all_parquet_files_open(&run) >= 2);
+}
+
+/// A table of `rows` seeded random values (incompressible: the file is ≈ 8 bytes a row).
+fn big_table_script(rows: usize) -> String {
+    format!(
+        r#"
+let r = rng("big");
+let t = table("big", ["i", "value_um"]);
+for i in 0..{rows} {{ t.append(#{{ i: i, value_um: r.normal(0.0, 1.0) }}); }}
+"#
+    )
+}
+
+/// Every line of `text` names the OS error `os_error` at most once.
+fn each_os_error_once(text: &str, os_error: &str) {
+    for line in text.lines() {
+        assert!(
+            line.matches(os_error).count() <= 1,
+            "the OS error is repeated: {line}"
+        );
+    }
+}
+
+#[test]
+fn a_file_size_limit_fails_the_run_with_efbig_instead_of_killing_it() {
+    let d = tempfile::tempdir().unwrap();
+    let has_prlimit = Command::new("prlimit").arg("--version").output().is_ok();
+    if !external_available(has_prlimit, "prlimit (util-linux) is not installed") {
+        return;
+    }
+    let s = write(d.path(), "big.rhai", &big_table_script(40_000));
+    let out = d.path().join("runs");
+    // 160 kB per file: the manifest and log fit, the 320 kB table does not.
+    let o = Command::new("prlimit")
+        .arg("--fsize=160000")
+        .arg("--")
+        .arg(env!("CARGO_BIN_EXE_nanompc"))
+        .args(["run", s.to_str().unwrap(), "--quiet", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    let e = stderr(&o);
+    assert_eq!(
+        o.status.code(),
+        Some(1),
+        "killed or wrong exit: {:?} {e}",
+        o.status
+    );
+    assert!(
+        e.contains("saving tables failed") && e.contains("big.parquet"),
+        "{e}"
+    );
+    assert_eq!(e.matches("File too large (os error 27)").count(), 1, "{e}");
+    let run = only_run(d.path());
+    let m = manifest(&run);
+    assert_eq!(m["status"], "failed", "{m}");
+    assert!(m["error"]["message"]
+        .as_str()
+        .unwrap()
+        .contains("File too large"));
+    assert!(!run.join("big.parquet").exists());
+    assert_eq!(store::list_runs(&out).unwrap()[0].status, RunStatus::Failed);
+}
+
+#[test]
+fn a_full_disk_prints_every_error_once_from_the_first() {
+    let d = tempfile::tempdir().unwrap();
+    let mnt = d.path().join("disk");
+    fs::create_dir_all(&mnt).unwrap();
+    let probe = Command::new("unshare")
+        .args(["-rm", "sh", "-c"])
+        .arg(format!("mount -t tmpfs -o size=1m tmpfs {}", mnt.display()))
+        .output();
+    let ok = probe.as_ref().is_ok_and(|o| o.status.success());
+    if !external_available(ok, "unshare -rm with a tmpfs mount is not permitted here") {
+        return;
+    }
+    // Units until the file system has no inode left: a unit's commit fails, then saving the
+    // tables, then even writing the manifest.
+    let s = write(
+        d.path(),
+        "fill.rhai",
+        r#"
+let t = table("rows", ["i", "x_um"]);
+for i in 0..10000 {
+    unit(`u/${i}`, || { t.append(#{ i: i, x_um: 0.5 * i }); i });
+}
+"#,
+    );
+    let copy = d.path().join("copy");
+    let o = Command::new("unshare")
+        .args(["-rm", "sh", "-c"])
+        .arg(
+            "mount -t tmpfs -o size=4m,nr_inodes=48 tmpfs \"$1\" && \
+             \"$2\" run \"$3\" --quiet --out \"$1/runs\"; code=$?; cp -r \"$1/runs\" \"$4\"; \
+             exit $code",
+        )
+        .arg("sh")
+        .arg(&mnt)
+        .arg(env!("CARGO_BIN_EXE_nanompc"))
+        .arg(&s)
+        .arg(&copy)
+        .output()
+        .unwrap();
+    let e = stderr(&o);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    // The first error (the unit whose commit failed, where the script called it) comes first,
+    // then what failed after it; each names the OS error once.
+    assert!(e.starts_with("error: unit(): "), "{e}");
+    contains_all(
+        &e,
+        &[
+            "fill.rhai:4:",
+            "then saving tables failed",
+            "No space left on device (os error 28)",
+        ],
+    );
+    each_os_error_once(&e, "No space left on device (os error 28)");
+    assert!(!e.contains("panicked"), "{e}");
+    // Completed units are on disk for a resume.
+    let runs: Vec<_> = fs::read_dir(&copy).unwrap().collect();
+    assert_eq!(runs.len(), 1);
+}
+
+#[test]
+fn a_closed_stdout_neither_panics_the_cli_nor_ends_a_run() {
+    use std::os::unix::process::ExitStatusExt;
+    let d = tempfile::tempdir().unwrap();
+    let s = write(
+        d.path(),
+        "printer.rhai",
+        "for i in 0..2000 { print(`line ${i}`); }\ntable(\"done\").append(#{ n: 2000 });\n",
+    );
+    // A run whose stdout is closed from the start (`nanompc run … | head -0`): it completes, and
+    // the run log has what was printed.
+    let out = d.path().join("runs");
+    let mut child = bin()
+        .args(["run", s.to_str().unwrap(), "--out"])
+        .arg(&out)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let o = child.wait_with_output().unwrap();
+    assert_eq!(o.status.code(), Some(0), "{:?} {}", o.status, stderr(&o));
+    assert!(!stderr(&o).contains("panicked"), "{}", stderr(&o));
+    let run = only_run(d.path());
+    assert_eq!(manifest(&run)["status"], "completed");
+    let log = fs::read_to_string(run.join("run.log")).unwrap();
+    assert!(log.contains("line 1999"));
+
+    // `nanompc runs | head -1` (and the other listing commands) end quietly, as `ls` does.
+    for args in [
+        vec!["runs".to_string(), out.display().to_string()],
+        vec!["show".to_string(), run.display().to_string()],
+    ] {
+        let mut child = bin()
+            .args(&args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        drop(child.stdout.take());
+        let o = child.wait_with_output().unwrap();
+        assert!(
+            o.status.code() == Some(0) || o.status.signal() == Some(13),
+            "{args:?}: {:?} {}",
+            o.status,
+            stderr(&o)
+        );
+        assert!(o.stderr.is_empty(), "{args:?}: {}", stderr(&o));
+    }
+}
+
+const TYPO_MODULE: &str = "fn twice(x) { x * 2 }\nprivate fn hidden(x) { x }\n";
+
+const TYPO_SCRIPT: &str = r#"import "lib/util" as u;
+fn helper(a, b) { a + b }
+let t = table("t");
+let p = pathh(#{ kind: "line", start_um: [0, 0], end_um: [10, 0] });
+let q = path(#{ kind: "line", start_um: [0, 0], end_um: [10, 0] }, 2);
+t.apend(#{ x_um: 1.0 });
+let f = |x| x + 1;
+let obj = #{ action: |x| x * 3 };
+let ok = helper(1, 2) + u::twice(3) + f(1) + obj.action(2) + "abc".len() + t.len();
+let bad = u::twise(3);
+"#;
+
+#[test]
+fn check_and_run_report_unknown_functions_and_wrong_arities_with_suggestions() {
+    let d = tempfile::tempdir().unwrap();
+    write(d.path(), "lib/util.rhai", TYPO_MODULE);
+    let s = write(d.path(), "typo.rhai", TYPO_SCRIPT);
+    let o = bin().arg("check").arg(&s).output().unwrap();
+    let e = stderr(&o);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    contains_all(
+        &e,
+        &[
+            "error: unknown function `pathh`",
+            "typo.rhai:4:9",
+            "did you mean `path`?",
+            "expected: path(spec: map) -> Path",
+        ],
+    );
+    assert!(
+        e.contains("`path` called with 2 arguments, which no `path` takes"),
+        "{e}"
+    );
+    contains_all(
+        &e,
+        &[
+            "typo.rhai:5:9",
+            "unknown method `apend`",
+            "did you mean `append`?",
+            "unknown function `u::twise`",
+            "did you mean `twice`?",
+        ],
+    );
+    // Script functions, module functions, closures in variables and maps, std and native
+    // methods are known: exactly the four problems above.
+    assert_eq!(e.matches("error: ").count(), 4, "{e}");
+
+    // A run refuses the script before anything runs, with the same report.
+    let o = run_script(d.path(), &s, &[]);
+    let e = stderr(&o);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    contains_all(
+        &e,
+        &[
+            "unknown function `pathh`",
+            "did you mean `path`?",
+            "also at ",
+            "unknown method `apend`",
+        ],
+    );
+    let run = only_run(d.path());
+    assert_eq!(manifest(&run)["status"], "failed");
+    assert!(manifest(&run)["tables"].as_object().unwrap().is_empty());
+
+    // A call only known at run time (a name built by the script) gets the suggestion then.
+    let s2 = write(
+        d.path(),
+        "late.rhai",
+        "let name = \"pathh\";\ncall(Fn(name), #{ kind: \"line\" });\n",
+    );
+    let o = run_script(d.path(), &s2, &[]);
+    let e = stderr(&o);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    contains_all(&e, &["unknown function `pathh", "did you mean `path`?"]);
+    // A clean script still checks clean.
+    let ok = write(d.path(), "fine.rhai", UNITS_SCRIPT);
+    let o = bin().arg("check").arg(&ok).output().unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+}
+
+const PROGRESS_SCRIPT: &str = r#"
+units_expected(6);
+for i in 0..6 {
+    unit(`p/${i}`, || { let s = 0; for w in 0..200000 { s += 1; } s });
+}
+"#;
+
+#[test]
+fn progress_lines_without_a_terminal_go_to_stderr_and_the_run_log() {
+    let d = tempfile::tempdir().unwrap();
+    let s = write(d.path(), "progress.rhai", PROGRESS_SCRIPT);
+    // Not quiet, stdout and stderr piped (no terminal): progress lines on stderr.
+    let o = bin()
+        .args(["run", s.to_str().unwrap(), "--out"])
+        .arg(d.path().join("runs"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let e = stderr(&o);
+    contains_all(&e, &["progress: 1/6 units, ", " units/s, eta "]);
+    let run = only_run(d.path());
+    let log = fs::read_to_string(run.join("run.log")).unwrap();
+    assert!(log.contains("progress: 6/6 units"), "{log}");
+
+    // --quiet: nothing on stderr, the run log keeps the lines.
+    let d = tempfile::tempdir().unwrap();
+    let s = write(d.path(), "progress.rhai", PROGRESS_SCRIPT);
+    let o = run_script(d.path(), &s, &[]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(!stderr(&o).contains("progress"), "{}", stderr(&o));
+    let log = fs::read_to_string(only_run(d.path()).join("run.log")).unwrap();
+    assert!(log.contains("progress: 6/6 units"), "{log}");
+}
+
+#[test]
+fn fit_reads_csv_sweeps_and_says_what_it_expected() {
+    let d = tempfile::tempdir().unwrap();
+    let s = write(
+        d.path(),
+        "sweep.rhai",
+        r#"sweep(#{ axes: ["x"], directions: ["forward"], frequencies_hz: [5, 10, 20],
+         amplitudes_v: [40, 60, 90], settle_s: 0.5, window_s: 2 }, #{ rate_hz: 20 });"#,
+    );
+    let o = run_script(d.path(), &s, &[]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let parquet_file = only_run(d.path()).join("sweep.parquet");
+    // The same rows as a lab tool's CSV: columns in another order, floats in shortest form.
+    let df = parquet::read_file(&parquet_file).unwrap();
+    let csv_file = d.path().join("lab-sweep.csv");
+    let mut names: Vec<String> = df
+        .get_column_names()
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    names.reverse();
+    let mut text = names.join(",") + "\n";
+    for i in 0..df.height() {
+        let row: Vec<String> = names
+            .iter()
+            .map(|n| match df.column(n).unwrap().get(i).unwrap() {
+                AnyValue::String(s) => s.to_string(),
+                AnyValue::StringOwned(s) => s.to_string(),
+                AnyValue::Float64(x) => format!("{x:?}"),
+                other => other.to_string(),
+            })
+            .collect();
+        text += &(row.join(",") + "\n");
+    }
+    fs::write(&csv_file, text).unwrap();
+    let coefficients = |sweep: &Path, out: &str| -> serde_json::Value {
+        let out = d.path().join(out);
+        let o = bin()
+            .arg("fit")
+            .arg(sweep)
+            .args(["--degree", "1,1", "--out"])
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+        let v: serde_json::Value = serde_json::from_str(&fs::read_to_string(out).unwrap()).unwrap();
+        v["maps"].clone()
+    };
+    let from_parquet = coefficients(&parquet_file, "p.json");
+    let from_csv = coefficients(&csv_file, "c.json");
+    assert!(
+        from_parquet.is_array() || from_parquet.is_object(),
+        "{from_parquet}"
+    );
+    assert_eq!(from_csv, from_parquet);
+
+    // Neither Parquet nor a CSV with the sweep's columns: the error says what was expected.
+    let junk = write(d.path(), "notes.txt", "just some notes\n");
+    let o = bin().arg("fit").arg(&junk).output().unwrap();
+    let e = stderr(&o);
+    assert_ne!(o.status.code(), Some(0));
+    assert!(!e.contains("out of specification"), "{e}");
+    contains_all(
+        &e,
+        &[
+            "expected a Parquet sweep table, or a CSV file",
+            "no `axis` column",
+        ],
+    );
+}

@@ -1,7 +1,10 @@
 //! Argument checking for native script functions: numbers given as int or float, options maps
 //! with named keys, and range checks whose messages name the function, the argument and the
-//! allowed range — so a script author sees exactly what was expected.
+//! allowed range — so a script author sees exactly what was expected. Native work that stops for
+//! an interrupt returns [`interrupted`] (or a library error caused by
+//! [`Interrupted`](crate::interrupt::Interrupted), through [`lib_err`]), never a message string.
 
+use crate::interrupt::{is_interrupt, Interrupted};
 use rhai::{Dynamic, EvalAltResult, Map};
 
 pub type RhaiResult<T> = Result<T, Box<EvalAltResult>>;
@@ -14,11 +17,34 @@ pub fn fail<T>(message: impl Into<String>) -> RhaiResult<T> {
     )))
 }
 
-/// Converts any displayable library error into a script error prefixed by the function name.
-pub fn lib_err<E: std::fmt::Display>(func: &str) -> impl Fn(E) -> Box<EvalAltResult> + '_ {
+/// Converts a library error into a script error prefixed by the function name, with each cause
+/// of its source chain once. An error caused by [`Interrupted`] becomes the interrupt itself.
+pub fn lib_err<E: std::error::Error + 'static>(
+    func: &str,
+) -> impl Fn(E) -> Box<EvalAltResult> + '_ {
     move |e| {
+        if is_interrupt(&e) {
+            return Interrupted.into();
+        }
         Box::new(EvalAltResult::ErrorRuntime(
-            Dynamic::from(format!("{func}(): {e}")),
+            Dynamic::from(format!("{func}(): {}", super::error::chain(&e))),
+            rhai::Position::NONE,
+        ))
+    }
+}
+
+/// Native work stopped at a safe point because the run was interrupted (Ctrl-C, SIGTERM).
+/// The engine ends the run as `interrupted`; a script's `try`/`catch` cannot swallow it.
+pub fn interrupted<T>() -> RhaiResult<T> {
+    Err(Interrupted.into())
+}
+
+/// The interrupt as Rhai's uncatchable "terminated" error carrying the [`Interrupted`] token,
+/// the same one the engine's per-operation check raises.
+impl From<Interrupted> for Box<EvalAltResult> {
+    fn from(token: Interrupted) -> Self {
+        Box::new(EvalAltResult::ErrorTerminated(
+            Dynamic::from(token),
             rhai::Position::NONE,
         ))
     }

@@ -152,9 +152,10 @@ fn run_sweep_script(session: &SessionRef, plan: Map, opts: Map) -> RhaiResult<i6
             pending.push(u.key.clone());
         }
     }
+    session.borrow_mut().progress_batch();
     for batch in pending.chunks(2 * threads) {
         if session.borrow().interrupted() {
-            return fail("sweep(): interrupted");
+            return args::interrupted();
         }
         let rows: Vec<Result<SweepRow, String>> = batch
             .par_iter()
@@ -170,6 +171,7 @@ fn run_sweep_script(session: &SessionRef, plan: Map, opts: Map) -> RhaiResult<i6
             s.commit_unit(serde_json::Value::Null)
                 .map_err(lib_err("sweep"))?;
         }
+        session.borrow_mut().progress_batch();
     }
     Ok(units.len() as i64)
 }
@@ -221,6 +223,88 @@ pub fn fit_settings(opts: &Map, func: &str) -> RhaiResult<FitSettings> {
     Ok(settings)
 }
 
+/// Reads a sweep table from a file: Parquet (recognized by its `PAR1` magic), or else CSV with
+/// a header row naming the same columns (lab tools often write CSV; labels stay text, every
+/// other column is a number). The error says which format was expected when the file is
+/// neither.
+pub fn read_sweep_file(path: &Path) -> Result<DataFrame, String> {
+    use std::io::Read;
+    let mut magic = [0u8; 4];
+    let is_parquet = std::fs::File::open(path)
+        .and_then(|mut f| f.read_exact(&mut magic))
+        .map(|()| &magic == b"PAR1");
+    match is_parquet {
+        Err(e) if e.kind() != std::io::ErrorKind::UnexpectedEof => {
+            Err(format!("{}: {e}", path.display()))
+        }
+        Ok(true) => parquet::read_file(path).map_err(|e| super::error::chain(&e)),
+        _ => read_sweep_csv(path),
+    }
+}
+
+fn read_sweep_csv(path: &Path) -> Result<DataFrame, String> {
+    use crate::velocity_map::SWEEP_COLUMNS;
+    use polars::prelude::{Column, DataFrame};
+    let expected = || {
+        let names: Vec<&str> = SWEEP_COLUMNS.iter().map(|(n, _)| *n).collect();
+        format!(
+            "{}: expected a Parquet sweep table, or a CSV file whose header row names its \
+             columns ({}); this file is not Parquet",
+            path.display(),
+            names.join(", ")
+        )
+    };
+    let mut reader = csv::ReaderBuilder::new()
+        .trim(csv::Trim::All)
+        .from_path(path)
+        .map_err(|e| format!("{}, and as CSV: {e}", expected()))?;
+    let header = reader
+        .headers()
+        .map_err(|e| format!("{}, and as CSV: {e}", expected()))?
+        .clone();
+    let index = SWEEP_COLUMNS
+        .iter()
+        .map(|(name, _)| {
+            header
+                .iter()
+                .position(|h| h == *name)
+                .ok_or_else(|| format!("{}, and as CSV it has no `{name}` column", expected()))
+        })
+        .collect::<Result<Vec<usize>, String>>()?;
+    let mut cells: Vec<Vec<String>> = vec![Vec::new(); SWEEP_COLUMNS.len()];
+    for record in reader.records() {
+        let record = record.map_err(|e| format!("{}: CSV: {e}", path.display()))?;
+        for (c, &i) in index.iter().enumerate() {
+            cells[c].push(record.get(i).unwrap_or_default().to_string());
+        }
+    }
+    let height = cells[0].len();
+    let columns = SWEEP_COLUMNS
+        .iter()
+        .zip(cells)
+        .map(|((name, unit), values)| {
+            if unit.starts_with("label") {
+                return Ok(Column::new((*name).into(), values));
+            }
+            let numbers = values
+                .iter()
+                .enumerate()
+                .map(|(row, v)| {
+                    v.parse::<f64>().map_err(|_| {
+                        format!(
+                            "{}: column `{name}`, data row {}: `{v}` is not a number",
+                            path.display(),
+                            row + 1
+                        )
+                    })
+                })
+                .collect::<Result<Vec<f64>, String>>()?;
+            Ok(Column::new((*name).into(), numbers))
+        })
+        .collect::<Result<Vec<Column>, String>>()?;
+    DataFrame::new(height, columns).map_err(|e| format!("{}: {e}", path.display()))
+}
+
 /// Fits maps to the sweep rows of `df` (read from `file`, whose provenance is recorded).
 pub fn fit_frame(
     df: &DataFrame,
@@ -251,11 +335,11 @@ fn fit_script(session: &SessionRef, source: &str, opts: Map) -> RhaiResult<MapHa
     };
     if !path.is_file() {
         return fail(format!(
-            "fit_map(): `{source}` is neither a table of this run nor a Parquet file ({} not found)",
+            "fit_map(): `{source}` is neither a table of this run nor a Parquet or CSV file ({} not found)",
             path.display()
         ));
     }
-    let df = parquet::read_file(&path).map_err(lib_err("fit_map"))?;
+    let df = read_sweep_file(&path).map_err(|e| format!("fit_map(): {e}"))?;
     let (file, outcome) =
         fit_frame(&df, &path, &settings).map_err(|e| format!("fit_map(): {e}"))?;
     let residuals = residual_frame(&outcome.residual_rows()).map_err(lib_err("fit_map"))?;

@@ -555,6 +555,7 @@ impl ScriptModule for CoreModule {
                 }
                 let reused = sess.borrow_mut().reuse_unit(key).map_err(lib_err("unit"))?;
                 if let Some(json) = reused {
+                    sess.borrow_mut().progress_batch();
                     return Ok(from_json_exact(&json));
                 }
                 sess.borrow_mut().begin_unit(key).map_err(lib_err("unit"))?;
@@ -570,9 +571,9 @@ impl ScriptModule for CoreModule {
                 });
                 match value {
                     Ok(json) => {
-                        sess.borrow_mut()
-                            .commit_unit(json.clone())
-                            .map_err(lib_err("unit"))?;
+                        let mut s = sess.borrow_mut();
+                        s.commit_unit(json.clone()).map_err(lib_err("unit"))?;
+                        s.progress_batch();
                         Ok(from_json_exact(&json))
                     }
                     Err(e) => {

@@ -30,6 +30,9 @@ pub enum ScriptErrorKind {
     Interrupted,
     /// An engine limit (operations, call depth, sizes).
     Limit,
+    /// A call to an unknown function, or with a number of arguments no overload takes (found
+    /// before running, see [`calls`](super::calls)).
+    Call,
 }
 
 impl fmt::Display for ScriptError {
@@ -63,6 +66,45 @@ impl fmt::Display for ScriptError {
 }
 
 impl std::error::Error for ScriptError {}
+
+/// An error and its source chain on one line, each cause once. A cause whose text the message
+/// already contains (a thiserror `"{path}: {source}"` message that also marks `#[source]`) is
+/// not repeated, so an OS error appears once, not as "No space left … : No space left …".
+pub fn chain(err: &(dyn std::error::Error + 'static)) -> String {
+    let mut out = err.to_string();
+    let mut cause = err.source();
+    while let Some(c) = cause {
+        let text = c.to_string();
+        if !out.contains(&text) {
+            out.push_str(": ");
+            out.push_str(&text);
+        }
+        cause = c.source();
+    }
+    out
+}
+
+/// The known name closest to `name` (a typo: few edits for its length), if any.
+pub fn did_you_mean<'a>(name: &str, known: impl IntoIterator<Item = &'a str>) -> Option<&'a str> {
+    let budget = (name.chars().count() / 3).clamp(1, 3);
+    known
+        .into_iter()
+        .filter(|k| *k != name)
+        .map(|k| (strsim::damerau_levenshtein(name, k), k))
+        .filter(|(d, _)| *d <= budget)
+        .min()
+        .map(|(_, k)| k)
+}
+
+/// The function name of a signature such as `path(spec: map) -> Path` or of Rhai's
+/// `pathh (map)`.
+pub fn signature_name(sig: &str) -> &str {
+    sig.split([' ', '(']).next().unwrap_or(sig)
+}
+
+/// What an interrupted script says before the engine names the signal.
+pub const INTERRUPTED_MESSAGE: &str =
+    "interrupted: the run stopped at the next safe point; completed tables are saved";
 
 /// Source texts by file name, to quote the failing line.
 pub type Sources = BTreeMap<String, String>;
@@ -147,12 +189,13 @@ pub fn from_eval(
         }
     }
     let pos = e.position();
+    let mut hints = Vec::new();
     let (message, kind) = match e {
         EvalAltResult::ErrorParsing(ty, _) => {
             (format!("syntax error: {ty}"), ScriptErrorKind::Syntax)
         }
         EvalAltResult::ErrorTerminated(..) => (
-            "interrupted (Ctrl-C): the script was stopped at the next operation".to_string(),
+            INTERRUPTED_MESSAGE.to_string(),
             ScriptErrorKind::Interrupted,
         ),
         EvalAltResult::ErrorTooManyOperations(_) => (
@@ -170,7 +213,7 @@ pub fn from_eval(
             ScriptErrorKind::Limit,
         ),
         EvalAltResult::ErrorFunctionNotFound(sig, _) => {
-            let name = sig.split([' ', '(']).next().unwrap_or(sig).to_string();
+            let name = signature_name(sig).to_string();
             let candidates: Vec<&String> = signatures
                 .iter()
                 .filter(|s| {
@@ -179,13 +222,19 @@ pub fn from_eval(
                 })
                 .collect();
             if candidates.is_empty() {
+                if let Some(m) = did_you_mean(&name, signatures.iter().map(|s| signature_name(s))) {
+                    hints.push(format!("did you mean `{m}`?"));
+                    for c in signatures.iter().filter(|s| signature_name(s) == m).take(4) {
+                        hints.push(format!("expected: {c}"));
+                    }
+                }
                 (
                     format!("unknown function `{sig}`"),
                     ScriptErrorKind::Runtime,
                 )
             } else {
                 for c in &candidates {
-                    notes.push(format!("expected: {c}"));
+                    hints.push(format!("expected: {c}"));
                 }
                 (
                     format!("no `{name}` takes these argument types: `{sig}`"),
@@ -205,6 +254,7 @@ pub fn from_eval(
     let mut out = located(message, &file, pos, sources, kind);
     notes.reverse();
     out.notes.extend(notes);
+    out.notes.extend(hints);
     out
 }
 

@@ -16,10 +16,12 @@ macro_rules! reg {
 }
 
 pub mod args;
+pub mod calls;
 pub mod characterize;
 mod core;
 pub mod error;
 mod modules;
+pub mod progress;
 mod resolver;
 pub mod session;
 pub mod stage;
@@ -33,12 +35,13 @@ pub use error::{ScriptError, ScriptErrorKind};
 pub use modules::modules;
 pub use session::{Session, SessionRef};
 
-use crate::store::{ErrorRecord, Run, RunStatus};
+use crate::interrupt::Interrupted;
+use crate::store::{ErrorRecord, Run, RunSpec, RunStatus, StoreError};
 use rhai::{Dynamic, Engine, Scope};
 use std::cell::RefCell;
 use std::path::{Path, PathBuf};
 use std::rc::Rc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicI32, Ordering};
 use std::sync::Arc;
 
 /// A family of native script functions (tables, stage, sem, sweep, fit, mpc, trial, ...).
@@ -80,10 +83,16 @@ pub struct RunOptions {
     pub limits: Limits,
     /// `print`/`debug` go to the log only.
     pub quiet: bool,
-    /// Show an indicatif progress bar for units of work.
+    /// Show an indicatif progress bar for units of work (on a terminal).
     pub progress: bool,
-    /// Set by the Ctrl-C handler; the script stops at its next operation.
+    /// Without a terminal: a progress line on stderr at most every few seconds. Progress lines
+    /// go to the run log in every case.
+    pub progress_lines: bool,
+    /// Set by the signal handler (Ctrl-C, SIGTERM); the script stops at its next operation and
+    /// native work at its next safe point.
     pub interrupt: Arc<AtomicBool>,
+    /// The signal that raised `interrupt` (0: none or unknown), named in the run's error.
+    pub interrupt_signal: Arc<AtomicI32>,
 }
 
 impl Default for RunOptions {
@@ -92,9 +101,26 @@ impl Default for RunOptions {
             limits: Limits::default(),
             quiet: true,
             progress: false,
+            progress_lines: false,
             interrupt: Arc::new(AtomicBool::new(false)),
+            interrupt_signal: Arc::new(AtomicI32::new(0)),
         }
     }
+}
+
+/// The run's error message for an interrupt by `signal` (0: unknown).
+pub fn interrupt_message(signal: i32) -> String {
+    let by = match signal {
+        0 => return error::INTERRUPTED_MESSAGE.to_string(),
+        signal_hook::consts::SIGINT => "SIGINT (Ctrl-C)".to_string(),
+        s => signal_hook::low_level::signal_name(s)
+            .map(str::to_string)
+            .unwrap_or_else(|| format!("signal {s}")),
+    };
+    let rest = error::INTERRUPTED_MESSAGE
+        .strip_prefix("interrupted")
+        .expect("the message starts with `interrupted`");
+    format!("interrupted by {by}{rest}")
 }
 
 /// How a script run ended.
@@ -130,6 +156,9 @@ pub struct RunReport {
     pub tables: Vec<(String, usize)>,
     pub units_run: usize,
     pub units_reused: usize,
+    /// Why the final status could not be written to the manifest (a full disk), if it could
+    /// not: the outcome above is then known only to the caller.
+    pub unrecorded: Option<String>,
 }
 
 fn apply_limits(engine: &mut Engine, limits: &Limits) {
@@ -159,7 +188,7 @@ pub fn build_engine(
     let flag = options.interrupt.clone();
     engine.on_progress(move |_| {
         flag.load(Ordering::Relaxed)
-            .then(|| Dynamic::from("interrupted"))
+            .then(|| Dynamic::from(Interrupted))
     });
     let quiet = options.quiet;
     let s = Rc::downgrade(session);
@@ -168,7 +197,11 @@ pub fn build_engine(
         if !quiet {
             match s.upgrade().as_ref().and_then(|s| s.try_borrow().ok()) {
                 Some(sess) => sess.println(text),
-                None => println!("{text}"),
+                // A closed stdout (`| head`) must not end the run: the log has the line.
+                None => {
+                    use std::io::Write;
+                    let _ = writeln!(std::io::stdout(), "{text}");
+                }
             }
         }
     });
@@ -180,7 +213,8 @@ pub fn build_engine(
         };
         tracing::debug!(target: "script", "{at}{text}");
         if !quiet {
-            eprintln!("[debug] {at}{text}");
+            use std::io::Write;
+            let _ = writeln!(std::io::stderr(), "[debug] {at}{text}");
         }
     });
     let base = session.borrow().script_dir.clone();
@@ -196,23 +230,69 @@ pub fn signatures(engine: &Engine) -> Vec<String> {
     engine.gen_fn_signatures(false)
 }
 
+/// A located error without a source position (engine-level problems after the script ended).
+fn plain_error(message: String, file: &str) -> ScriptError {
+    ScriptError {
+        message,
+        file: file.to_string(),
+        line: None,
+        column: None,
+        source_line: None,
+        notes: vec![],
+        kind: ScriptErrorKind::Runtime,
+    }
+}
+
+/// The folder relative imports and paths of a script resolve against.
+fn script_dir_of(script_path: &Path) -> PathBuf {
+    script_path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| PathBuf::from("."))
+}
+
+/// Checks the calls of the compiled main script (and, through their aliases, of the modules it
+/// imports) against `registry`; the first problem is the error, the others follow as notes.
+fn check_calls_before_run(
+    engine: &Engine,
+    ast: &rhai::AST,
+    file: &str,
+    base: &Path,
+    sources: &error::Sources,
+    registry: &calls::Registry,
+) -> Option<ScriptError> {
+    let mut problems = calls::check_calls(ast, file, sources, registry, &mut |import: &str| {
+        calls::compile_module(engine, base, import)
+    })
+    .into_iter();
+    let mut first = problems.next()?;
+    for p in problems {
+        let at = match (p.line, p.column) {
+            (Some(l), Some(c)) => format!("{}:{l}:{c}", p.file),
+            _ => p.file.clone(),
+        };
+        first.notes.push(format!("also at {at}: {}", p.message));
+    }
+    Some(first)
+}
+
 /// Runs the script at `script_path` inside `run`. Params reach the script as the constant
-/// `params` (and through `param()`); the seed as `seed` (and `seed()`). Tables still in memory
-/// at the end — also after an error or an interrupt — are saved; rows of an unfinished unit of
-/// work are dropped first. The run's manifest gets the final status.
+/// `params` (and through `param()`); the seed as `seed` (and `seed()`). Before anything runs,
+/// calls to unknown functions or with wrong argument counts fail the run (see [`calls`]).
+/// Tables still in memory at the end — also after an error or an interrupt — are saved; rows
+/// of an unfinished unit of work are dropped first. The run's manifest gets the final status:
+/// a failure to save tables or record modules makes the run `failed`, with every error kept;
+/// when even the manifest cannot be written, [`RunReport::unrecorded`] says why.
 pub fn execute(
     script_path: &Path,
     script_text: &str,
     run: Run,
     params: rhai::Map,
     options: &RunOptions,
-) -> Result<RunReport, crate::store::StoreError> {
+) -> Result<RunReport, StoreError> {
     let file = script_path.display().to_string();
-    let script_dir = script_path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .map(Path::to_path_buf)
-        .unwrap_or_else(|| PathBuf::from("."));
+    let script_dir = script_dir_of(script_path);
     let sources = Rc::new(RefCell::new(error::Sources::new()));
     sources
         .borrow_mut()
@@ -221,62 +301,88 @@ pub fn execute(
     let session: SessionRef = Rc::new(RefCell::new(Session::new(
         run,
         params.clone(),
-        script_dir,
+        script_dir.clone(),
         options.interrupt.clone(),
         options.progress,
     )));
+    session
+        .borrow_mut()
+        .set_progress_lines(options.progress_lines);
     let engine = build_engine(&session, options, sources.clone());
-    let sigs = signatures(&engine);
+    let registry = calls::Registry::from_engine(&engine);
 
     let outcome = match engine.compile(script_text) {
         Err(e) => Outcome::Failed(error::from_parse(&e, &file, &sources.borrow())),
         Ok(mut ast) => {
             ast.set_source(file.as_str());
-            let mut scope = Scope::new();
-            scope.push_constant("params", params);
-            scope.push_constant("seed", seed as i64);
-            match engine.run_ast_with_scope(&mut scope, &ast) {
-                Ok(()) => Outcome::Completed,
-                Err(e) => {
-                    let err = error::from_eval(&e, &file, &sources.borrow(), &sigs);
-                    if err.kind == ScriptErrorKind::Interrupted {
-                        Outcome::Interrupted(err)
-                    } else {
-                        Outcome::Failed(err)
+            let precheck = check_calls_before_run(
+                &engine,
+                &ast,
+                &file,
+                &script_dir,
+                &sources.borrow(),
+                &registry,
+            );
+            match precheck {
+                Some(err) => Outcome::Failed(err),
+                None => {
+                    let mut scope = Scope::new();
+                    scope.push_constant("params", params);
+                    scope.push_constant("seed", seed as i64);
+                    match engine.run_ast_with_scope(&mut scope, &ast) {
+                        Ok(()) => Outcome::Completed,
+                        Err(e) => {
+                            let mut sigs = registry.signatures();
+                            sigs.extend(ast.iter_functions().map(|f| f.to_string()));
+                            let err = error::from_eval(&e, &file, &sources.borrow(), &sigs);
+                            if err.kind == ScriptErrorKind::Interrupted {
+                                Outcome::Interrupted(err)
+                            } else {
+                                Outcome::Failed(err)
+                            }
+                        }
                     }
                 }
             }
         }
     };
     drop(engine);
+    let outcome = match outcome {
+        Outcome::Interrupted(mut e) => {
+            e.message = interrupt_message(options.interrupt_signal.load(Ordering::SeqCst));
+            Outcome::Interrupted(e)
+        }
+        o => o,
+    };
 
-    let session = Rc::try_unwrap(session)
+    let mut session = Rc::try_unwrap(session)
         .unwrap_or_else(|_| panic!("script session still shared after the engine was dropped"))
         .into_inner();
-    let mut session = session;
-    session.rollback_unit()?;
-    let saved = session.save_dirty();
+    // Every problem after the script ended is kept (a full disk fails several writes).
+    let mut problems = Vec::new();
+    if let Err(e) = session.rollback_unit() {
+        problems.push(format!(
+            "dropping the unfinished unit's rows failed: {}",
+            error::chain(&e)
+        ));
+    }
+    if let Err(e) = session.save_dirty() {
+        problems.push(format!("saving tables failed: {}", error::chain(&e)));
+    }
     let units_run = session.units_run;
     let units_reused = session.units_reused;
     let mut run = session.into_run();
     for (path, text) in sources.borrow().iter() {
         if *path != file {
-            run.add_module(path, text)?;
+            if let Err(e) = run.add_module(path, text) {
+                problems.push(format!(
+                    "recording module {path} failed: {}",
+                    error::chain(&e)
+                ));
+            }
         }
     }
-    // A failure to save tables turns a completed run into a failed one.
-    let outcome = match (saved, outcome) {
-        (Err(e), Outcome::Completed) => Outcome::Failed(ScriptError {
-            message: format!("saving tables failed: {e}"),
-            file: file.clone(),
-            line: None,
-            column: None,
-            source_line: None,
-            notes: vec![],
-            kind: ScriptErrorKind::Runtime,
-        }),
-        (_, o) => o,
-    };
+    let outcome = fold_problems(outcome, problems, &file);
     let error = outcome.error().map(|e| ErrorRecord {
         message: e.to_string(),
         file: Some(e.file.clone()),
@@ -291,28 +397,88 @@ pub fn execute(
         .iter()
         .map(|(n, r)| (n.clone(), r.rows))
         .collect();
-    run.finish(outcome.status(), error)?;
-    Ok(RunReport {
+    let report = RunReport {
         outcome,
         run_dir,
         run_id,
         tables,
         units_run,
         units_reused,
-    })
+        unrecorded: None,
+    };
+    let mut report = report;
+    if let Err(e) = run.finish(report.outcome.status(), error) {
+        report.unrecorded = Some(error::chain(&e));
+    }
+    Ok(report)
+}
+
+/// Folds the problems found after the script ended into its outcome: any of them makes the run
+/// `failed` (an interrupted run whose tables could not be saved did not keep its work).
+fn fold_problems(outcome: Outcome, problems: Vec<String>, file: &str) -> Outcome {
+    let mut problems = problems.into_iter();
+    let Some(first) = problems.next() else {
+        return outcome;
+    };
+    let mut err = match outcome {
+        Outcome::Completed => plain_error(first, file),
+        Outcome::Failed(mut e) => {
+            e.notes.push(format!("then {first}"));
+            e
+        }
+        Outcome::Interrupted(e) => {
+            let mut err = plain_error(first, file);
+            err.notes
+                .push(format!("the run had stopped: {}", e.message));
+            err
+        }
+    };
+    err.notes.extend(problems.map(|p| format!("then {p}")));
+    Outcome::Failed(err)
+}
+
+/// The registry of every native function, for checking scripts without a run: the script
+/// modules are registered against a scratch session whose run lives in a temporary folder,
+/// removed again.
+fn native_registry(limits: &Limits) -> Result<calls::Registry, StoreError> {
+    let root = std::env::temp_dir().join(format!("nanompc-check-{}", std::process::id()));
+    let run = Run::create(
+        &root,
+        RunSpec {
+            script_path: root.join("check.rhai"),
+            script_text: String::new(),
+            arguments: vec![],
+            params: Default::default(),
+            seed: 0,
+        },
+    );
+    let registry = run.map(|run| {
+        let session: SessionRef = Rc::new(RefCell::new(Session::new(
+            run,
+            rhai::Map::new(),
+            root.clone(),
+            Arc::new(AtomicBool::new(false)),
+            false,
+        )));
+        let options = RunOptions {
+            limits: *limits,
+            ..RunOptions::default()
+        };
+        calls::Registry::from_engine(&build_engine(&session, &options, Default::default()))
+    });
+    let _ = std::fs::remove_dir_all(&root);
+    registry
 }
 
 /// Compiles a script and every module it imports (relative to its folder) without running
-/// anything; returns every syntax error found. After an error the offending line is blanked
-/// and compilation retried, so several independent errors are reported in one pass.
+/// anything; returns every syntax error found and every call to an unknown function or with a
+/// wrong number of arguments. After a syntax error the offending line is blanked and
+/// compilation retried, so several independent errors are reported in one pass.
 pub fn check(script_path: &Path, limits: &Limits) -> Result<Vec<ScriptError>, std::io::Error> {
     const MAX_ERRORS_PER_FILE: usize = 20;
     let engine = bare_engine(limits);
-    let base = script_path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .map(Path::to_path_buf)
-        .unwrap_or_else(|| PathBuf::from("."));
+    let registry = native_registry(limits).map_err(std::io::Error::other)?;
+    let base = script_dir_of(script_path);
     let mut errors = Vec::new();
     let mut queue = vec![(script_path.to_path_buf(), script_path.display().to_string())];
     let mut seen = std::collections::BTreeSet::new();
@@ -341,9 +507,21 @@ pub fn check(script_path: &Path, limits: &Limits) -> Result<Vec<ScriptError>, st
         let sources = error::Sources::from([(name.clone(), text.clone())]);
         let mut lines: Vec<String> = text.lines().map(str::to_string).collect();
         let mut last = None;
-        for _ in 0..MAX_ERRORS_PER_FILE {
+        for attempt in 0..MAX_ERRORS_PER_FILE {
             match engine.compile(lines.join("\n")) {
-                Ok(_) => break,
+                Ok(ast) => {
+                    // Calls are checked on the file as written (no line blanked).
+                    if attempt == 0 {
+                        errors.extend(calls::check_calls(
+                            &ast,
+                            &name,
+                            &sources,
+                            &registry,
+                            &mut |import: &str| calls::compile_module(&engine, &base, import),
+                        ));
+                    }
+                    break;
+                }
                 Err(e) => {
                     let err = error::from_parse(&e, &name, &sources);
                     let at = (err.line, err.column);

@@ -2,8 +2,8 @@
 //! seed and parameters, the active unit of work, progress and the interrupt flag. Native modules
 //! reach it through a [`SessionRef`] and use the methods here to add tables and check for Ctrl-C.
 
+use super::progress::Progress;
 use crate::store::{Run, StoreError, TableBuf};
-use indicatif::{ProgressBar, ProgressStyle};
 use polars::prelude::DataFrame;
 use std::cell::RefCell;
 use std::collections::{BTreeMap, HashSet};
@@ -45,7 +45,7 @@ pub struct Session {
     pub interrupt: Arc<AtomicBool>,
     active: Option<ActiveUnit>,
     used_keys: HashSet<String>,
-    progress: Option<ProgressBar>,
+    progress: Progress,
     pub units_run: usize,
     pub units_reused: usize,
 }
@@ -58,16 +58,7 @@ impl Session {
         interrupt: Arc<AtomicBool>,
         show_progress: bool,
     ) -> Session {
-        let progress = show_progress.then(|| {
-            let pb = ProgressBar::new_spinner();
-            pb.set_style(
-                ProgressStyle::with_template(
-                    "{spinner} [{elapsed_precise}] {pos}/{len} units ({per_sec}, eta {eta}) {msg}",
-                )
-                .expect("valid template"),
-            );
-            pb
-        });
+        let progress = Progress::new(show_progress);
         Session {
             seed: run.seed(),
             run,
@@ -90,10 +81,18 @@ impl Session {
         &mut self.run
     }
     pub fn into_run(self) -> Run {
-        if let Some(pb) = &self.progress {
-            pb.finish_and_clear();
-        }
+        self.progress.finish();
         self.run
+    }
+
+    /// Progress lines on stderr too (no terminal attached and not quiet).
+    pub fn set_progress_lines(&mut self, on: bool) {
+        self.progress.set_stderr_lines(on);
+    }
+
+    /// A batch of units ended: logs a progress line (done/total, rate, ETA) when due.
+    pub fn progress_batch(&mut self) {
+        self.progress.batch_done();
     }
 
     /// True once Ctrl-C was pressed: long native work should stop at the next safe point.
@@ -214,17 +213,13 @@ impl Session {
     }
 
     pub fn set_expected_units(&mut self, n: u64) {
-        if let Some(pb) = &self.progress {
-            pb.set_length(n);
-        }
+        self.progress.set_expected(n);
     }
 
-    /// Writes a line above the progress bar (or plainly when there is none).
+    /// Writes a line above the progress bar (or plainly when there is none); a closed stdout
+    /// is ignored.
     pub fn println(&self, line: &str) {
-        match &self.progress {
-            Some(pb) => pb.println(line),
-            None => println!("{line}"),
-        }
+        self.progress.println(line);
     }
 
     /// Whether a unit of work is being executed.
@@ -261,7 +256,8 @@ impl Session {
             self.append_frame(&name, kind, df)?;
         }
         self.units_reused += 1;
-        self.tick(key);
+        self.progress.unit_done(key, true);
+        tracing::debug!(unit = key, "unit of work reused");
         Ok(Some(result))
     }
 
@@ -294,7 +290,8 @@ impl Session {
         }
         self.run.commit_unit(&unit.key, parts, kinds, result)?;
         self.units_run += 1;
-        self.tick(&unit.key);
+        self.progress.unit_done(&unit.key, false);
+        tracing::debug!(unit = %unit.key, "unit of work done");
         Ok(())
     }
 
@@ -308,13 +305,5 @@ impl Session {
             }
         }
         Ok(())
-    }
-
-    fn tick(&self, key: &str) {
-        if let Some(pb) = &self.progress {
-            pb.inc(1);
-            pb.set_message(key.to_string());
-        }
-        tracing::debug!(unit = key, "unit of work done");
     }
 }

@@ -524,10 +524,11 @@ fn run_experiment(session: &SessionRef, n: usize, opts: &Map, func: &str) -> Rha
             None => pending.push(i),
         }
     }
+    session.borrow_mut().progress_batch();
     let threads = rayon::current_num_threads().max(1);
     for batch in pending.chunks(threads) {
         if session.borrow().interrupted() {
-            return fail(format!("{func}(): interrupted"));
+            return args::interrupted();
         }
         let seeds: Vec<u64> = batch
             .iter()
@@ -553,6 +554,7 @@ fn run_experiment(session: &SessionRef, n: usize, opts: &Map, func: &str) -> Rha
                 .map_err(lib_err(func))?;
             results[i] = Some(value);
         }
+        session.borrow_mut().progress_batch();
     }
     Ok(results
         .into_iter()
