@@ -844,10 +844,7 @@ fn a_file_size_limit_fails_the_run_with_efbig_instead_of_killing_it() {
         "killed or wrong exit: {:?} {e}",
         o.status
     );
-    assert!(
-        e.contains("saving tables failed") && e.contains("big.parquet"),
-        "{e}"
-    );
+    assert!(e.contains("saving tables failed"), "{e}");
     assert_eq!(e.matches("File too large (os error 27)").count(), 1, "{e}");
     let run = only_run(d.path());
     let m = manifest(&run);

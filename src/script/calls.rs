@@ -139,11 +139,25 @@ fn values_of(ast: &AST) -> Values {
                 v.map_keys
                     .extend(x.0.iter().map(|(k, _)| k.name.to_string()));
             }
+            // A map of constants (closures included) is folded into one constant value.
+            Some(ASTNode::Expr(Expr::DynamicConstant(d, _))) => {
+                constant_map_keys(d, &mut v.map_keys)
+            }
             _ => {}
         }
         true
     });
     v
+}
+
+/// The keys of a constant object map, nested ones included.
+fn constant_map_keys(d: &rhai::Dynamic, keys: &mut BTreeSet<String>) {
+    if let Some(map) = d.read_lock::<rhai::Map>() {
+        for (k, v) in map.iter() {
+            keys.insert(k.to_string());
+            constant_map_keys(v, keys);
+        }
+    }
 }
 
 /// One call site found in the AST.
