@@ -275,6 +275,34 @@ fn strip_position(s: &str) -> String {
 mod tests {
     use super::*;
 
+    #[derive(Debug, thiserror::Error)]
+    #[error("{path}: {source}")]
+    struct Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    }
+
+    #[derive(Debug, thiserror::Error)]
+    #[error("saving tables failed")]
+    struct Outer(#[source] Io);
+
+    #[test]
+    fn chain_names_each_cause_once_and_typos_get_a_suggestion() {
+        let e = Outer(Io {
+            path: "a.parquet".into(),
+            source: std::io::Error::from_raw_os_error(28),
+        });
+        assert_eq!(
+            chain(&e),
+            "saving tables failed: a.parquet: No space left on device (os error 28)"
+        );
+        assert_eq!(did_you_mean("pathh", ["path", "trial"]), Some("path"));
+        assert_eq!(did_you_mean("zzz", ["path"]), None);
+        assert_eq!(signature_name("path(spec: map) -> Path"), "path");
+        assert_eq!(signature_name("pathh (map)"), "pathh");
+    }
+
     #[test]
     fn caret_under_column() {
         let e = ScriptError {
