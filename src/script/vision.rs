@@ -1,7 +1,7 @@
 //! Script access to the microscope side: configure the simulated SEM, capture frames from a stage
 //! (a raster scan while the stage moves), save and load frames, replay a folder of recorded
-//! frames, localize the probe by template matching (rows of the `localization` table), and detect
-//! obstacles as covering discs.
+//! frames, watch a folder for live frames (`folder_source`), localize the probe by template
+//! matching (rows of the `localization` table), and detect obstacles as covering discs.
 
 use super::args::{self, fail, lib_err, Options, RhaiResult};
 use super::session::SessionRef;
@@ -32,6 +32,9 @@ pub struct LocalizerHandle(pub Rc<RefCell<Localizer>>);
 
 #[derive(Clone)]
 pub struct ReplayHandle(pub Rc<RefCell<ReplayFolder>>);
+
+#[derive(Clone)]
+pub struct FolderHandle(pub Rc<RefCell<crate::vision::FolderSource>>);
 
 #[derive(Clone)]
 pub struct RecorderHandle(pub Rc<RefCell<crate::vision::FrameRecorder>>);
@@ -177,7 +180,8 @@ impl ScriptModule for VisionModule {
             .register_type_with_name::<ImageHandle>("Image")
             .register_type_with_name::<LocalizerHandle>("Localizer")
             .register_type_with_name::<ReplayHandle>("Replay")
-            .register_type_with_name::<RecorderHandle>("Recorder");
+            .register_type_with_name::<RecorderHandle>("Recorder")
+            .register_type_with_name::<FolderHandle>("FolderSource");
         let s = Rc::downgrade(session);
         reg!(
             engine,
@@ -429,6 +433,48 @@ impl ScriptModule for VisionModule {
                         .next_frame()
                         .map_err(lib_err("next_image"))?;
                 Ok(ImageHandle(Rc::new(f)))
+            }
+        );
+        let s = Rc::downgrade(session);
+        reg!(
+            engine,
+            "folder_source",
+            ["folder: string", "options: map", "FolderSource"],
+            move |folder: &str, opts: Map| -> RhaiResult<FolderHandle> {
+                let sess = s.upgrade().expect("session");
+                let p = sess.borrow().resolve_path(folder);
+                let json = super::to_json_plain(&Dynamic::from_map(opts))
+                    .map_err(|t| format!("folder_source(): {t}"))?;
+                let serde_json::Value::Object(map) = json else {
+                    return fail("folder_source(): options must be a map");
+                };
+                let cfg = crate::vision::source::settings_from_map(map, "folder_source", &[])
+                    .map_err(lib_err("folder_source"))?;
+                let src =
+                    crate::vision::FolderSource::open(&p, cfg).map_err(lib_err("folder_source"))?;
+                Ok(FolderHandle(Rc::new(RefCell::new(src))))
+            }
+        );
+        reg!(
+            engine,
+            "next_image",
+            ["source: FolderSource", "Image"],
+            |f: &mut FolderHandle| -> RhaiResult<ImageHandle> {
+                let frame = f.0.borrow_mut().next_or_timeout();
+                Ok(ImageHandle(Rc::new(frame.map_err(lib_err("next_image"))?)))
+            }
+        );
+        reg!(
+            engine,
+            "wait_image",
+            ["source: FolderSource", "timeout_s: number", "Image or ()"],
+            |f: &mut FolderHandle, timeout: Dynamic| -> RhaiResult<Dynamic> {
+                let t = args::num_in(&timeout, "wait_image", "timeout_s", 0.0, 1.0e5, "s")?;
+                let frame =
+                    f.0.borrow_mut()
+                        .wait_frame(std::time::Duration::from_secs_f64(t))
+                        .map_err(lib_err("wait_image"))?;
+                Ok(frame.map_or(Dynamic::UNIT, |fr| Dynamic::from(ImageHandle(Rc::new(fr)))))
             }
         );
         reg!(

@@ -5,7 +5,9 @@
 //! * [`scene`]: the world seen by the microscope (textured substrate, AFM probe, particles), in µm.
 //! * [`sem`]: the simulated microscope (scan modes, raster acquisition from a [`Stage`], noise).
 //! * [`source`]: the [`FrameSource`] trait used by the trial loop, replay of recorded frames from a
-//!   folder and a recorder that writes such folders.
+//!   folder, a recorder that writes such folders, and the `[microscope]` platform table.
+//! * [`folder`]: live frames that SEM software writes into a folder (`notify`).
+//! * `capture` (feature `opencv`): frames from OpenCV's `VideoCapture` (grabber, file, stream).
 //! * [`frame`]: the [`Frame`] type (pixels, scale, line timing) and PNG/TIFF input/output.
 //! * [`matcher`]: templates and the [`TemplateMatcher`] backends (zero-mean normalized
 //!   cross-correlation, OpenCV's `TM_CCOEFF_NORMED`).
@@ -19,6 +21,9 @@
 //!
 //! [`Stage`]: crate::plant::Stage
 
+#[cfg(feature = "opencv")]
+pub mod capture;
+pub mod folder;
 pub mod frame;
 pub mod localizer;
 pub mod matcher;
@@ -29,6 +34,9 @@ pub mod scene;
 pub mod sem;
 pub mod source;
 
+#[cfg(feature = "opencv")]
+pub use capture::{CaptureConfig, CaptureSource, CaptureTarget};
+pub use folder::{FolderConfig, FolderSource, Timestamps};
 pub use frame::{BitDepth, Frame};
 pub use localizer::{
     LocalizationRow, LocalizationStatus, Localizer, LocalizerConfig, Measurement, Subpixel,
@@ -40,7 +48,10 @@ pub use obstacles::{detect_obstacles, CoveringDisc, DetectedObstacle, DetectionC
 pub use opencv_matcher::OpenCvMatcher;
 pub use scene::{Particle, ProbeConfig, SceneConfig, SubstrateConfig};
 pub use sem::{MaskBand, ScanMode, Sem, SemConfig};
-pub use source::{FrameRecorder, FrameSource, ReplayConfig, ReplayFolder};
+pub use source::{
+    frame_source_from_toml, FrameRecorder, FrameSource, ReplayConfig, ReplayFolder,
+    MICROSCOPE_COMMON_KEYS,
+};
 
 use crate::plant::PlantError;
 
@@ -91,6 +102,23 @@ pub enum VisionError {
     TemplateWindow { reason: String },
     #[error("replay finished: all {0} recorded frames were returned")]
     EndOfReplay(usize),
+    #[error("{frame_source}: no new frame within {waited_s} s ({detail})")]
+    FrameTimeout {
+        frame_source: String,
+        waited_s: f64,
+        detail: String,
+    },
+    #[error("{frame_source}: end of the stream after {frames} frames")]
+    EndOfStream { frame_source: String, frames: usize },
+    #[error("{frame_source}: {reason}")]
+    SourceFailed {
+        frame_source: String,
+        reason: String,
+    },
+    #[error(
+        "this frame source makes frames on demand from a stage (acquire); it has no frames of its own to wait for"
+    )]
+    OnDemandSource,
     #[error("the stage reports no true position; the simulated SEM needs it to render the probe")]
     NoTruePosition,
     #[error("stage fault during the scan: {0}")]
