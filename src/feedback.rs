@@ -88,6 +88,7 @@ pub struct SemSensor {
     samples: Vec<(f64, [f64; 2])>,
     pending: Option<(f64, SensorReading)>,
     measurements: Vec<Measurement>,
+    live: Option<std::sync::Arc<dyn crate::live::LiveSink + Send + Sync>>,
 }
 
 impl SemSensor {
@@ -114,7 +115,13 @@ impl SemSensor {
             samples: Vec::with_capacity(height + 1),
             pending: None,
             measurements: Vec::new(),
+            live: None,
         })
+    }
+
+    /// Shows every scanned frame and its measurement to `sink` (live view).
+    pub fn set_live(&mut self, sink: std::sync::Arc<dyn crate::live::LiveSink + Send + Sync>) {
+        self.live = Some(sink);
     }
 
     /// Every localization so far (rows of the `localization` table).
@@ -135,10 +142,13 @@ impl SemSensor {
             samples: &self.samples,
             t_s: self.frame_start_s,
         };
-        let measured = self
-            .sem
-            .acquire(&mut replay)
-            .and_then(|frame| self.localizer.localize(&frame, None));
+        let measured = self.sem.acquire(&mut replay).and_then(|frame| {
+            let m = self.localizer.localize(&frame, None);
+            if let Some(sink) = &self.live {
+                sink.on_frame(&frame, m.as_ref().ok());
+            }
+            m
+        });
         let end = self.frame_start_s + self.frame_time_s;
         let reading = match measured {
             Ok(m) if m.status.is_valid() => {

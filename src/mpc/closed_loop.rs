@@ -146,6 +146,8 @@ pub enum TrialOutcome {
     Collision,
     /// No progress along the path over the stall window.
     Stalled,
+    /// Stopped on request (`LiveHooks::stop_request`): axes stopped.
+    Aborted,
 }
 
 impl TrialOutcome {
@@ -155,6 +157,7 @@ impl TrialOutcome {
             TrialOutcome::Timeout => "timeout",
             TrialOutcome::Collision => "collision",
             TrialOutcome::Stalled => "stalled",
+            TrialOutcome::Aborted => "aborted",
         }
     }
 }
@@ -181,6 +184,8 @@ pub struct ClosedLoopConfig {
     /// Control steps whose QP is written as Clarabel JSON into `export_dir`.
     pub export_qp_steps: Vec<u64>,
     pub export_dir: Option<PathBuf>,
+    /// Live sink, stop request, pacing (`crate::live`).
+    pub live: crate::live::LiveHooks,
 }
 
 impl Default for ClosedLoopConfig {
@@ -196,6 +201,7 @@ impl Default for ClosedLoopConfig {
             first_measurement_timeout_s: 10.0,
             export_qp_steps: Vec::new(),
             export_dir: None,
+            live: Default::default(),
         }
     }
 }
@@ -389,13 +395,15 @@ pub fn run_closed_loop(
     let vd = controller.config().desired_speed_um_s;
     let limits = controller.config().limits;
     let t0 = stage.time_s();
+    let pacer = cfg.live.pacer(t0);
     // Wait (stage idle) for the first measurement.
     let deadline = t0 + cfg.first_measurement_timeout_s;
     let mut got = false;
-    while stage.time_s() < deadline {
+    while stage.time_s() < deadline && !cfg.live.stop_requested() {
         let now = stage.time_s();
         let t_next = sensor.next_event_s().min(deadline).max(now + TIME_EPS_S);
         stage.advance(t_next - now)?;
+        pacer.wait(stage.time_s(), &cfg.live);
         if let Some(r) = sensor.poll(stage) {
             let measured = matches!(r, SensorReading::Measured { .. });
             controller.observe(r);
@@ -405,7 +413,7 @@ pub fn run_closed_loop(
             }
         }
     }
-    if !got {
+    if !got && !cfg.live.stop_requested() {
         return Err(MpcError::NoMeasurement(cfg.first_measurement_timeout_s));
     }
     let t_begin = stage.time_s();
@@ -448,7 +456,8 @@ pub fn run_closed_loop(
         }
         s_last = s;
         let completed = s >= l - cfg.end_tolerance_um;
-        if completed {
+        let aborted = cfg.live.stop_requested();
+        if completed || aborted {
             for c in &mut step.command {
                 c.stopped = true;
             }
@@ -542,6 +551,11 @@ pub fn run_closed_loop(
             map_gain_x: step.map_gain[0],
             map_gain_y: step.map_gain[1],
         });
+        cfg.live.step(&steps[steps.len() - 1]);
+        if aborted {
+            outcome = TrialOutcome::Aborted;
+            break;
+        }
         if ev.collided {
             outcome = TrialOutcome::Collision;
             break;
@@ -562,13 +576,14 @@ pub fn run_closed_loop(
         }
         // Advance one sampling period, sampling the true trajectory finely.
         let t_target = now + th;
-        while stage.time_s() < t_target - TIME_EPS_S {
+        while stage.time_s() < t_target - TIME_EPS_S && !cfg.live.stop_requested() {
             let t = stage.time_s();
             let t_next = t_target
                 .min(next_sample_s)
                 .min(sensor.next_event_s())
                 .max(t + TIME_EPS_S);
             stage.advance(t_next - t)?;
+            pacer.wait(stage.time_s(), &cfg.live);
             if let Some(r) = sensor.poll(stage) {
                 controller.observe(r);
             }

@@ -84,6 +84,13 @@ pub struct RunOptions {
     pub progress: bool,
     /// Set by the Ctrl-C handler; the script stops at its next operation.
     pub interrupt: Arc<AtomicBool>,
+    /// Set to stop the running trial safely: axes stopped, outcome `aborted` (checked every
+    /// control step).
+    pub stop_request: Arc<AtomicBool>,
+    /// Observer of every control step and SEM frame of the trials (`nanompc serve`).
+    pub live: Option<Arc<dyn crate::live::LiveSink + Send + Sync>>,
+    /// Simulated seconds per wall-clock second for simulated trials; None: as fast as possible.
+    pub pace: Option<f64>,
 }
 
 impl Default for RunOptions {
@@ -93,6 +100,9 @@ impl Default for RunOptions {
             quiet: true,
             progress: false,
             interrupt: Arc::new(AtomicBool::new(false)),
+            stop_request: Arc::new(AtomicBool::new(false)),
+            live: None,
+            pace: None,
         }
     }
 }
@@ -225,6 +235,11 @@ pub fn execute(
         options.interrupt.clone(),
         options.progress,
     )));
+    session.borrow_mut().live = crate::live::LiveHooks {
+        sink: options.live.clone(),
+        stop_request: Some(options.stop_request.clone()),
+        pace: options.pace,
+    };
     let engine = build_engine(&session, options, sources.clone());
     let sigs = signatures(&engine);
 

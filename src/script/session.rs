@@ -48,6 +48,8 @@ pub struct Session {
     progress: Option<ProgressBar>,
     pub units_run: usize,
     pub units_reused: usize,
+    /// Live sink, stop request and pacing handed to every trial.
+    pub live: crate::live::LiveHooks,
 }
 
 impl Session {
@@ -80,6 +82,7 @@ impl Session {
             progress,
             units_run: 0,
             units_reused: 0,
+            live: Default::default(),
         }
     }
 

@@ -177,6 +177,9 @@ fn run_one(exp: &Experiment, trial: u64, seed: u64) -> Result<TrialOutput, MpcEr
     let mut sensor = exp
         .sensor
         .build(derived_seed(seed, "sensor"), &exp.obstacles)?;
+    if let (Sensor::Sem(s), Some(sink)) = (&mut sensor, &exp.closed_loop.live.sink) {
+        s.set_live(sink.clone());
+    }
     let mut controller = Controller::new(
         exp.mpc.clone(),
         exp.path.clone(),
@@ -407,6 +410,7 @@ fn experiment(session: &SessionRef, opts: &Map, func: &str) -> RhaiResult<Experi
     mpc.validate().map_err(lib_err(func))?;
     let mut closed_loop = ClosedLoopConfig {
         max_duration_s: o.num_opt("max_duration_s", 1.0, 1e6, "s")?,
+        live: session.borrow().live.clone(),
         ..ClosedLoopConfig::default()
     };
     if let Some(steps) = o.nums_opt("export_qp_steps", 0.0, 1e9, "")? {
