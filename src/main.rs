@@ -91,6 +91,42 @@ enum Command {
         #[arg(long, default_value = "png")]
         format: String,
     },
+    /// Serve the operator workspace (live SEM view, drawing, run, stop, review) on a local web
+    /// page; docs/workspace.md.
+    #[command(after_help = "Example:\n  nanompc serve --listen 127.0.0.1:8080 --data data/runs")]
+    Serve {
+        /// Simulated platform parameter file for the stage (default: the embedded platform).
+        #[arg(long, value_name = "FILE")]
+        platform: Option<PathBuf>,
+        /// Address to listen on; anything but loopback requires the printed token.
+        #[arg(long, default_value = "127.0.0.1:8080")]
+        listen: std::net::SocketAddr,
+        /// Folder of the run folders.
+        #[arg(long, default_value = store::DEFAULT_RUNS_DIR)]
+        data: PathBuf,
+    },
+}
+
+fn cmd_serve(platform: Option<PathBuf>, listen: std::net::SocketAddr, data: PathBuf) -> Result<u8> {
+    init_logging(false, false);
+    let token = (!listen.ip().is_loopback()).then(nanompc::serve::random_token);
+    let server = nanompc::serve::Server::start(nanompc::serve::Config {
+        listen,
+        data_dir: data,
+        platform,
+        token,
+        idle_scan_mode: 1,
+    })?;
+    println!("nanompc workspace: {}", server.url());
+    let (tx, rx) = std::sync::mpsc::channel();
+    ctrlc::set_handler(move || {
+        let _ = tx.send(());
+    })
+    .context("installing the Ctrl-C handler")?;
+    let _ = rx.recv();
+    eprintln!("stopping: a run in progress is stopped safely and its tables saved");
+    server.shutdown();
+    Ok(EXIT_INTERRUPTED)
 }
 
 #[derive(Args)]
@@ -323,6 +359,7 @@ fn cmd_run(args: RunArgs) -> Result<u8> {
         quiet: args.quiet,
         progress: !args.quiet && std::io::stdout().is_terminal(),
         interrupt,
+        ..RunOptions::default()
     };
     let report = script::execute(&args.script, &script_text, run, params, &options)?;
     tracing::info!(
@@ -595,6 +632,11 @@ fn main() -> ExitCode {
             figure,
             format,
         } => cmd_plot(&run_dir, figure, &format),
+        Command::Serve {
+            platform,
+            listen,
+            data,
+        } => cmd_serve(platform, listen, data),
     };
     match result {
         Ok(code) => ExitCode::from(code),
