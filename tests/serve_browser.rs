@@ -1,0 +1,357 @@
+//! The workspace in a real browser: headless Chromium driven over WebDriver (chromedriver) with
+//! fantoccini. An operator's session with mouse clicks only — wait for a live frame, click four
+//! path points, drag one zone, start on the simulated SEM at full speed, wait for the end — then
+//! the run folder's tables are checked and the plan script is re-run from the command line; a
+//! second session presses Stop mid-run.
+//!
+//! Needs `/usr/bin/chromium` and `/usr/bin/chromedriver` (Debian `chromium`, `chromium-driver`):
+//! without them the tests print `skipped: …` and pass, unless NANOMPC_REQUIRE_EXTERNAL=1.
+//! Screenshots go to `<target>/tmp/serve_browser/`; with NANOMPC_UPDATE_SCREENSHOTS=1 the
+//! completed obstacle trial is also saved as `docs/figures/workspace.png` (README).
+
+mod serve_common;
+
+use fantoccini::actions::{InputSource, MouseActions, PointerAction, MOUSE_BUTTON_LEFT};
+use fantoccini::{Client, ClientBuilder, Locator};
+use nanompc::serve::{Config, Server};
+use serde_json::{json, Value};
+use serve_common::{assert_plan_reruns_to_same_tables, bools, floats, strings, table};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+const CHROMIUM: &str = "/usr/bin/chromium";
+const CHROMEDRIVER: &str = "/usr/bin/chromedriver";
+/// Longest wait for a page state (a hang guard, not a timing assertion).
+const WAIT: Duration = Duration::from_secs(900);
+
+/// The path the operator clicks (stage frame, µm) and the zone drawn across it.
+const POINTS: [[f64; 2]; 4] = [[0.0, 0.0], [50.0, 0.0], [100.0, 0.0], [150.0, 0.0]];
+const ZONE_CENTER: [f64; 2] = [75.0, 0.0];
+const ZONE_RC: f64 = 12.0;
+/// The page's default r_s − r_c.
+const ZONE_MARGIN: f64 = 2.0;
+
+fn external_missing(why: &str) -> bool {
+    if std::env::var("NANOMPC_REQUIRE_EXTERNAL").as_deref() == Ok("1") {
+        panic!("NANOMPC_REQUIRE_EXTERNAL=1 but {why}");
+    }
+    println!("skipped: {why}");
+    true
+}
+
+fn tools_missing() -> bool {
+    for tool in [CHROMIUM, CHROMEDRIVER] {
+        if !Path::new(tool).exists() {
+            return external_missing(&format!(
+                "{tool} is not installed (apt-get install chromium chromium-driver)"
+            ));
+        }
+    }
+    false
+}
+
+/// chromedriver on a free port, killed on drop.
+struct Driver {
+    child: Child,
+    port: u16,
+}
+
+impl Drop for Driver {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn start_driver() -> Driver {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let child = Command::new(CHROMEDRIVER)
+        .arg(format!("--port={port}"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("chromedriver starts");
+    for _ in 0..200 {
+        if std::net::TcpStream::connect(("127.0.0.1", port)).is_ok() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    Driver { child, port }
+}
+
+async fn browser(driver: &Driver) -> Client {
+    let mut caps = serde_json::Map::new();
+    caps.insert(
+        "goog:chromeOptions".into(),
+        json!({
+            "binary": CHROMIUM,
+            "args": ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+                     "--window-size=1400,960", "--hide-scrollbars"],
+        }),
+    );
+    ClientBuilder::new(hyper_util::client::legacy::connect::HttpConnector::new())
+        .capabilities(caps)
+        .connect(&format!("http://127.0.0.1:{}", driver.port))
+        .await
+        .expect("a WebDriver session")
+}
+
+async fn js(c: &Client, script: &str, args: Vec<Value>) -> Value {
+    c.execute(script, args).await.expect("script runs")
+}
+
+async fn dataset(c: &Client, key: &str) -> Value {
+    js(
+        c,
+        &format!("return document.body.dataset.{key} ?? null;"),
+        vec![],
+    )
+    .await
+}
+
+/// Polls the page until `pred` holds for `document.body.dataset[key]`.
+async fn wait_for(c: &Client, key: &str, what: &str, pred: impl Fn(&Value) -> bool) -> Value {
+    let t = std::time::Instant::now();
+    loop {
+        let v = dataset(c, key).await;
+        if pred(&v) {
+            return v;
+        }
+        assert!(
+            t.elapsed() < WAIT,
+            "page never reached: {what} (last {key} = {v})"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+fn count(v: &Value) -> u64 {
+    v.as_str().and_then(|s| s.parse().ok()).unwrap_or(0)
+}
+
+/// Moves the mouse to stage point `p` on the live canvas (through the page's calibration).
+async fn move_to(c: &Client, p: [f64; 2]) -> PointerAction {
+    let off = js(
+        c,
+        "return window.workspace.umToCanvasOffset(arguments[0], arguments[1]);",
+        vec![json!(p[0]), json!(p[1])],
+    )
+    .await;
+    let canvas = c.find(Locator::Id("live")).await.unwrap();
+    PointerAction::MoveToElement {
+        element: canvas,
+        duration: Some(Duration::from_millis(50)),
+        x: off[0].as_f64().unwrap().round(),
+        y: off[1].as_f64().unwrap().round(),
+    }
+}
+
+async fn click_at(c: &Client, p: [f64; 2]) {
+    let mouse = MouseActions::new("mouse".into())
+        .then(move_to(c, p).await)
+        .then(PointerAction::Down {
+            button: MOUSE_BUTTON_LEFT,
+        })
+        .then(PointerAction::Up {
+            button: MOUSE_BUTTON_LEFT,
+        });
+    c.perform_actions(mouse).await.unwrap();
+}
+
+async fn drag(c: &Client, from: [f64; 2], to: [f64; 2]) {
+    let mouse = MouseActions::new("mouse".into())
+        .then(move_to(c, from).await)
+        .then(PointerAction::Down {
+            button: MOUSE_BUTTON_LEFT,
+        })
+        .then(move_to(c, to).await)
+        .then(PointerAction::Up {
+            button: MOUSE_BUTTON_LEFT,
+        });
+    c.perform_actions(mouse).await.unwrap();
+}
+
+fn shots_dir() -> PathBuf {
+    let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join("serve_browser");
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+async fn screenshot(c: &Client, name: &str) -> Vec<u8> {
+    let png = c.screenshot().await.unwrap();
+    std::fs::write(shots_dir().join(name), &png).unwrap();
+    png
+}
+
+/// Opens the page, waits for a live frame, draws the path and the zone with the mouse.
+async fn draw_plan(c: &Client, url: &str) {
+    c.goto(url).await.unwrap();
+    wait_for(c, "frames", "a live frame", |v| count(v) >= 1).await;
+    // The view is fitted to the first frame; let a second one arrive before clicking.
+    wait_for(c, "frames", "a second live frame", |v| count(v) >= 2).await;
+    for p in POINTS {
+        click_at(c, p).await;
+    }
+    assert_eq!(count(&dataset(c, "points").await), 4);
+    c.find(Locator::Css("input[name=mode][value=zone]"))
+        .await
+        .unwrap()
+        .click()
+        .await
+        .unwrap();
+    drag(c, ZONE_CENTER, [ZONE_CENTER[0], ZONE_CENTER[1] + ZONE_RC]).await;
+    assert_eq!(count(&dataset(c, "zones").await), 1);
+}
+
+async fn select(c: &Client, id: &str, value: &str) {
+    js(
+        c,
+        "const s = document.getElementById(arguments[0]); s.value = arguments[1]; s.dispatchEvent(new Event('change'));",
+        vec![json!(id), json!(value)],
+    )
+    .await;
+}
+
+/// A server on a fresh data folder, chromedriver, a browser on the page with the plan drawn.
+async fn session() -> (tempfile::TempDir, Server, Driver, Client) {
+    let data = tempfile::tempdir().unwrap();
+    let server = Server::start(Config::local(0, data.path())).unwrap();
+    let driver = start_driver();
+    let c = browser(&driver).await;
+    draw_plan(&c, &server.url()).await;
+    (data, server, driver, c)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_obstacle_trial_from_mouse_clicks_completes_and_reruns_from_its_plan() {
+    if tools_missing() {
+        return;
+    }
+    let (data, server, _driver, c) = session().await;
+    screenshot(&c, "drawn.png").await;
+    select(&c, "speed", "max").await;
+    select(&c, "sensor", "sem").await;
+    c.find(Locator::Id("start"))
+        .await
+        .unwrap()
+        .click()
+        .await
+        .unwrap();
+    wait_for(&c, "runState", "the run starts", |v| v != "idle").await;
+    let _ = std::fs::remove_file(shots_dir().join("running.png"));
+    let mut mid_shot = false;
+    let t = std::time::Instant::now();
+    while dataset(&c, "runState").await != "finished" {
+        if !mid_shot && count(&dataset(&c, "steps").await) >= 12 {
+            screenshot(&c, "running.png").await;
+            mid_shot = true;
+        }
+        assert!(t.elapsed() < WAIT, "the run never finished");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    assert_eq!(dataset(&c, "outcome").await, "completed");
+    let id = dataset(&c, "runId").await.as_str().unwrap().to_string();
+    // The review panel lists the run; its report draws figures.
+    wait_for(&c, "runState", "finished", |v| v == "finished").await;
+    let finished = screenshot(&c, "finished.png").await;
+    if std::env::var("NANOMPC_UPDATE_SCREENSHOTS").as_deref() == Ok("1") {
+        // The README's picture: the trial under way if it was caught, else its end.
+        let png = std::fs::read(shots_dir().join("running.png")).unwrap_or(finished);
+        let out = Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/figures/workspace.png");
+        std::fs::write(out, &png).unwrap();
+    }
+    c.close().await.unwrap();
+
+    let dir = data.path().join(&id);
+    // The plan holds the clicked points and the dragged zone (mouse pixels: within 1.5 µm).
+    let plan: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("plan.json")).unwrap()).unwrap();
+    let pts = plan["points_um"].as_array().unwrap();
+    assert_eq!(pts.len(), 4);
+    for (p, q) in pts.iter().zip(POINTS) {
+        for k in 0..2 {
+            assert!((p[k].as_f64().unwrap() - q[k]).abs() < 1.5, "{p} vs {q:?}");
+        }
+    }
+    let zone = &plan["zones"][0];
+    let r_c = zone["r_c_um"].as_f64().unwrap();
+    let r_s = zone["r_s_um"].as_f64().unwrap();
+    assert!((r_c - ZONE_RC).abs() < 1.5, "r_c {r_c}");
+    assert!((r_s - r_c - ZONE_MARGIN).abs() < 1e-6, "r_s {r_s}");
+    // The tables: path through the clicked points, the zone, completed, true ρ ≥ r_s.
+    let paths = table(&dir, "paths");
+    let (xs, ys) = (floats(&paths, "x_um"), floats(&paths, "y_um"));
+    let (first, last) = (&pts[0], &pts[3]);
+    assert!((xs[0] - first[0].as_f64().unwrap()).abs() < 1e-9);
+    assert!((ys[0] - first[1].as_f64().unwrap()).abs() < 1e-9);
+    assert!((xs[xs.len() - 1] - last[0].as_f64().unwrap()).abs() < 1e-6);
+    assert!((ys[ys.len() - 1] - last[1].as_f64().unwrap()).abs() < 1e-6);
+    let obstacles = table(&dir, "obstacles");
+    assert_eq!(floats(&obstacles, "r_c_um"), vec![r_c]);
+    assert_eq!(floats(&obstacles, "r_s_um"), vec![r_s]);
+    assert_eq!(
+        floats(&obstacles, "cx_um")[0],
+        zone["center_um"][0].as_f64().unwrap()
+    );
+    assert_eq!(
+        strings(&table(&dir, "trials"), "outcome"),
+        vec!["completed"]
+    );
+    for t in ["steps", "trace"] {
+        let rho = floats(&table(&dir, t), "rho_true_um");
+        let min = rho
+            .iter()
+            .cloned()
+            .filter(|v| v.is_finite())
+            .fold(f64::INFINITY, f64::min);
+        assert!(min >= r_s, "{t}: true ρ {min} < r_s {r_s}");
+    }
+    assert!(
+        table(&dir, "trial_localization").height() > 10,
+        "SEM frames localized"
+    );
+    let out = tempfile::tempdir().unwrap();
+    assert_plan_reruns_to_same_tables(&dir, out.path());
+    server.shutdown();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stop_mid_run_aborts_with_the_axes_stopped() {
+    if tools_missing() {
+        return;
+    }
+    let (data, server, _driver, c) = session().await;
+    select(&c, "speed", "x10").await;
+    c.find(Locator::Id("start"))
+        .await
+        .unwrap()
+        .click()
+        .await
+        .unwrap();
+    wait_for(&c, "steps", "three control steps", |v| count(v) >= 3).await;
+    screenshot(&c, "before_stop.png").await;
+    c.find(Locator::Id("stop"))
+        .await
+        .unwrap()
+        .click()
+        .await
+        .unwrap();
+    wait_for(&c, "runState", "the run ends", |v| v == "finished").await;
+    screenshot(&c, "stopped.png").await;
+    assert_eq!(dataset(&c, "outcome").await, "aborted");
+    let id = dataset(&c, "runId").await.as_str().unwrap().to_string();
+    c.close().await.unwrap();
+    let dir = data.path().join(&id);
+    assert_eq!(strings(&table(&dir, "trials"), "outcome"), vec!["aborted"]);
+    let steps = table(&dir, "steps");
+    assert!(*bools(&steps, "stopped").last().unwrap(), "axes stopped");
+    let s = floats(&steps, "s_um");
+    assert!(s[s.len() - 1] < 140.0, "stopped before the end of the path");
+    server.shutdown();
+}
