@@ -207,7 +207,8 @@ pub struct App {
 /// around or to accept from detection.
 pub fn idle_particles() -> Vec<Particle> {
     vec![
-        Particle::new([110.0, 4.0], 14.0),
+        // On the straight path of the docs' example, like a trial's particle for r_c = 12 µm.
+        Particle::new([75.0, 0.0], 9.6),
         Particle::new([200.0, -90.0], 18.0),
         Particle::new([-150.0, 110.0], 12.0),
     ]
