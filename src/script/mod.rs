@@ -93,6 +93,13 @@ pub struct RunOptions {
     pub interrupt: Arc<AtomicBool>,
     /// The signal that raised `interrupt` (0: none or unknown), named in the run's error.
     pub interrupt_signal: Arc<AtomicI32>,
+    /// Set to stop the running trial safely: axes stopped, outcome `aborted` (checked every
+    /// control step).
+    pub stop_request: Arc<AtomicBool>,
+    /// Observer of every control step and SEM frame of the trials (`nanompc serve`).
+    pub live: Option<Arc<dyn crate::live::LiveSink + Send + Sync>>,
+    /// Simulated seconds per wall-clock second for simulated trials; None: as fast as possible.
+    pub pace: Option<f64>,
 }
 
 impl Default for RunOptions {
@@ -104,6 +111,9 @@ impl Default for RunOptions {
             progress_lines: false,
             interrupt: Arc::new(AtomicBool::new(false)),
             interrupt_signal: Arc::new(AtomicI32::new(0)),
+            stop_request: Arc::new(AtomicBool::new(false)),
+            live: None,
+            pace: None,
         }
     }
 }
@@ -308,6 +318,11 @@ pub fn execute(
     session
         .borrow_mut()
         .set_progress_lines(options.progress_lines);
+    session.borrow_mut().live = crate::live::LiveHooks {
+        sink: options.live.clone(),
+        stop_request: Some(options.stop_request.clone()),
+        pace: options.pace,
+    };
     let engine = build_engine(&session, options, sources.clone());
     let registry = calls::Registry::from_engine(&engine);
 
