@@ -4,6 +4,7 @@ pub mod axis;
 pub mod characterize;
 pub mod feedback;
 pub mod geometry;
+pub mod instrument;
 pub mod mpc;
 pub mod plant;
 pub mod report;

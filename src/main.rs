@@ -91,6 +91,9 @@ enum Command {
         #[arg(long, default_value = "png")]
         format: String,
     },
+    /// Serve an instrument emulator until Ctrl-C (exit 130); prints `listening on ADDR`.
+    #[command(subcommand)]
+    Emulate(nanompc::instrument::emulator::EmulateCommand),
 }
 
 #[derive(Args)]
@@ -581,6 +584,18 @@ fn cmd_plot(dir: &Path, figure: u32, format: &str) -> Result<u8> {
     }
 }
 
+fn cmd_emulate(cmd: &nanompc::instrument::emulator::EmulateCommand) -> Result<u8> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst))
+        .context("installing the Ctrl-C handler")?;
+    nanompc::instrument::emulator::serve(cmd, &stop, |addr| {
+        println!("listening on {addr}");
+        let _ = std::io::stdout().flush();
+    })?;
+    Ok(EXIT_INTERRUPTED)
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
@@ -595,6 +610,7 @@ fn main() -> ExitCode {
             figure,
             format,
         } => cmd_plot(&run_dir, figure, &format),
+        Command::Emulate(cmd) => cmd_emulate(&cmd),
     };
     match result {
         Ok(code) => ExitCode::from(code),

@@ -40,6 +40,9 @@ pub enum PlantError {
     ParameterFile { path: String, reason: String },
     #[error("axis {0} is not available on this stage")]
     NoSuchAxis(Axis),
+    /// A hardware stage failed (timeout, lost link, controller error code with its text).
+    #[error(transparent)]
+    Device(#[from] crate::instrument::DeviceError),
 }
 
 /// A sawtooth drive of one axis: amplitude a [V], frequency f [Hz], direction (slope sign).

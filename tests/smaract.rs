@@ -1,0 +1,448 @@
+//! The SmarAct MCS driver against the emulator, through real TCP on loopback: step bursts move
+//! the emulated physics stage as the physics stage predicts, error replies surface as
+//! `Controller` errors, latency and timeouts, the link drop and the reconnect policy, stops on
+//! every error path and on drop, and the `nanompc emulate smaract` binary with its frames folder.
+
+use nanompc::axis::{Axis, Direction};
+use nanompc::instrument::emulator::{frame_name, EmulatorConfig, LoggedCommand};
+use nanompc::instrument::mcs::{Command, Reply};
+use nanompc::instrument::smaract::McsLink;
+use nanompc::instrument::{
+    Actuator, AxisStatus, DeviceError, Emulator, SmaractConfig, SmaractStage,
+};
+use nanompc::plant::{Drive, PhysicsStage, Stage};
+use std::io::BufRead;
+use std::time::{Duration, Instant};
+
+fn wait_until(what: &str, timeout_s: f64, mut ok: impl FnMut() -> bool) {
+    let t0 = Instant::now();
+    while !ok() {
+        assert!(
+            t0.elapsed().as_secs_f64() < timeout_s,
+            "timed out waiting for {what}"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+fn emulator(cfg: EmulatorConfig) -> Emulator {
+    Emulator::start("127.0.0.1:0", cfg).expect("emulator starts on loopback")
+}
+
+fn config_for(emu: &Emulator) -> SmaractConfig {
+    let mut c = SmaractConfig::new(emu.local_addr().to_string());
+    c.timeout_ms = 2000;
+    c.reconnect_backoff_ms = 10;
+    c
+}
+
+fn drive(a: f64, f: f64, d: Direction) -> Drive {
+    Drive::new(a, f, d, 1000.0).unwrap()
+}
+
+/// Commands of one connection received after `from` (index into the log).
+fn lines_of(log: &[LoggedCommand], connection: u32) -> Vec<String> {
+    log.iter()
+        .filter(|c| c.connection == connection)
+        .map(|c| c.line.clone())
+        .collect()
+}
+
+fn stops(emu: &Emulator) -> [u64; 3] {
+    [0, 1, 2].map(|c| emu.stop_count(c))
+}
+
+/// Displacement of `axis` for `steps` periods of `d` started at emulator time `t_start_s`, as the
+/// physics stage computes it (fresh stage, same seed).
+fn physics_prediction(seed: u64, axis: Axis, d: Drive, t_start_s: f64, steps: u32) -> f64 {
+    let mut s = PhysicsStage::default_platform(seed);
+    s.advance(t_start_s).unwrap();
+    let p0 = s.true_position_um().unwrap()[axis.index()];
+    s.set_drive(axis, d).unwrap();
+    s.advance((steps as f64 - 0.5) * d.period_s()).unwrap();
+    s.stop(axis).unwrap();
+    s.advance(d.period_s()).unwrap();
+    s.true_position_um().unwrap()[axis.index()] - p0
+}
+
+#[test]
+fn step_burst_moves_the_stage_as_the_physics_predicts() {
+    let seed = 11;
+    let emu = emulator(EmulatorConfig::new(seed));
+    let mut stage = SmaractStage::connect(config_for(&emu)).unwrap();
+    assert_eq!(stage.controller_channels(), 3);
+    assert_eq!(stage.interface_version(), (1, 0, 0));
+    let p0 = emu.true_position_um();
+    let d = drive(90.0, 20.0, Direction::Forward);
+    // (a, f, d, T_h) = (90 V, 20 Hz, forward, 0.5 s) → 10 steps.
+    Actuator::set_drive(&mut stage, Axis::X, Some(d), 0.5).unwrap();
+    assert_eq!(stage.status(Axis::X).unwrap(), AxisStatus::Moving);
+    wait_until("the burst to end", 10.0, || {
+        stage.status(Axis::X).unwrap() == AxisStatus::Idle
+    });
+    let p1 = emu.true_position_um();
+    let log = emu.commands();
+    let mst = log
+        .iter()
+        .find(|c| c.line.starts_with(":MST"))
+        .expect("a step command arrived");
+    assert_eq!(mst.line, ":MST0,10,3686,20");
+    assert_eq!(mst.reply, ":E0,0");
+    // The emulator applied 3686 codes = 90.012 V; predict with that.
+    let applied = drive(3686.0 * 100.0 / 4095.0, 20.0, Direction::Forward);
+    let want = physics_prediction(seed, Axis::X, applied, mst.t_s, 10);
+    let dx = p1[0] - p0[0];
+    assert!(want > 5.0, "prediction {want} µm");
+    assert!(
+        (dx - want).abs() < 1e-3,
+        "moved {dx} µm, physics says {want} µm"
+    );
+    // Other axes did not move.
+    assert!((p1[1] - p0[1]).abs() < 0.01 && (p1[2] - p0[2]).abs() < 0.01);
+    // Stopped means stopped: no motion after the burst.
+    std::thread::sleep(Duration::from_millis(150));
+    assert!((emu.true_position_um()[0] - p1[0]).abs() < 0.005);
+}
+
+#[test]
+fn backward_drives_and_the_mounting_sign() {
+    let emu = emulator(EmulatorConfig::new(4));
+    let mut cfg = config_for(&emu);
+    cfg.axes.get_mut(&Axis::Y).unwrap().direction_sign = -1;
+    let mut stage = SmaractStage::connect(cfg).unwrap();
+    let p0 = emu.true_position_um();
+    Actuator::set_drive(
+        &mut stage,
+        Axis::X,
+        Some(drive(80.0, 20.0, Direction::Backward)),
+        0.3,
+    )
+    .unwrap();
+    // Forward on a positioner mounted the other way round moves the stage to −y.
+    Actuator::set_drive(
+        &mut stage,
+        Axis::Y,
+        Some(drive(80.0, 20.0, Direction::Forward)),
+        0.3,
+    )
+    .unwrap();
+    wait_until("both bursts to end", 10.0, || {
+        stage.status(Axis::X).unwrap() == AxisStatus::Idle
+            && stage.status(Axis::Y).unwrap() == AxisStatus::Idle
+    });
+    let p1 = emu.true_position_um();
+    assert!(p1[0] - p0[0] < -2.0, "x moved {}", p1[0] - p0[0]);
+    assert!(p1[1] - p0[1] < -2.0, "y moved {}", p1[1] - p0[1]);
+    let lines = lines_of(&emu.commands(), 1);
+    assert!(lines.contains(&":MST0,-6,3276,20".to_string()), "{lines:?}");
+    assert!(lines.contains(&":MST1,-6,3276,20".to_string()), "{lines:?}");
+}
+
+#[test]
+fn error_replies_are_controller_errors_and_stop_every_channel() {
+    let mut cfg = EmulatorConfig::new(2);
+    cfg.error_rate = 1.0;
+    let emu = emulator(cfg);
+    let mut stage = SmaractStage::connect(config_for(&emu)).unwrap();
+    let before = stops(&emu);
+    let e = Actuator::set_drive(
+        &mut stage,
+        Axis::Y,
+        Some(drive(50.0, 10.0, Direction::Forward)),
+        1.0,
+    )
+    .unwrap_err();
+    match &e {
+        DeviceError::Controller {
+            code,
+            text,
+            channel,
+            command,
+            ..
+        } => {
+            assert_eq!((*code, *channel), (150, 1));
+            assert_eq!(text, "command not processable");
+            assert_eq!(command, ":MST1,10,2048,10");
+        }
+        other => panic!("expected a controller error, got {other:?}"),
+    }
+    assert!(e.to_string().contains("controller error 150"), "{e}");
+    let after = stops(&emu);
+    for ch in 0..3 {
+        assert!(
+            after[ch] > before[ch],
+            "channel {ch}: stops {before:?} → {after:?}"
+        );
+    }
+    // The link survives a controller error.
+    assert!(stage.is_connected());
+    assert_eq!(stage.status(Axis::Y).unwrap(), AxisStatus::Idle);
+
+    // What the driver refuses to send, the controller refuses too (raw link).
+    let mut link = McsLink::open(&emu.local_addr().to_string(), Duration::from_secs(2)).unwrap();
+    let bad = Command::MoveStep {
+        channel: 0,
+        steps: 10,
+        amplitude: 5000,
+        frequency_hz: 20,
+    };
+    assert_eq!(
+        link.transact(&bad).unwrap(),
+        Reply::Error {
+            channel: 0,
+            code: 7
+        }
+    );
+    // A request the controller cannot represent is refused before sending, and stops too.
+    let before = stops(&emu);
+    let e = Actuator::set_drive(
+        &mut stage,
+        Axis::X,
+        Some(drive(120.0, 10.0, Direction::Forward)),
+        1.0,
+    )
+    .unwrap_err();
+    assert!(
+        matches!(
+            e,
+            DeviceError::OutOfRange {
+                field: "amplitude_v",
+                ..
+            }
+        ),
+        "{e}"
+    );
+    let after = stops(&emu);
+    assert!((0..3).all(|ch| after[ch] > before[ch]));
+}
+
+#[test]
+fn latency_within_the_timeout_works_beyond_it_times_out() {
+    let mut cfg = EmulatorConfig::new(3);
+    cfg.latency = Duration::from_millis(80);
+    let emu = emulator(cfg);
+    let mut stage = SmaractStage::connect(config_for(&emu)).unwrap();
+    assert_eq!(stage.status(Axis::Z).unwrap(), AxisStatus::Idle);
+    let t0 = Instant::now();
+    stage.status(Axis::Z).unwrap();
+    assert!(
+        t0.elapsed() >= Duration::from_millis(80),
+        "the latency was injected"
+    );
+    drop(stage);
+
+    let mut short = config_for(&emu);
+    short.timeout_ms = 20;
+    short.reconnect_attempts = 0;
+    match SmaractStage::connect(short) {
+        Err(DeviceError::Timeout {
+            command,
+            timeout_ms,
+            ..
+        }) => {
+            assert_eq!(command, ":SCM0");
+            assert_eq!(timeout_ms, 20);
+        }
+        Err(e) => panic!("expected a timeout, got {e}"),
+        Ok(_) => panic!("expected a timeout, got a connection"),
+    }
+}
+
+#[test]
+fn link_drop_is_disconnected_then_the_driver_reconnects_and_stops() {
+    let mut cfg = EmulatorConfig::new(6);
+    cfg.drop_after_s = Some(0.3);
+    let emu = emulator(cfg);
+    let mut stage = SmaractStage::connect(config_for(&emu)).unwrap();
+    Stage::set_drive(&mut stage, Axis::X, drive(60.0, 20.0, Direction::Forward)).unwrap();
+    wait_until("the drop", 10.0, || emu.dropped_connections() == 1);
+    let e = stage.status(Axis::X).unwrap_err();
+    assert!(matches!(e, DeviceError::Disconnected { .. }), "{e}");
+    // The error path reconnected and stopped every channel on the new link; the held drive is
+    // forgotten.
+    assert_eq!(emu.connections(), 2);
+    assert_eq!(stage.reconnects(), 1);
+    assert!(Stage::drive(&stage, Axis::X).is_none());
+    let second = lines_of(&emu.commands(), 2);
+    for ch in 0..3 {
+        assert!(second.contains(&format!(":S{ch}")), "{second:?}");
+    }
+    // Later calls work on the new link.
+    wait_until("x to rest", 10.0, || {
+        stage.status(Axis::X).unwrap() == AxisStatus::Idle
+    });
+    assert_eq!(emu.connections(), 2);
+}
+
+#[test]
+fn a_vanished_controller_is_disconnected_after_the_reconnect_policy() {
+    let emu = emulator(EmulatorConfig::new(7));
+    let mut cfg = config_for(&emu);
+    cfg.reconnect_attempts = 2;
+    let mut stage = SmaractStage::connect(cfg).unwrap();
+    emu.shutdown();
+    let e = stage.status(Axis::Y).unwrap_err();
+    assert!(matches!(e, DeviceError::Disconnected { .. }), "{e}");
+    assert!(!stage.is_connected());
+    let e =
+        Stage::set_drive(&mut stage, Axis::Y, drive(60.0, 20.0, Direction::Forward)).unwrap_err();
+    assert!(e.to_string().contains("disconnected"), "{e}");
+}
+
+#[test]
+fn dropping_the_driver_stops_every_channel() {
+    let emu = emulator(EmulatorConfig::new(8));
+    let mut cfg = config_for(&emu);
+    cfg.burst_s = 5.0;
+    let mut stage = SmaractStage::connect(cfg).unwrap();
+    Stage::set_drive(&mut stage, Axis::X, drive(70.0, 20.0, Direction::Forward)).unwrap();
+    Stage::set_drive(&mut stage, Axis::Y, drive(70.0, 20.0, Direction::Backward)).unwrap();
+    let before = stops(&emu);
+    drop(stage);
+    let after = stops(&emu);
+    for ch in 0..3 {
+        assert_eq!(after[ch], before[ch] + 1, "channel {ch}");
+    }
+    let lines = lines_of(&emu.commands(), 1);
+    assert_eq!(&lines[lines.len() - 3..], [":S0", ":S1", ":S2"]);
+    // Within a period the axes rest (the 5 s bursts were cut short).
+    std::thread::sleep(Duration::from_millis(120));
+    let p = emu.true_position_um();
+    std::thread::sleep(Duration::from_millis(200));
+    let q = emu.true_position_um();
+    assert!((p[0] - q[0]).abs() < 0.005 && (p[1] - q[1]).abs() < 0.005);
+    let mut link = McsLink::open(&emu.local_addr().to_string(), Duration::from_secs(2)).unwrap();
+    for ch in 0..2 {
+        assert_eq!(
+            link.transact(&Command::GetStatus { channel: ch }).unwrap(),
+            Reply::Status {
+                channel: ch as i64,
+                code: 0
+            }
+        );
+    }
+}
+
+#[test]
+fn the_stage_interface_holds_a_drive_by_renewing_bursts() {
+    let seed = 9;
+    let emu = emulator(EmulatorConfig::new(seed));
+    let mut cfg = config_for(&emu);
+    cfg.burst_s = 0.4;
+    let mut stage = SmaractStage::connect(cfg).unwrap();
+    let d = drive(60.0, 20.0, Direction::Forward);
+    let p0 = emu.true_position_um();
+    Stage::set_drive(&mut stage, Axis::X, d).unwrap();
+    stage.advance(1.2).unwrap();
+    Stage::stop(&mut stage, Axis::X).unwrap();
+    wait_until("x to rest", 10.0, || {
+        stage.status(Axis::X).unwrap() == AxisStatus::Idle
+    });
+    let dx = emu.true_position_um()[0] - p0[0];
+    let log = emu.commands();
+    let bursts: Vec<&LoggedCommand> = log.iter().filter(|c| c.line.starts_with(":MST0")).collect();
+    assert!(
+        bursts.len() >= 4,
+        "{} bursts in 1.2 s of 0.4 s bursts",
+        bursts.len()
+    );
+    assert!(bursts.iter().all(|c| c.line == ":MST0,8,2457,20"));
+    // Continuous motion from the first burst to the stop (ends with that period).
+    let t_a = bursts[0].t_s;
+    let t_b = log.iter().rfind(|c| c.line == ":S0").unwrap().t_s;
+    let periods = ((t_b - t_a) * 20.0).ceil() as u32;
+    let applied = drive(2457.0 * 100.0 / 4095.0, 20.0, Direction::Forward);
+    let want = physics_prediction(seed, Axis::X, applied, t_a, periods);
+    let step = want / periods as f64;
+    assert!(
+        (dx - want).abs() <= 1.5 * step.abs(),
+        "moved {dx} µm, {periods} periods of physics give {want} µm"
+    );
+}
+
+#[test]
+fn binary_emulator_serves_the_protocol_and_writes_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let frames = dir.path().join("frames");
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_nanompc"))
+        .args([
+            "emulate",
+            "smaract",
+            "--listen",
+            "127.0.0.1:0",
+            "--seed",
+            "3",
+        ])
+        .arg("--frames-dir")
+        .arg(&frames)
+        .args(["--frame-time-s", "0.3", "--frames-keep", "50"])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut out = std::io::BufReader::new(child.stdout.take().unwrap());
+    let mut first = String::new();
+    out.read_line(&mut first).unwrap();
+    let addr = first
+        .trim()
+        .strip_prefix("listening on ")
+        .unwrap_or_else(|| panic!("unexpected first line {first:?}"))
+        .to_string();
+    assert!(addr.starts_with("127.0.0.1:"), "{addr}");
+    let mut cfg = SmaractConfig::new(addr);
+    cfg.timeout_ms = 2000;
+    let mut stage = SmaractStage::connect(cfg).unwrap();
+    Actuator::set_drive(
+        &mut stage,
+        Axis::X,
+        Some(drive(80.0, 20.0, Direction::Forward)),
+        0.3,
+    )
+    .unwrap();
+    assert_eq!(stage.status(Axis::X).unwrap(), AxisStatus::Moving);
+    wait_until("the burst to end", 10.0, || {
+        stage.status(Axis::X).unwrap() == AxisStatus::Idle
+    });
+    drop(stage);
+
+    wait_until("three frames", 30.0, || {
+        frames.join(format!("{}.png", frame_name(3))).exists()
+    });
+    let mut t_prev = -1.0;
+    for n in 1..=3 {
+        let name = frame_name(n);
+        let sidecar: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(frames.join(format!("{name}.json"))).unwrap(),
+        )
+        .unwrap();
+        let t = sidecar["t_s"].as_f64().unwrap();
+        let lp = sidecar["line_period_s"].as_f64().unwrap();
+        assert!(t > t_prev, "frame {n}: t_s {t} after {t_prev}");
+        assert!((lp * 460.0 - 0.3).abs() < 1e-9, "line period {lp}");
+        t_prev = t;
+        let f = nanompc::vision::Frame::load(
+            &frames.join(format!("{name}.png")),
+            1.0,
+            [0.0, 0.0],
+            t,
+            lp,
+        )
+        .unwrap();
+        assert_eq!((f.width(), f.height()), (610, 460));
+    }
+    // Ctrl-C ends the emulator with exit code 130.
+    let pid = child.id().to_string();
+    let status = std::process::Command::new("kill")
+        .args(["-INT", &pid])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let code = child.wait().unwrap().code();
+    assert_eq!(code, Some(130));
+    // No temporary file is left under a final name; every image has its sidecar.
+    for entry in std::fs::read_dir(&frames).unwrap() {
+        let name = entry.unwrap().file_name().to_string_lossy().into_owned();
+        if let Some(stem) = name.strip_suffix(".png") {
+            assert!(frames.join(format!("{stem}.json")).exists(), "{name}");
+        }
+    }
+}
