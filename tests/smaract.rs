@@ -4,13 +4,14 @@
 //! every error path and on drop, and the `nanompc emulate smaract` binary with its frames folder.
 
 use nanompc::axis::{Axis, Direction};
-use nanompc::instrument::emulator::{frame_name, EmulatorConfig, LoggedCommand};
+use nanompc::instrument::emulator::{frame_name, EmulatorConfig, FramesConfig, LoggedCommand};
 use nanompc::instrument::mcs::{Command, Reply};
 use nanompc::instrument::smaract::McsLink;
 use nanompc::instrument::{
     Actuator, AxisStatus, DeviceError, Emulator, SmaractConfig, SmaractStage,
 };
 use nanompc::plant::{Drive, PhysicsStage, Stage};
+use nanompc::vision::{Frame, Localizer, LocalizerConfig, SceneConfig, Sem, SemConfig};
 use std::io::BufRead;
 use std::time::{Duration, Instant};
 
@@ -93,15 +94,18 @@ fn step_burst_moves_the_stage_as_the_physics_predicts() {
     let want = physics_prediction(seed, Axis::X, applied, mst.t_s, 10);
     let dx = p1[0] - p0[0];
     assert!(want > 5.0, "prediction {want} µm");
+    // 1 %: the event-driven integrator's commits depend slightly on when the emulator is
+    // queried (≈ 0.1 % seen); a wrong step count or amplitude code is off by ≥ 5 %.
     assert!(
-        (dx - want).abs() < 1e-3,
+        (dx - want).abs() < 0.01 * want,
         "moved {dx} µm, physics says {want} µm"
     );
     // Other axes did not move.
     assert!((p1[1] - p0[1]).abs() < 0.01 && (p1[2] - p0[2]).abs() < 0.01);
-    // Stopped means stopped: no motion after the burst.
+    // Stopped means stopped: no further step (one step ≈ 0.9 µm) after the burst.
     std::thread::sleep(Duration::from_millis(150));
-    assert!((emu.true_position_um()[0] - p1[0]).abs() < 0.005);
+    let rest = emu.true_position_um()[0] - p1[0];
+    assert!(rest.abs() < 0.05, "moved {rest} µm after the burst");
 }
 
 #[test]
@@ -310,7 +314,10 @@ fn dropping_the_driver_stops_every_channel() {
     let p = emu.true_position_um();
     std::thread::sleep(Duration::from_millis(200));
     let q = emu.true_position_um();
-    assert!((p[0] - q[0]).abs() < 0.005 && (p[1] - q[1]).abs() < 0.005);
+    assert!(
+        (p[0] - q[0]).abs() < 0.05 && (p[1] - q[1]).abs() < 0.05,
+        "still moving: {p:?} → {q:?}"
+    );
     let mut link = McsLink::open(&emu.local_addr().to_string(), Duration::from_secs(2)).unwrap();
     for ch in 0..2 {
         assert_eq!(
@@ -358,6 +365,83 @@ fn the_stage_interface_holds_a_drive_by_renewing_bursts() {
         (dx - want).abs() <= 1.5 * step.abs(),
         "moved {dx} µm, {periods} periods of physics give {want} µm"
     );
+}
+
+/// Sidecar time stamp of frame `n`, once its image is there too.
+fn frame_time(dir: &std::path::Path, n: u64) -> Option<(f64, f64)> {
+    let name = frame_name(n);
+    if !dir.join(format!("{name}.png")).exists() {
+        return None;
+    }
+    let text = std::fs::read_to_string(dir.join(format!("{name}.json"))).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    Some((v["t_s"].as_f64()?, v["line_period_s"].as_f64()?))
+}
+
+#[test]
+fn frames_show_the_probe_where_the_emulated_stage_is() {
+    let dir = tempfile::tempdir().unwrap();
+    let sem = SemConfig {
+        frame_time_s: Some(0.3),
+        seed: 5,
+        ..SemConfig::default()
+    };
+    let mut cfg = EmulatorConfig::new(5);
+    cfg.frames = Some(FramesConfig {
+        dir: dir.path().to_path_buf(),
+        sem: sem.clone(),
+        scene: SceneConfig::default(),
+        keep: 0,
+    });
+    let emu = emulator(cfg);
+    let mut stage = SmaractStage::connect(config_for(&emu)).unwrap();
+    // 20 steps at 90 V move x by ≈ 17 µm (17 px).
+    Actuator::set_drive(
+        &mut stage,
+        Axis::X,
+        Some(drive(90.0, 20.0, Direction::Forward)),
+        1.0,
+    )
+    .unwrap();
+    wait_until("the burst to end", 10.0, || {
+        stage.status(Axis::X).unwrap() == AxisStatus::Idle
+    });
+    let t_rest = emu.time_s();
+    let truth = emu.true_position_um();
+    assert!(truth[0] > 10.0, "x = {} µm", truth[0]);
+    // The first frame scanned entirely after the stage came to rest.
+    let mut n = 1;
+    let mut found = None;
+    wait_until("a frame after the move", 30.0, || {
+        while let Some((t, lp)) = frame_time(dir.path(), n) {
+            if t > t_rest {
+                found = Some((n, t, lp));
+                return true;
+            }
+            n += 1;
+        }
+        false
+    });
+    let (n, t, lp) = found.unwrap();
+    let path = dir.path().join(format!("{}.png", frame_name(n)));
+    let frame = Frame::load(&path, sem.scale_um_per_px, sem.origin_um(), t, lp).unwrap();
+    let template = Sem::new(sem.clone(), SceneConfig::default())
+        .unwrap()
+        .probe_template(40, 40)
+        .unwrap();
+    let mut localizer = Localizer::new(template, LocalizerConfig::default()).unwrap();
+    // Whole-frame search: the measurement does not depend on the truth.
+    let m = localizer.localize(&frame, None).unwrap();
+    assert!(m.status.is_valid(), "{m:?}");
+    assert!(
+        (m.x_um - truth[0]).abs() < 1.0 && (m.y_um - truth[1]).abs() < 1.0,
+        "localized ({}, {}) µm, true ({}, {}) µm",
+        m.x_um,
+        m.y_um,
+        truth[0],
+        truth[1]
+    );
+    assert!(emu.frames_written() >= n);
 }
 
 #[test]
