@@ -6,6 +6,7 @@ pub mod feedback;
 pub mod geometry;
 pub mod interrupt;
 pub mod live;
+pub mod instrument;
 pub mod mpc;
 pub mod plant;
 pub mod report;

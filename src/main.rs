@@ -126,6 +126,9 @@ enum Command {
         #[arg(long, default_value = store::DEFAULT_RUNS_DIR)]
         data: PathBuf,
     },
+    /// Serve an instrument emulator until Ctrl-C (exit 130); prints `listening on ADDR`.
+    #[command(subcommand)]
+    Emulate(nanompc::instrument::emulator::EmulateCommand),
 }
 
 fn cmd_serve(platform: Option<PathBuf>, listen: std::net::SocketAddr, data: PathBuf) -> Result<u8> {
@@ -689,6 +692,18 @@ fn cmd_plot(dir: &Path, figure: u32, format: &str) -> Result<u8> {
     }
 }
 
+fn cmd_emulate(cmd: &nanompc::instrument::emulator::EmulateCommand) -> Result<u8> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst))
+        .context("installing the Ctrl-C handler")?;
+    nanompc::instrument::emulator::serve(cmd, &stop, |addr| {
+        println!("listening on {addr}");
+        let _ = std::io::stdout().flush();
+    })?;
+    Ok(EXIT_INTERRUPTED)
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     if !matches!(cli.command, Command::Run(_)) {
@@ -716,6 +731,7 @@ fn main() -> ExitCode {
             listen,
             data,
         } => cmd_serve(platform, listen, data),
+        Command::Emulate(cmd) => cmd_emulate(&cmd),
     };
     match result {
         Ok(code) => ExitCode::from(code),
