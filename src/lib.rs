@@ -8,6 +8,7 @@ pub mod mpc;
 pub mod plant;
 pub mod report;
 pub mod script;
+pub mod slurm;
 pub mod store;
 pub mod velocity_map;
 pub mod vision;

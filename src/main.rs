@@ -77,6 +77,28 @@ enum Command {
         #[arg(long)]
         svg: bool,
     },
+    /// Merge the finished shards of a sharded run (`run --shard I/N`) into the run folder
+    /// RUN_DIR: gathers their units and replays the script over them, so the tables equal an
+    /// unsharded run's row for row.
+    #[command(
+        after_help = "Example:\n  nanompc merge data/runs/merged data/runs/shard0/* data/runs/shard1/*"
+    )]
+    Merge {
+        /// The merged run folder to create (must not exist).
+        run_dir: PathBuf,
+        /// The shard run folders, one per shard index.
+        #[arg(required = true)]
+        shards: Vec<PathBuf>,
+        /// Only errors on the terminal.
+        #[arg(long, short)]
+        quiet: bool,
+    },
+    /// Run a script as a Slurm job array of N shards plus a merge job that depends on it.
+    #[command(
+        after_help = "Example:\n  nanompc slurm scripts/robustness/obstacles.rhai --shards 8 \
+        --partition short --time 01:00:00 --set n=1000"
+    )]
+    Slurm(SlurmArgs),
     /// Draw one figure of a run (paper numbering: 2, 5, 6, 7, 8, 9, 10).
     #[command(
         after_help = "Example:\n  nanompc plot data/runs/20261213T080000Z-all-1a2b3c --figure 9 --format svg"
@@ -111,6 +133,33 @@ struct FitArgs {
 }
 
 #[derive(Args)]
+struct SlurmArgs {
+    /// The Rhai script to run.
+    script: PathBuf,
+    /// Number of shards (array tasks).
+    #[arg(long)]
+    shards: u32,
+    /// Slurm partition (sbatch --partition).
+    #[arg(long)]
+    partition: Option<String>,
+    /// Time limit per task (sbatch --time, e.g. 01:00:00).
+    #[arg(long)]
+    time: Option<String>,
+    /// Write the job scripts but do not submit them.
+    #[arg(long)]
+    dry_run: bool,
+    /// Folder under which the job folder is created.
+    #[arg(long, default_value = store::DEFAULT_RUNS_DIR)]
+    out: PathBuf,
+    /// Seed of every shard (recorded in each shard's manifest).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Script parameters passed to every shard.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
+}
+
+#[derive(Args)]
 struct RunArgs {
     /// The Rhai script to run.
     script: PathBuf,
@@ -127,6 +176,10 @@ struct RunArgs {
     /// Resume an unfinished run: same seed and params, completed units of work are reused.
     #[arg(long, value_name = "RUN_DIR")]
     resume: Option<PathBuf>,
+    /// Run only the units of work of shard I of N (by a stable hash of their keys); merge the
+    /// shards with `nanompc merge`.
+    #[arg(long, value_name = "I/N")]
+    shard: Option<String>,
     /// Only errors on the terminal (the run log keeps everything).
     #[arg(long, short)]
     quiet: bool,
@@ -242,10 +295,10 @@ fn cmd_run(args: RunArgs) -> Result<u8> {
     arguments.retain(|a| !a.is_empty());
     let run = match &args.resume {
         Some(dir) => {
-            if args.seed.is_some() || !args.set.is_empty() {
+            if args.seed.is_some() || !args.set.is_empty() || args.shard.is_some() {
                 eprintln!(
-                    "error: --seed and --set cannot be combined with --resume: a resumed run \
-                     keeps its own seed and params"
+                    "error: --seed, --set and --shard cannot be combined with --resume: a \
+                     resumed run keeps its own seed, params and shard"
                 );
                 return Ok(EXIT_USAGE);
             }
@@ -264,6 +317,18 @@ fn cmd_run(args: RunArgs) -> Result<u8> {
             run
         }
         None => {
+            let shard = match args
+                .shard
+                .as_deref()
+                .map(str::parse::<store::shard::ShardSpec>)
+            {
+                Some(Err(e)) => {
+                    eprintln!("error: {e}");
+                    return Ok(EXIT_USAGE);
+                }
+                Some(Ok(s)) => Some(s),
+                None => None,
+            };
             let mut params = serde_json::Map::new();
             for item in &args.set {
                 match parse_set(item) {
@@ -276,7 +341,7 @@ fn cmd_run(args: RunArgs) -> Result<u8> {
                     }
                 }
             }
-            Run::create(
+            let mut run = Run::create(
                 &args.out,
                 RunSpec {
                     script_path: args.script.clone(),
@@ -286,7 +351,11 @@ fn cmd_run(args: RunArgs) -> Result<u8> {
                     seed: args.seed.unwrap_or(DEFAULT_SEED),
                 },
             )
-            .with_context(|| format!("creating a run folder under {}", args.out.display()))?
+            .with_context(|| format!("creating a run folder under {}", args.out.display()))?;
+            if let Some(s) = shard {
+                run.set_shard(s)?;
+            }
+            run
         }
     };
     let log_path = run.dir().join("run.log");
@@ -434,7 +503,103 @@ fn fmt_duration(s: Option<f64>) -> String {
     }
 }
 
+fn cmd_merge(run_dir: PathBuf, shards: &[PathBuf], quiet: bool) -> Result<u8> {
+    let plan = match store::shard::prepare_merge(&run_dir, shards) {
+        Ok(p) => p,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return Ok(EXIT_USAGE);
+        }
+    };
+    if !quiet {
+        eprintln!(
+            "merging {} units of {} shards into {}",
+            plan.units,
+            plan.shards,
+            run_dir.display()
+        );
+    }
+    cmd_run(RunArgs {
+        script: plan.script_path,
+        out: store::DEFAULT_RUNS_DIR.into(),
+        seed: None,
+        set: Vec::new(),
+        resume: Some(run_dir),
+        shard: None,
+        quiet,
+        verbose: false,
+        max_ops: Limits::default().max_operations,
+        max_call_depth: Limits::default().max_call_depth,
+    })
+}
+
+fn cmd_slurm(args: SlurmArgs) -> Result<u8> {
+    for item in &args.set {
+        if let Err(e) = parse_set(item) {
+            eprintln!("error: {e}");
+            return Ok(EXIT_USAGE);
+        }
+    }
+    let spec = nanompc::slurm::SlurmSpec {
+        script: std::path::absolute(&args.script)?,
+        shards: args.shards,
+        partition: args.partition,
+        time: args.time,
+        out: args.out,
+        seed: args.seed.unwrap_or(DEFAULT_SEED),
+        sets: args.set,
+        exe: std::env::current_exe()?,
+        workdir: std::env::current_dir()?,
+    };
+    let mut job = match nanompc::slurm::write_job(&spec) {
+        Ok(j) => j,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return Ok(EXIT_USAGE);
+        }
+    };
+    println!("job folder {}", job.dir.display());
+    if args.dry_run {
+        println!("array job  {} (not submitted)", job.array_script.display());
+        println!("merge job  {} (not submitted)", job.merge_script.display());
+        return Ok(EXIT_OK);
+    }
+    nanompc::slurm::submit(&mut job)?;
+    println!("array job  {}", job.array_job_id.as_deref().unwrap_or("-"));
+    println!("merge job  {}", job.merge_job_id.as_deref().unwrap_or("-"));
+    println!("merged run {}", job.dir.join("merged").display());
+    Ok(EXIT_OK)
+}
+
+/// Progress lines of the Slurm job folders under `dir` (sharded runs).
+fn print_sharded_runs(dir: &Path) {
+    for p in nanompc::slurm::list_jobs(dir) {
+        let done = p
+            .shards
+            .iter()
+            .filter(|s| s.0 == Some(RunStatus::Completed))
+            .count();
+        let units: usize = p.shards.iter().map(|s| s.1).sum();
+        let states: Vec<String> = p
+            .shards
+            .iter()
+            .enumerate()
+            .map(|(i, s)| format!("{i}:{}({})", s.0.map_or("pending", |s| s.as_str()), s.1))
+            .collect();
+        println!(
+            "sharded {} — {done}/{} shards completed, {units} units — merge {} — jobs {}/{} — {}",
+            p.job.dir.display(),
+            p.job.shards,
+            p.merged.map_or("pending", |s| s.as_str()),
+            p.job.array_job_id.as_deref().unwrap_or("-"),
+            p.job.merge_job_id.as_deref().unwrap_or("-"),
+            states.join(" ")
+        );
+    }
+}
+
 fn cmd_runs(dir: &Path) -> Result<u8> {
+    print_sharded_runs(dir);
     let runs = store::list_runs(dir)?;
     if runs.is_empty() {
         println!("no runs under {}", dir.display());
@@ -595,6 +760,12 @@ fn main() -> ExitCode {
             figure,
             format,
         } => cmd_plot(&run_dir, figure, &format),
+        Command::Merge {
+            run_dir,
+            shards,
+            quiet,
+        } => cmd_merge(run_dir, &shards, quiet),
+        Command::Slurm(args) => cmd_slurm(args),
     };
     match result {
         Ok(code) => ExitCode::from(code),

@@ -14,6 +14,7 @@ mod figures;
 mod font;
 mod markdown;
 mod metrics;
+pub mod robustness;
 mod tables;
 
 pub use canvas::{Corner, Disc, FigureSpec, HLine, ImageFormat, Line, Markers, Panel, Stroke};
@@ -172,7 +173,10 @@ pub fn build_report_with(
         notes,
         markdown: run_dir.join(REPORT_FILE),
     };
-    let text = markdown::report_markdown(&report, &run);
+    let mut text = markdown::report_markdown(&report, &run);
+    if let Some(section) = robustness::section(run_dir, &run, options.svg)? {
+        text.push_str(&section);
+    }
     crate::store::parquet::write_bytes_atomic(&report.markdown, text.as_bytes()).map_err(|e| {
         ReportError::Io {
             path: report.markdown.display().to_string(),

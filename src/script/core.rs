@@ -30,6 +30,18 @@ pub struct Frame {
 #[derive(Clone)]
 pub struct ScriptRng(ChaCha12Rng);
 
+impl ScriptRng {
+    /// The stream `name` of a run with seed `seed` (the same as `rng(name)` in that run).
+    pub(crate) fn stream(seed: u64, name: &str) -> ScriptRng {
+        ScriptRng(ChaCha12Rng::from_seed(stream_seed(seed, name)))
+    }
+
+    /// The generator, for draws defined in other modules.
+    pub(crate) fn generator(&mut self) -> &mut ChaCha12Rng {
+        &mut self.0
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -640,7 +652,7 @@ impl ScriptModule for CoreModule {
             move |stream: &str| -> ScriptRng {
                 let sess = s.upgrade().expect("session outlives the engine");
                 let seed = sess.borrow().seed;
-                ScriptRng(ChaCha12Rng::from_seed(stream_seed(seed, stream)))
+                ScriptRng::stream(seed, stream)
             }
         );
         reg!(

@@ -16,6 +16,7 @@ macro_rules! reg {
 }
 
 pub mod args;
+pub mod campaign;
 pub mod characterize;
 mod core;
 pub mod error;

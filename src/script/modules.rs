@@ -10,6 +10,7 @@ pub fn modules() -> Vec<Box<dyn ScriptModule>> {
         Box::new(super::stage::StageModule),
         Box::new(super::characterize::CharacterizeModule),
         Box::new(super::trial::TrialModule),
+        Box::new(super::campaign::CampaignModule),
         Box::new(super::vision::VisionModule),
     ]
 }

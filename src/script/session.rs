@@ -249,7 +249,12 @@ impl Session {
     }
 
     /// If `key` completed in an earlier attempt, re-appends its rows and returns its result.
+    /// In shard I/N, a unit of another shard is skipped: no rows, result `null` (`()`).
     pub fn reuse_unit(&mut self, key: &str) -> Result<Option<serde_json::Value>, StoreError> {
+        if self.run.manifest().shard.is_some_and(|s| !s.owns(key)) {
+            self.claim_key(key)?;
+            return Ok(Some(serde_json::Value::Null));
+        }
         let Some(rec) = self.run.completed_unit(key) else {
             return Ok(None);
         };

@@ -156,23 +156,29 @@ impl SensorSpec {
 
 /// Everything one experiment's trials share.
 #[derive(Clone)]
-struct Experiment {
-    name: String,
-    path: Arc<Path>,
-    obstacles: Vec<Obstacle>,
-    maps: Arc<MapSet>,
-    stage: StageSpec,
-    sensor: SensorSpec,
-    mpc: MpcConfig,
-    closed_loop: ClosedLoopConfig,
+pub(crate) struct Experiment {
+    pub(crate) name: String,
+    pub(crate) path: Arc<Path>,
+    pub(crate) obstacles: Vec<Obstacle>,
+    pub(crate) maps: Arc<MapSet>,
+    pub(crate) stage: StageSpec,
+    pub(crate) sensor: SensorSpec,
+    pub(crate) mpc: MpcConfig,
+    pub(crate) closed_loop: ClosedLoopConfig,
 }
 
 /// One trial: its run and the SEM localizations its sensor made (empty for the ideal sensor).
-type TrialOutput = (TrialRun, Vec<crate::vision::Measurement>);
+pub(crate) type TrialOutput = (TrialRun, Vec<crate::vision::Measurement>);
 
 /// Builds and runs trial `trial` with `seed` (stage, sensor and controller are all built here, so
-/// trials are independent and can run on any thread).
-fn run_one(exp: &Experiment, trial: u64, seed: u64) -> Result<TrialOutput, MpcError> {
+/// trials are independent and can run on any thread). `extra` degrades the sensor's readings
+/// further (campaigns).
+pub(crate) fn run_one(
+    exp: &Experiment,
+    trial: u64,
+    seed: u64,
+    extra: Option<&super::campaign::SensorExtra>,
+) -> Result<TrialOutput, MpcError> {
     let mut stage = exp.stage.build_send(derived_seed(seed, "stage"))?;
     let mut sensor = exp
         .sensor
@@ -186,7 +192,13 @@ fn run_one(exp: &Experiment, trial: u64, seed: u64) -> Result<TrialOutput, MpcEr
     let mut config = exp.closed_loop.clone();
     config.trial = trial;
     config.seed = seed;
-    let run = run_closed_loop(stage.as_mut(), sensor.as_dyn(), &mut controller, &config)?;
+    let run = match extra {
+        Some(x) => {
+            let mut degraded = x.wrap(sensor.as_dyn(), derived_seed(seed, "sensor-extra"))?;
+            run_closed_loop(stage.as_mut(), &mut degraded, &mut controller, &config)?
+        }
+        None => run_closed_loop(stage.as_mut(), sensor.as_dyn(), &mut controller, &config)?,
+    };
     Ok((run, sensor.localizations().to_vec()))
 }
 
@@ -272,7 +284,7 @@ fn summary_frame(exp: &str, s: &TrialSummary) -> PolarsResult<DataFrame> {
     )
 }
 
-fn summary_map(exp: &str, s: &TrialSummary) -> Map {
+pub(crate) fn summary_map(exp: &str, s: &TrialSummary) -> Map {
     let mut m = Map::new();
     m.insert("experiment".into(), exp.into());
     m.insert("trial".into(), (s.trial as i64).into());
@@ -329,7 +341,7 @@ const TRIAL_OPTIONS: &[&str] = &[
     "export_qp_steps",
 ];
 
-fn experiment(session: &SessionRef, opts: &Map, func: &str) -> RhaiResult<Experiment> {
+pub(crate) fn experiment(session: &SessionRef, opts: &Map, func: &str) -> RhaiResult<Experiment> {
     let o = Options::new(opts, func, TRIAL_OPTIONS)?;
     let name = o.text_or("experiment", "trial")?;
     crate::store::validate_name("experiment", &name).map_err(lib_err(func))?;
@@ -473,7 +485,7 @@ fn record_geometry(session: &SessionRef, exp: &Experiment) -> RhaiResult<()> {
     Ok(())
 }
 
-fn append_run(
+pub(crate) fn append_run(
     session: &SessionRef,
     exp: &str,
     run: &TrialRun,
@@ -492,10 +504,19 @@ fn append_run(
             .map_err(lib_err("trial"))?;
         tables.push(("trial_localization", df));
     }
-    let mut s = session.borrow_mut();
-    for (name, df) in tables {
-        s.append_frame(name, name, df).map_err(lib_err("trial"))?;
+    {
+        let mut s = session.borrow_mut();
+        for (name, df) in tables {
+            s.append_frame(name, name, df).map_err(lib_err("trial"))?;
+        }
     }
+    partition_trial_tables(session)
+}
+
+/// Declares the per-step trial tables partitioned by experiment (also when every trial was
+/// reused from unit records, so a resumed or merged run writes the same layout).
+pub(crate) fn partition_trial_tables(session: &SessionRef) -> RhaiResult<()> {
+    let mut s = session.borrow_mut();
     for name in ["steps", "trace", "trial_localization"] {
         if s.table_ref(name).is_some() {
             s.set_partition(name, name, "experiment")
@@ -524,6 +545,7 @@ fn run_experiment(session: &SessionRef, n: usize, opts: &Map, func: &str) -> Rha
             None => pending.push(i),
         }
     }
+    partition_trial_tables(session)?;
     let threads = rayon::current_num_threads().max(1);
     for batch in pending.chunks(threads) {
         if session.borrow().interrupted() {
@@ -536,7 +558,7 @@ fn run_experiment(session: &SessionRef, n: usize, opts: &Map, func: &str) -> Rha
         let runs: Vec<Result<TrialOutput, MpcError>> = batch
             .par_iter()
             .zip(&seeds)
-            .map(|(&i, &seed)| run_one(&exp, i as u64, seed))
+            .map(|(&i, &seed)| run_one(&exp, i as u64, seed, None))
             .collect();
         for (&i, out) in batch.iter().zip(runs) {
             let (run, localizations) = out.map_err(lib_err(func))?;

@@ -98,4 +98,7 @@ pub struct Manifest {
     #[serde(default)]
     pub units_completed: usize,
     pub tables: BTreeMap<String, TableRecord>,
+    /// Set for shard I/N of a sharded run (`nanompc run --shard`): only its units ran.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<super::shard::ShardSpec>,
 }

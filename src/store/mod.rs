@@ -8,6 +8,7 @@
 mod manifest;
 pub mod parquet;
 mod run;
+pub mod shard;
 mod table;
 
 pub use manifest::{

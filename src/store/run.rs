@@ -204,6 +204,7 @@ impl Run {
             error: None,
             resumes: Vec::new(),
             units_completed: 0,
+            shard: None,
             tables: BTreeMap::new(),
         };
         let mut run = Run {
@@ -297,6 +298,13 @@ impl Run {
     pub fn seed(&self) -> u64 {
         self.manifest.seed
     }
+    /// Makes this run shard `shard` of a sharded run: only the units it owns run, and its unit
+    /// records are kept when it completes.
+    pub fn set_shard(&mut self, shard: super::shard::ShardSpec) -> Result<(), StoreError> {
+        self.manifest.shard = Some(shard);
+        self.save_manifest()
+    }
+
     pub fn manifest(&self) -> &Manifest {
         &self.manifest
     }
@@ -509,7 +517,8 @@ impl Run {
         self.manifest.ended_at = Some(now());
         self.manifest.units_completed = self.units.len();
         self.save_manifest()?;
-        if status == RunStatus::Completed {
+        // A shard keeps its unit records: the merge gathers them (store/shard.rs).
+        if status == RunStatus::Completed && self.manifest.shard.is_none() {
             let _ = fs::remove_dir_all(self.dir.join(UNITS));
         }
         remove_temporaries(&self.dir);

@@ -1,0 +1,263 @@
+//! Randomized campaigns (`campaign()`), the shipped robustness script, re-running one trial
+//! alone, and sharded runs merged into the tables of an unsharded run.
+
+use nanompc::store::parquet;
+use polars::prelude::*;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn root() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn robustness_script() -> PathBuf {
+    root().join("scripts/robustness/obstacles.rhai")
+}
+
+/// Runs `nanompc run SCRIPT --out OUT --quiet ARGS…`, asserts success, returns the run folder.
+fn run(script: &Path, out: &Path, args: &[&str], threads: Option<usize>) -> PathBuf {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_nanompc"));
+    if let Some(n) = threads {
+        cmd.env("RAYON_NUM_THREADS", n.to_string());
+    }
+    let o = cmd
+        .arg("run")
+        .arg(script)
+        .arg("--out")
+        .arg(out)
+        .arg("--quiet")
+        .args(args)
+        .output()
+        .unwrap();
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let mut runs: Vec<PathBuf> = std::fs::read_dir(out)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(runs.len(), 1, "one run folder under {}", out.display());
+    runs.pop().unwrap()
+}
+
+/// Table `name` of a run without the solver wall-time columns (measurements of the machine, the
+/// only columns that differ between runs of the same scenario).
+fn table(run: &Path, name: &str) -> DataFrame {
+    let p = run.join(format!("{name}.parquet"));
+    let p = if p.exists() { p } else { run.join(name) };
+    let wall = ["solve_us", "step_us", "mean_solve_us", "max_solve_us"];
+    let df = parquet::read_table(&p).unwrap();
+    let keep: Vec<String> = df
+        .get_column_names()
+        .iter()
+        .map(|c| c.to_string())
+        .filter(|c| !wall.contains(&c.as_str()))
+        .collect();
+    df.select(keep).unwrap()
+}
+
+fn f64s(df: &DataFrame, col: &str) -> Vec<f64> {
+    df.column(col)
+        .unwrap()
+        .cast(&DataType::Float64)
+        .unwrap()
+        .f64()
+        .unwrap()
+        .iter()
+        .map(|v| v.unwrap_or(f64::NAN))
+        .collect()
+}
+
+fn keys(df: &DataFrame) -> Vec<(String, i64)> {
+    let e = df.column("experiment").unwrap().str().unwrap().clone();
+    let t = df.column("trial").unwrap().i64().unwrap().clone();
+    e.iter()
+        .zip(t.iter())
+        .map(|(e, t)| (e.unwrap().to_string(), t.unwrap()))
+        .collect()
+}
+
+fn in_range(df: &DataFrame, col: &str, lo: f64, hi: f64) {
+    for v in f64s(df, col) {
+        assert!((lo..=hi).contains(&v), "{col} = {v} outside [{lo}, {hi}]");
+    }
+}
+
+#[test]
+fn robustness_script_writes_scenarios_joinable_with_trials() {
+    let d = tempfile::tempdir().unwrap();
+    let run = run(&robustness_script(), d.path(), &["--set", "n=6"], None);
+    let trials = table(&run, "trials");
+    let scenarios = table(&run, "scenarios");
+    let clearance = table(&run, "clearance");
+    assert_eq!(trials.height(), 6);
+    assert_eq!(
+        keys(&scenarios),
+        keys(&trials),
+        "one scenario per trial, same order"
+    );
+    assert_eq!(keys(&clearance), keys(&trials));
+    // Every drawn parameter is recorded and inside the documented envelope.
+    in_range(&scenarios, "desired_speed_um_s", 1.0, 6.0);
+    for c in [
+        "gain_x_forward",
+        "gain_x_backward",
+        "gain_y_forward",
+        "gain_y_backward",
+    ] {
+        in_range(&scenarios, c, 0.8, 1.2);
+    }
+    in_range(&scenarios, "step_variation_rel", 0.0, 0.05);
+    in_range(&scenarios, "loss_probability", 0.0, 0.1);
+    in_range(&scenarios, "extra_noise_um", 0.0, 0.3);
+    in_range(&scenarios, "n_obstacles", 1.0, 3.0);
+    // Arclength: 100–250 µm, a sinusoid's 100–250 µm are along x.
+    in_range(&scenarios, "path_length_um", 100.0, 400.0);
+    for (l, f) in f64s(&scenarios, "extra_latency_s")
+        .iter()
+        .zip(f64s(&scenarios, "frame_s"))
+    {
+        assert!(
+            *l <= 0.5 * f + 1e-12,
+            "extra latency {l} s > half a frame {f} s"
+        );
+    }
+    let sensors = scenarios.column("sensor").unwrap().str().unwrap().clone();
+    assert!(sensors.iter().all(|s| s == Some("sem")));
+    let n_obs: f64 = f64s(&scenarios, "n_obstacles").iter().sum();
+    assert_eq!(table(&run, "scenario_obstacles").height() as f64, n_obs);
+    // Scenarios differ from trial to trial (drawn per trial, not once).
+    let v = f64s(&scenarios, "desired_speed_um_s");
+    assert!(v.windows(2).all(|w| w[0] != w[1]));
+    // The exact clearance is never above the clearance at the samples.
+    for (exact, sampled) in f64s(&clearance, "min_margin_um")
+        .iter()
+        .zip(f64s(&clearance, "min_margin_samples_um"))
+    {
+        assert!(
+            *exact <= sampled + 1e-12,
+            "exact {exact} > sampled {sampled}"
+        );
+    }
+}
+
+/// The ideal sensor keeps these tests fast; `only=K` re-runs trial K alone.
+const FAST: &[&str] = &["--set", "sensor=ideal", "--set", "n=4"];
+
+#[test]
+fn a_trial_rerun_alone_or_on_one_thread_gives_the_same_rows() {
+    let d = tempfile::tempdir().unwrap();
+    let full = run(&robustness_script(), &d.path().join("full"), FAST, None);
+    let one_thread = run(&robustness_script(), &d.path().join("seq"), FAST, Some(1));
+    for name in [
+        "trials",
+        "scenarios",
+        "clearance",
+        "scenario_obstacles",
+        "steps",
+    ] {
+        assert!(
+            table(&full, name).equals_missing(&table(&one_thread, name)),
+            "table {name} differs between parallel and sequential runs"
+        );
+    }
+    let mut args = FAST.to_vec();
+    args.extend(["--set", "only=2"]);
+    let alone = run(&robustness_script(), &d.path().join("alone"), &args, None);
+    for name in ["trials", "scenarios", "clearance"] {
+        let all = table(&full, name);
+        let mask = all.column("trial").unwrap().i64().unwrap().equal(2);
+        let expected = all.filter(&mask).unwrap();
+        assert_eq!(expected.height(), 1);
+        assert!(
+            table(&alone, name).equals_missing(&expected),
+            "trial 2 of {name} differs when run alone"
+        );
+    }
+}
+
+fn merge(target: &Path, shards: &[PathBuf]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_nanompc"))
+        .arg("merge")
+        .arg(target)
+        .args(shards)
+        .arg("--quiet")
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn shards_merge_into_the_tables_of_the_unsharded_run() {
+    let d = tempfile::tempdir().unwrap();
+    let whole = run(&robustness_script(), &d.path().join("whole"), FAST, None);
+    let mut shards = Vec::new();
+    let mut rows = 0;
+    for i in 0..3 {
+        let mut args = FAST.to_vec();
+        let spec = format!("{i}/3");
+        args.extend(["--shard", spec.as_str()]);
+        let s = run(
+            &robustness_script(),
+            &d.path().join(format!("s{i}")),
+            &args,
+            None,
+        );
+        // A shard runs only its own trials and keeps their unit records for the merge.
+        if s.join("trials.parquet").exists() {
+            rows += table(&s, "trials").height();
+        }
+        assert_eq!(
+            nanompc::store::shard::completed_units(&s),
+            table_rows_or_zero(&s, "trials")
+        );
+        shards.push(s);
+    }
+    assert_eq!(rows, 4, "the shards ran every trial exactly once");
+    let o = merge(&d.path().join("partial"), &shards[..2]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("shards missing from the merge: 2/3"));
+    let merged = d.path().join("merged");
+    let o = merge(&merged, &shards);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    for name in [
+        "trials",
+        "scenarios",
+        "clearance",
+        "scenario_obstacles",
+        "steps",
+        "trace",
+    ] {
+        let (a, b) = (table(&merged, name), table(&whole, name));
+        let differing: Vec<String> = b
+            .get_column_names()
+            .iter()
+            .filter(|c| a.column(c).ok() != b.column(c).ok())
+            .map(|c| c.to_string())
+            .collect();
+        assert!(
+            a.equals_missing(&b),
+            "merged table {name} differs from the unsharded run's in {differing:?} ({} vs {} \
+             rows)\n{:?}\n{:?}",
+            a.height(),
+            b.height(),
+            a.get_column_names(),
+            b.get_column_names()
+        );
+    }
+}
+
+fn table_rows_or_zero(run: &Path, name: &str) -> usize {
+    if run.join(format!("{name}.parquet")).exists() {
+        table(run, name).height()
+    } else {
+        0
+    }
+}
