@@ -118,7 +118,7 @@ pub fn write_job(spec: &SlurmSpec) -> Result<SlurmJob, SlurmError> {
         "{}#SBATCH --array=0-{last}\nset -euo pipefail\n\
          i=\"${{SLURM_ARRAY_TASK_ID}}\"\nshard_dir={shards}/\"$i\"\n\
          # A requeued task resumes its shard instead of starting a second one.\n\
-         existing=$(find \"$shard_dir\" -mindepth 2 -maxdepth 2 -name manifest.json 2>/dev/null | head -n 1)\n\
+         existing=$(find \"$shard_dir\" -mindepth 2 -maxdepth 2 -name manifest.json 2>/dev/null | head -n 1 || true)\n\
          if [ -n \"$existing\" ]; then\n  \
            exec {exe} run {script} --quiet --resume \"$(dirname \"$existing\")\"\nfi\n\
          exec {exe} run {script} --quiet --shard \"$i/{n}\" --out \"$shard_dir\" --seed {seed}{sets}\n",

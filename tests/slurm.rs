@@ -132,11 +132,26 @@ fn a_four_shard_slurm_campaign_merges_into_the_single_machine_tables() {
         .unwrap()
         .path();
     let merged = job_dir.join("merged");
+    let merge_id = out
+        .lines()
+        .find_map(|l| l.strip_prefix("merge job"))
+        .map(|s| s.trim().to_string())
+        .unwrap();
     let start = Instant::now();
     while status(&merged) != "completed" {
+        // A failed shard leaves the merge pending forever: fail at once, with the logs.
+        let reason = Command::new("squeue")
+            .args(["-h", "-j", &merge_id, "-o", "%r"])
+            .output()
+            .map(|o| String::from_utf8_lossy(&o.stdout).to_string())
+            .unwrap_or_default();
+        let stuck = reason.contains("DependencyNeverSatisfied")
+            || (reason.trim().is_empty()
+                && start.elapsed() > Duration::from_secs(5)
+                && status(&merged) != "completed");
         assert!(
-            start.elapsed() < Duration::from_secs(900),
-            "merge did not complete; logs: {}",
+            !stuck && start.elapsed() < Duration::from_secs(900),
+            "merge did not complete (squeue: {reason:?}); logs: {}",
             std::fs::read_dir(job_dir.join("logs"))
                 .unwrap()
                 .filter_map(|e| e.ok())
