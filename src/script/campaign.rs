@@ -214,7 +214,7 @@ pub fn exact_clearance(pts: &[(f64, Vec2)], obstacles: &[crate::geometry::Obstac
 
 /// A map set whose plane maps are `scale` (x+, x−, y+, y−) times those of `maps` (the
 /// controller's model with a known bias; other axes unchanged).
-fn scaled_maps(maps: &MapSet, scale: [f64; 4]) -> Result<MapSet, String> {
+fn scaled_maps(maps: &MapSet, scale: [f64; 4]) -> Result<MapSet, crate::velocity_map::MapError> {
     let mut out = MapSet::new();
     for m in maps.iter() {
         let k = PLANE_DIRS
@@ -226,8 +226,7 @@ fn scaled_maps(maps: &MapSet, scale: [f64; 4]) -> Result<MapSet, String> {
             .iter()
             .map(|row| row.iter().map(|v| v * k).collect())
             .collect();
-        let scaled = VelocityMap::new(m.axis(), m.direction(), &c, *m.domain(), m.dead_zone_v())
-            .map_err(|e| e.to_string())?;
+        let scaled = VelocityMap::new(m.axis(), m.direction(), &c, *m.domain(), m.dead_zone_v())?;
         out.insert(scaled);
     }
     Ok(out)
@@ -548,6 +547,7 @@ fn run_campaign(
         }
     }
     trial::partition_trial_tables(session)?;
+    session.borrow_mut().progress_batch();
     let threads = rayon::current_num_threads().max(1);
     for batch in pending.chunks(threads) {
         if session.borrow().interrupted() {
@@ -607,6 +607,7 @@ fn run_campaign(
                 .map_err(lib_err("campaign"))?;
             results[k] = Some(value);
         }
+        session.borrow_mut().progress_batch();
     }
     Ok(results
         .into_iter()
