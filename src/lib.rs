@@ -12,6 +12,7 @@ pub mod plant;
 pub mod report;
 pub mod script;
 pub mod serve;
+pub mod slurm;
 pub mod store;
 pub mod velocity_map;
 pub mod vision;

@@ -155,7 +155,7 @@ fn quoted_columns(doc: &str, text: &str, aliases: &mut BTreeSet<String>) -> Vec<
     let mut out = Vec::new();
     let mut in_code = false;
     let mut column_table: Option<usize> = None; // index of the column-name cell
-    // Prose paragraphs (joined lines) with the line they start on.
+                                                // Prose paragraphs (joined lines) with the line they start on.
     let mut paragraphs: Vec<(usize, String)> = Vec::new();
     let mut para: Option<(usize, String)> = None;
     for (i, line) in text.lines().enumerate() {
@@ -221,7 +221,11 @@ fn quoted_columns(doc: &str, text: &str, aliases: &mut BTreeSet<String>) -> Vec<
     for block in fenced(text, "python") {
         let mut names = Vec::new();
         python_names(&block, &mut names, aliases);
-        out.extend(names.into_iter().map(|(n, w)| (n, format!("{doc}: python {w}"))));
+        out.extend(
+            names
+                .into_iter()
+                .map(|(n, w)| (n, format!("{doc}: python {w}"))),
+        );
     }
     out
 }
@@ -268,7 +272,11 @@ fn column_names_quoted_in_the_docs_are_real() {
         let name = p.strip_prefix(root()).unwrap().display().to_string();
         quoted.extend(quoted_columns(&name, &text, &mut aliases));
     }
-    assert!(quoted.len() > 50, "found only {} quoted columns", quoted.len());
+    assert!(
+        quoted.len() > 50,
+        "found only {} quoted columns",
+        quoted.len()
+    );
     let unknown: Vec<String> = quoted
         .iter()
         .filter(|(n, _)| {

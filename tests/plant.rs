@@ -683,9 +683,15 @@ fn dead_zone_end_by_bisection() {
         let (a_pm, a_nm) = (bisect(axis, d, 1e-6), bisect(axis, d, 1e-3));
         table.push_str(&format!("| {axis}.{d} | {a_pm:.2} V | {a_nm:.2} V |\n"));
         if (a_pm - pm_v).abs() > 0.01 || (a_nm - nm_v).abs() > 0.01 {
-            off.push(format!("{axis}.{d}: measured {a_pm:.3} / {a_nm:.3} V, documented {pm_v} / {nm_v} V"));
+            off.push(format!(
+                "{axis}.{d}: measured {a_pm:.3} / {a_nm:.3} V, documented {pm_v} / {nm_v} V"
+            ));
         }
     }
     println!("{table}");
-    assert!(off.is_empty(), "dead-zone ends differ from docs/plant.md:\n{}", off.join("\n"));
+    assert!(
+        off.is_empty(),
+        "dead-zone ends differ from docs/plant.md:\n{}",
+        off.join("\n")
+    );
 }

@@ -17,6 +17,7 @@ macro_rules! reg {
 
 pub mod args;
 pub mod calls;
+pub mod campaign;
 pub mod characterize;
 mod core;
 pub mod error;

@@ -386,12 +386,11 @@ impl ScriptModule for VisionModule {
                 } else {
                     sess.borrow().run().dir().join(path)
                 };
-                let files = l
-                    .0
-                    .borrow()
-                    .template()
-                    .save(&p)
-                    .map_err(lib_err("save_template"))?;
+                let files =
+                    l.0.borrow()
+                        .template()
+                        .save(&p)
+                        .map_err(lib_err("save_template"))?;
                 let mut m = Map::new();
                 let s = |p: &std::path::Path| Dynamic::from(p.display().to_string());
                 m.insert("image".into(), s(&files.image));

@@ -217,7 +217,8 @@ impl Frame {
             }
         };
         encoded.map_err(|e| err(e.to_string()))?;
-        crate::store::parquet::write_bytes_atomic(path, png.get_ref()).map_err(|e| err(e.to_string()))
+        crate::store::parquet::write_bytes_atomic(path, png.get_ref())
+            .map_err(|e| err(e.to_string()))
     }
 }
 

@@ -46,7 +46,9 @@ struct TemplateMeta {
 }
 
 fn file_name(p: &Path) -> String {
-    p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
+    p.file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default()
 }
 
 /// A template with its anchor: the tip point's position inside the template, in template pixel
@@ -270,7 +272,8 @@ impl Template {
         let stem = path.with_extension("");
         let mask_path = self.mask.as_ref().map(|_| stem.with_extension("mask.png"));
         let json_path = stem.with_extension("json");
-        self.to_frame().save_png(path, super::frame::BitDepth::Sixteen)?;
+        self.to_frame()
+            .save_png(path, super::frame::BitDepth::Sixteen)?;
         if let (Some(m), Some(mp)) = (&self.mask, &mask_path) {
             let px: Vec<f32> = m.iter().map(|&u| if u { 1.0 } else { 0.0 }).collect();
             Frame::new(self.width, self.height, px, 1.0, [0.0, 0.0], 0.0, 0.0)
@@ -303,16 +306,16 @@ impl Template {
     /// (the `.json` beside it): pixels, anchor and mask exactly as saved (pixels to 16 bits).
     pub fn load_saved(path: &Path) -> Result<Template, VisionError> {
         let json_path = path.with_extension("json");
-        let text = std::fs::read_to_string(&json_path).map_err(|e| VisionError::UnreadableFrame {
-            path: json_path.display().to_string(),
-            reason: e.to_string(),
-        })?;
-        let meta: TemplateMeta =
-            serde_json::from_str(&text).map_err(|e| VisionError::Sidecar {
+        let text =
+            std::fs::read_to_string(&json_path).map_err(|e| VisionError::UnreadableFrame {
                 path: json_path.display().to_string(),
-                line: e.line(),
                 reason: e.to_string(),
             })?;
+        let meta: TemplateMeta = serde_json::from_str(&text).map_err(|e| VisionError::Sidecar {
+            path: json_path.display().to_string(),
+            line: e.line(),
+            reason: e.to_string(),
+        })?;
         let dir = json_path.parent().unwrap_or(Path::new("."));
         let t = Template::load(&dir.join(&meta.image), Some(meta.anchor_px))?;
         if (t.width, t.height) != (meta.width_px, meta.height_px) {
@@ -336,7 +339,10 @@ impl Template {
                 if (w, h) != (t.width, t.height) {
                     return Err(VisionError::InvalidSetting {
                         field: "template mask".into(),
-                        reason: format!("{m} is {w} x {h} px, the template {} x {}", t.width, t.height),
+                        reason: format!(
+                            "{m} is {w} x {h} px, the template {} x {}",
+                            t.width, t.height
+                        ),
                     });
                 }
                 t.with_mask(px.iter().map(|&v| v > 0.5).collect())
