@@ -434,8 +434,17 @@ fn fmt_duration(s: Option<f64>) -> String {
     }
 }
 
+/// Lists the runs under `dir`. A folder that does not exist is a usage error (2); a run whose
+/// manifest or a table file cannot be read is listed (`unreadable`, `name(damaged)`), named on
+/// stderr, and makes the exit status 1.
 fn cmd_runs(dir: &Path) -> Result<u8> {
-    let runs = store::list_runs(dir)?;
+    let runs = match store::list_runs(dir) {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("error: cannot list runs: {e}");
+            return Ok(EXIT_USAGE);
+        }
+    };
     if runs.is_empty() {
         println!("no runs under {}", dir.display());
         return Ok(EXIT_OK);
@@ -444,13 +453,20 @@ fn cmd_runs(dir: &Path) -> Result<u8> {
         "{:<44} {:<28} {:<20} {:>9} {:<11} tables",
         "run", "script", "start (UTC)", "duration", "status"
     );
-    for r in runs {
-        let tables = r
-            .tables
-            .iter()
-            .map(|(n, rows)| format!("{n}({rows})"))
-            .collect::<Vec<_>>()
-            .join(" ");
+    let mut problems = Vec::new();
+    for r in &runs {
+        let tables = match &r.problem {
+            Some(p) => p.clone(),
+            None => r
+                .tables
+                .iter()
+                .map(|t| match t.damage {
+                    None => format!("{}({})", t.name, t.rows),
+                    Some(_) => format!("{}(damaged)", t.name),
+                })
+                .collect::<Vec<_>>()
+                .join(" "),
+        };
         let start: String = r.started_at.chars().take(19).collect();
         println!(
             "{:<44} {:<28} {:<20} {:>9} {:<11} {}",
@@ -461,8 +477,27 @@ fn cmd_runs(dir: &Path) -> Result<u8> {
             r.status.as_str(),
             tables
         );
+        if let Some(p) = &r.problem {
+            problems.push(format!("{}: unreadable: {p}", r.dir.display()));
+        }
+        for t in &r.tables {
+            if let Some(d) = &t.damage {
+                problems.push(format!(
+                    "{}: table `{}` is damaged: {d}",
+                    r.dir.display(),
+                    t.name
+                ));
+            }
+        }
     }
-    Ok(EXIT_OK)
+    for p in &problems {
+        eprintln!("error: {p}");
+    }
+    Ok(if problems.is_empty() {
+        EXIT_OK
+    } else {
+        EXIT_SCRIPT
+    })
 }
 
 fn cmd_show(dir: &Path) -> Result<u8> {
@@ -502,24 +537,38 @@ fn cmd_show(dir: &Path) -> Result<u8> {
     if !m.resumes.is_empty() {
         println!("resumed    {} time(s)", m.resumes.len());
     }
-    println!("units      {} completed", m.units_completed);
+    // Until a run completes, its committed units live on disk (and count for --resume).
+    let on_disk = store::committed_units(dir);
+    if status == RunStatus::Completed || on_disk == 0 {
+        println!("units      {} completed", m.units_completed);
+    } else {
+        println!("units      {on_disk} committed on disk (reused by --resume)");
+    }
+    if status == RunStatus::Running {
+        if let Some(h) = store::read_holder(dir) {
+            println!("lock       held by {h}");
+        }
+    }
     if let Some(e) = &m.error {
         println!(
             "error      {}",
             e.message.trim_end().replace('\n', "\n           ")
         );
     }
+    let mut damaged = Vec::new();
     for (name, rec) in &m.tables {
-        let rows: usize = rec
-            .files
-            .iter()
-            .map(|f| store::parquet::count_rows(&dir.join(f)).unwrap_or(0))
-            .sum();
         let layout = match &rec.partition_by {
             Some(by) => format!("{} files, partitioned by {by}", rec.files.len()),
-            None => rec.files[0].clone(),
+            None => rec.files.first().cloned().unwrap_or_default(),
         };
-        println!("\ntable {name} ({}) — {rows} rows — {layout}", rec.kind);
+        let rows = match store::check_table(dir, rec) {
+            (rows, None) => format!("{rows} rows"),
+            (_, Some(d)) => {
+                damaged.push(format!("table `{name}` is damaged: {d}"));
+                format!("DAMAGED ({d})")
+            }
+        };
+        println!("\ntable {name} ({}) — {rows} — {layout}", rec.kind);
         for c in &rec.schema {
             let unit = if c.unit.is_empty() {
                 String::new()
@@ -535,7 +584,14 @@ fn cmd_show(dir: &Path) -> Result<u8> {
             dir.display()
         );
     }
-    Ok(EXIT_OK)
+    for d in &damaged {
+        eprintln!("error: {}: {d}", dir.display());
+    }
+    Ok(if damaged.is_empty() {
+        EXIT_OK
+    } else {
+        EXIT_SCRIPT
+    })
 }
 
 fn cmd_report(dir: &Path, svg: bool) -> Result<u8> {

@@ -645,17 +645,16 @@ impl LtvQp {
         (all, clear)
     }
 
-    /// Writes the last solved QP as Clarabel JSON (`save_to_file`); loadable with
+    /// Writes the last solved QP as Clarabel JSON (`save_to_file`, atomically); loadable with
     /// `DefaultSolver::load_from_file` or Clarabel's Python/Julia readers.
     pub fn save_json(&self, path: &std::path::Path) -> Result<(), MpcError> {
         let s = self
             .solver
             .as_ref()
             .ok_or_else(|| MpcError::Export("no QP has been solved yet".into()))?;
-        let mut f = std::fs::File::create(path)
-            .map_err(|e| MpcError::Export(format!("{}: {e}", path.display())))?;
-        s.save_to_file(&mut f)
-            .map_err(|e| MpcError::Export(format!("{}: {e}", path.display())))
+        // Atomic (temporary, fsync, rename): a killed run leaves no half file.
+        crate::store::parquet::write_file_atomic(path, |f| s.save_to_file(f))
+            .map_err(|e| MpcError::Export(e.to_string()))
     }
 }
 

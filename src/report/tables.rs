@@ -1,6 +1,7 @@
 //! Loading a run for analysis: the manifest, the tables the report uses (each optional), the
 //! fitted velocity maps, and column access helpers that tolerate missing columns and any numeric
-//! type. Missing or unreadable tables become notes, never errors.
+//! type. A missing table becomes a note; a table the run has but whose file is missing or
+//! damaged is an error naming the file (a report never silently leaves data out).
 
 use super::ReportError;
 use crate::store::{self, parquet, Manifest};
@@ -101,21 +102,26 @@ fn table_path(dir: &Path, m: &Manifest, name: &str) -> Option<PathBuf> {
     .then_some(folder)
 }
 
-fn load_table(dir: &Path, m: &Manifest, name: &str, notes: &mut Vec<String>) -> Option<DataFrame> {
-    let path = table_path(dir, m, name)?;
-    match parquet::read_table(&path) {
-        Ok(df) => Some(df),
-        Err(e) => {
-            notes.push(format!(
-                "table `{name}` could not be read ({e}); it is ignored"
-            ));
-            None
+/// Reads table `name` if the run has it. A table the run has but that cannot be read (a missing
+/// or damaged file) is an error naming the file: a report never silently drops data.
+fn load_table(dir: &Path, m: &Manifest, name: &str) -> Result<Option<DataFrame>, ReportError> {
+    let damaged = |reason: String| ReportError::Table {
+        table: name.into(),
+        reason: format!("damaged: {reason}"),
+    };
+    if let Some(rec) = m.tables.get(name) {
+        if let (_, Some(d)) = store::check_table(dir, rec) {
+            return Err(damaged(d));
         }
     }
+    let Some(path) = table_path(dir, m, name) else {
+        return Ok(None);
+    };
+    parquet::read_table(&path)
+        .map(Some)
+        .map_err(|e| damaged(e.to_string()))
 }
 
-/// Adds `experiment` (String) when absent, casts `trial` to Int64 (0 when absent) and sorts by
-/// experiment, trial and the first of `order` present.
 fn normalize(
     df: DataFrame,
     name: &str,
@@ -243,13 +249,13 @@ impl RunData {
             other => ReportError::Store(other),
         })?;
         let mut notes = Vec::new();
-        let sweep = load_table(dir, &manifest, "sweep", &mut notes);
-        let mut steps = load_table(dir, &manifest, "steps", &mut notes);
-        let mut trace = load_table(dir, &manifest, "trace", &mut notes);
-        let mut trials = load_table(dir, &manifest, "trials", &mut notes);
-        let obstacles = load_table(dir, &manifest, "obstacles", &mut notes);
-        let paths = load_table(dir, &manifest, "paths", &mut notes);
-        let map_residuals = load_table(dir, &manifest, "map_residuals", &mut notes);
+        let sweep = load_table(dir, &manifest, "sweep")?;
+        let mut steps = load_table(dir, &manifest, "steps")?;
+        let mut trace = load_table(dir, &manifest, "trace")?;
+        let mut trials = load_table(dir, &manifest, "trials")?;
+        let obstacles = load_table(dir, &manifest, "obstacles")?;
+        let paths = load_table(dir, &manifest, "paths")?;
+        let map_residuals = load_table(dir, &manifest, "map_residuals")?;
         if let Some(df) = steps.take() {
             steps = normalize(df, "steps", &["k", "t_s"], None, &mut notes)?;
         }

@@ -430,7 +430,7 @@ impl ScriptModule for CoreModule {
         let s = Rc::downgrade(session);
         reg!(engine, "tables", ["array"], move || -> Array {
             let sess = s.upgrade().expect("session outlives the engine");
-            let names = sess.borrow().table_names();
+            let names = sess.borrow_mut().table_names();
             names.into_iter().map(Dynamic::from).collect()
         });
         let s = Rc::downgrade(session);

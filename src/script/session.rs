@@ -1,12 +1,20 @@
 //! The state one script run shares with native functions: the open [`Run`], the in-memory tables,
 //! seed and parameters, the active unit of work, progress and the interrupt flag. Native modules
 //! reach it through a [`SessionRef`] and use the methods here to add tables and check for Ctrl-C.
+//!
+//! Invariants of units of work: every unit key gets a slot when it is first asked for
+//! ([`Session::reuse_unit`] or [`Session::begin_unit`]), and the rows of units enter the tables in
+//! slot order, whether a unit ran now or was reused from an earlier attempt — a reused unit's rows
+//! wait until every unit asked for before it is done — so a resumed run's tables equal an
+//! uninterrupted run's row for row. A table's layout (kind, partition column) is declared once and
+//! travels with the rows: in the manifest and in each unit record, so reused rows are saved with
+//! the layout they were produced with.
 
-use crate::store::{Run, StoreError, TableBuf};
+use crate::store::{Run, StoreError, TableBuf, TableLayout, UnitReuse};
 use indicatif::{ProgressBar, ProgressStyle};
 use polars::prelude::DataFrame;
 use std::cell::RefCell;
-use std::collections::{BTreeMap, HashSet};
+use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::PathBuf;
 use std::rc::Rc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -35,6 +43,20 @@ struct ActiveUnit {
     start_len: BTreeMap<String, usize>,
 }
 
+/// Rows of one unit per table, with the table kinds.
+type UnitRows = Vec<(String, String, DataFrame)>;
+
+/// Where a unit of work stands, by its slot (the order in which units were first asked for).
+#[derive(Debug)]
+enum Slot {
+    /// Asked for, not done yet.
+    Pending,
+    /// Done, but its rows wait for an earlier unit that is still pending.
+    Held(UnitRows),
+    /// Done and its rows are in the tables (or it was abandoned).
+    Done,
+}
+
 pub struct Session {
     run: Run,
     tables: BTreeMap<String, TableState>,
@@ -45,6 +67,11 @@ pub struct Session {
     pub interrupt: Arc<AtomicBool>,
     active: Option<ActiveUnit>,
     used_keys: HashSet<String>,
+    /// Unit key → slot; slots in the order units were first asked for.
+    slot_of: HashMap<String, usize>,
+    slots: Vec<Slot>,
+    /// Number of leading slots that are done with their rows in the tables.
+    released: usize,
     progress: Option<ProgressBar>,
     pub units_run: usize,
     pub units_reused: usize,
@@ -68,6 +95,12 @@ impl Session {
             );
             pb
         });
+        for (dir, reason) in run.rejected_units() {
+            tracing::warn!(
+                "a unit of work of the earlier attempt is set aside and runs again ({}): {reason}",
+                dir.display()
+            );
+        }
         Session {
             seed: run.seed(),
             run,
@@ -77,6 +110,9 @@ impl Session {
             interrupt,
             active: None,
             used_keys: HashSet::new(),
+            slot_of: HashMap::new(),
+            slots: Vec::new(),
+            released: 0,
             progress,
             units_run: 0,
             units_reused: 0,
@@ -114,12 +150,19 @@ impl Session {
     fn state(&mut self, name: &str, kind: &str) -> Result<&mut TableState, StoreError> {
         if !self.tables.contains_key(name) {
             let buf = TableBuf::new(name)?;
+            // A table written in an earlier attempt of this run keeps the layout it had.
+            let partition_by = self
+                .run
+                .manifest()
+                .tables
+                .get(name)
+                .and_then(|r| r.partition_by.clone());
             self.tables.insert(
                 name.to_string(),
                 TableState {
                     buf,
                     kind: kind.to_string(),
-                    partition_by: None,
+                    partition_by,
                     order: None,
                     dirty: false,
                 },
@@ -130,6 +173,7 @@ impl Session {
 
     /// The in-memory table `name`, created (with `kind`) if needed.
     pub fn table(&mut self, name: &str, kind: &str) -> Result<&mut TableBuf, StoreError> {
+        self.settle()?;
         let st = self.state(name, kind)?;
         st.dirty = true;
         Ok(&mut st.buf)
@@ -156,10 +200,17 @@ impl Session {
 
     /// Read-only access to an in-memory table.
     pub fn table_ref(&mut self, name: &str) -> Option<&mut TableBuf> {
+        if let Err(e) = self.settle() {
+            // Only a schema clash of stored rows can fail here; the save reports it again.
+            tracing::warn!("rows of reused units could not be added: {e}");
+        }
         self.tables.get_mut(name).map(|s| &mut s.buf)
     }
 
-    pub fn table_names(&self) -> Vec<String> {
+    pub fn table_names(&mut self) -> Vec<String> {
+        if let Err(e) = self.settle() {
+            tracing::warn!("rows of reused units could not be added: {e}");
+        }
         self.tables.keys().cloned().collect()
     }
 
@@ -171,6 +222,7 @@ impl Session {
         kind: &str,
         df: DataFrame,
     ) -> Result<(), StoreError> {
+        self.settle()?;
         let st = self.state(name, kind)?;
         st.buf.append_frame(df)?;
         st.dirty = true;
@@ -185,6 +237,7 @@ impl Session {
 
     /// Writes table `name` to the run folder now (atomic), returning its row count.
     pub fn save_table(&mut self, name: &str) -> Result<usize, StoreError> {
+        self.settle()?;
         let st = self
             .tables
             .get_mut(name)
@@ -201,6 +254,7 @@ impl Session {
 
     /// Writes every table changed since it was last written.
     pub fn save_dirty(&mut self) -> Result<Vec<String>, StoreError> {
+        self.settle()?;
         let names: Vec<String> = self
             .tables
             .iter()
@@ -232,13 +286,18 @@ impl Session {
         self.active.is_some()
     }
 
-    fn claim_key(&mut self, key: &str) -> Result<(), StoreError> {
-        if self.active.is_some() {
-            return Err(StoreError::Unit {
+    fn not_nested(&self, key: &str) -> Result<(), StoreError> {
+        match self.active {
+            Some(_) => Err(StoreError::Unit {
                 key: key.into(),
                 reason: "units of work cannot be nested".into(),
-            });
+            }),
+            None => Ok(()),
         }
+    }
+
+    fn claim_key(&mut self, key: &str) -> Result<(), StoreError> {
+        self.not_nested(key)?;
         if !self.used_keys.insert(key.to_string()) {
             return Err(StoreError::Unit {
                 key: key.into(),
@@ -248,18 +307,91 @@ impl Session {
         Ok(())
     }
 
-    /// If `key` completed in an earlier attempt, re-appends its rows and returns its result.
-    pub fn reuse_unit(&mut self, key: &str) -> Result<Option<serde_json::Value>, StoreError> {
-        let Some(rec) = self.run.completed_unit(key) else {
-            return Ok(None);
-        };
-        let result = rec.result.clone();
-        let kinds = rec.kinds.clone();
-        self.claim_key(key)?;
-        for (name, df) in self.run.unit_tables(key)? {
-            let kind = kinds.get(&name).map(String::as_str).unwrap_or(USER_KIND);
-            self.append_frame(&name, kind, df)?;
+    /// The slot of unit `key`, given when the unit is first asked for.
+    fn slot(&mut self, key: &str) -> usize {
+        if let Some(&s) = self.slot_of.get(key) {
+            return s;
         }
+        self.slots.push(Slot::Pending);
+        self.slot_of.insert(key.to_string(), self.slots.len() - 1);
+        self.slots.len() - 1
+    }
+
+    fn append_unit_rows(&mut self, rows: UnitRows) -> Result<(), StoreError> {
+        for (name, kind, df) in rows {
+            let st = self.state(&name, &kind)?;
+            st.buf.append_frame(df)?;
+            st.dirty = true;
+        }
+        Ok(())
+    }
+
+    /// Adds the rows of held units whose earlier units are all done, in slot order.
+    fn release(&mut self) -> Result<(), StoreError> {
+        while self.released < self.slots.len() {
+            match std::mem::replace(&mut self.slots[self.released], Slot::Done) {
+                Slot::Pending => {
+                    self.slots[self.released] = Slot::Pending;
+                    break;
+                }
+                Slot::Done => {}
+                Slot::Held(rows) => self.append_unit_rows(rows)?,
+            }
+            self.released += 1;
+        }
+        Ok(())
+    }
+
+    /// Before tables are read, saved or extended outside a unit: adds every held unit's rows
+    /// (in slot order), even past units still pending — those add theirs when they complete.
+    fn settle(&mut self) -> Result<(), StoreError> {
+        if self.active.is_some() {
+            return Ok(());
+        }
+        for i in self.released..self.slots.len() {
+            if matches!(self.slots[i], Slot::Held(_)) {
+                let Slot::Held(rows) = std::mem::replace(&mut self.slots[i], Slot::Done) else {
+                    unreachable!("matched above")
+                };
+                self.append_unit_rows(rows)?;
+            }
+        }
+        self.release()
+    }
+
+    /// If `key` completed in an earlier attempt and its stored rows and result verify, adds its
+    /// rows (in unit order, with the layouts they were stored with) and returns its result. A
+    /// unit that fails verification is logged as a warning and returns `None`: it runs again.
+    pub fn reuse_unit(&mut self, key: &str) -> Result<Option<serde_json::Value>, StoreError> {
+        self.not_nested(key)?;
+        let slot = self.slot(key);
+        let (result, tables, layouts) = match self.run.reuse_unit(key) {
+            UnitReuse::NotDone => return Ok(None),
+            UnitReuse::Rejected { reason } => {
+                tracing::warn!("unit of work `{key}` runs again: {reason}");
+                return Ok(None);
+            }
+            UnitReuse::Valid {
+                result,
+                tables,
+                layouts,
+            } => (result, tables, layouts),
+        };
+        self.claim_key(key)?;
+        let mut rows = Vec::with_capacity(tables.len());
+        for (name, df) in tables {
+            let layout = layouts.get(&name).cloned().unwrap_or_else(|| TableLayout {
+                kind: USER_KIND.into(),
+                partition_by: None,
+            });
+            let st = self.state(&name, &layout.kind)?;
+            if layout.partition_by.is_some() {
+                st.partition_by = layout.partition_by;
+            }
+            rows.push((name, layout.kind, df));
+        }
+        self.slots[slot] = Slot::Held(rows);
+        self.release()?;
         self.units_reused += 1;
         self.tick(key);
         Ok(Some(result))
@@ -268,6 +400,7 @@ impl Session {
     /// Starts unit `key` (after [`Session::reuse_unit`] returned `None`).
     pub fn begin_unit(&mut self, key: &str) -> Result<(), StoreError> {
         self.claim_key(key)?;
+        self.slot(key);
         let start_len = self
             .tables
             .iter()
@@ -280,19 +413,52 @@ impl Session {
         Ok(())
     }
 
-    /// Commits the active unit: the rows it appended and its result are stored durably.
+    /// Commits the active unit: the rows it appended (with their tables' layouts) and its
+    /// result are stored durably. Its rows stay in the tables when every unit asked for before
+    /// it is done, else they wait for those.
     pub fn commit_unit(&mut self, result: serde_json::Value) -> Result<(), StoreError> {
         let unit = self.active.take().expect("commit without begin");
         let mut parts = Vec::new();
-        let mut kinds = BTreeMap::new();
+        let mut layouts = BTreeMap::new();
         for (name, st) in self.tables.iter_mut() {
             let start = unit.start_len.get(name).copied().unwrap_or(0);
             if st.buf.len() > start {
                 parts.push((name.clone(), st.buf.rows_from(start)?));
-                kinds.insert(name.clone(), st.kind.clone());
+                layouts.insert(
+                    name.clone(),
+                    TableLayout {
+                        kind: st.kind.clone(),
+                        partition_by: st.partition_by.clone(),
+                    },
+                );
             }
         }
-        self.run.commit_unit(&unit.key, parts, kinds, result)?;
+        if let Err(e) = self
+            .run
+            .commit_unit(&unit.key, parts.clone(), layouts.clone(), result)
+        {
+            // Not stored: the unit is abandoned as if it had failed.
+            self.active = Some(unit);
+            self.rollback_unit()?;
+            return Err(e);
+        }
+        let slot = self.slot_of[&unit.key];
+        if self.released < slot {
+            let mut held = Vec::with_capacity(parts.len());
+            for (name, df) in parts {
+                let start = unit.start_len.get(&name).copied().unwrap_or(0);
+                self.tables
+                    .get_mut(&name)
+                    .expect("the unit appended to it")
+                    .buf
+                    .truncate(start)?;
+                held.push((name.clone(), layouts[&name].kind.clone(), df));
+            }
+            self.slots[slot] = Slot::Held(held);
+        } else {
+            self.slots[slot] = Slot::Done;
+        }
+        self.release()?;
         self.units_run += 1;
         self.tick(&unit.key);
         Ok(())
@@ -306,6 +472,10 @@ impl Session {
                 let start = unit.start_len.get(name).copied().unwrap_or(0);
                 st.buf.truncate(start)?;
             }
+            if let Some(&slot) = self.slot_of.get(&unit.key) {
+                self.slots[slot] = Slot::Done;
+            }
+            self.release()?;
         }
         Ok(())
     }
@@ -316,5 +486,117 @@ impl Session {
             pb.set_message(key.to_string());
         }
         tracing::debug!(unit = key, "unit of work done");
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::store::{RunSpec, RunStatus};
+    use polars::prelude::*;
+
+    fn session(run: Run) -> Session {
+        Session::new(
+            run,
+            rhai::Map::new(),
+            PathBuf::from("."),
+            Arc::new(AtomicBool::new(false)),
+            false,
+        )
+    }
+
+    fn values(s: &mut Session, table: &str) -> Vec<i64> {
+        s.table_ref(table)
+            .unwrap()
+            .frame()
+            .unwrap()
+            .column("i")
+            .unwrap()
+            .i64()
+            .unwrap()
+            .into_no_null_iter()
+            .collect()
+    }
+
+    /// The batch pattern of `trials()`/`sweep()`: ask for every unit, then run the missing ones.
+    fn batch(s: &mut Session, keys: &[i64]) {
+        let pending: Vec<i64> = keys
+            .iter()
+            .copied()
+            .filter(|&i| s.reuse_unit(&format!("u/{i}")).unwrap().is_none())
+            .collect();
+        for i in pending {
+            s.begin_unit(&format!("u/{i}")).unwrap();
+            let df = df!("g" => ["a"], "i" => [i]).unwrap();
+            s.append_frame("rows", "rows", df).unwrap();
+            s.set_partition("rows", "rows", "g").unwrap();
+            s.commit_unit(serde_json::json!(i)).unwrap();
+        }
+    }
+
+    #[test]
+    fn rows_come_out_in_unit_order_whatever_was_reused() {
+        let root = tempfile::tempdir().unwrap();
+        let run = Run::create(root.path(), RunSpec::for_test()).unwrap();
+        let dir = run.dir().to_path_buf();
+        let mut s = session(run);
+        batch(&mut s, &[0, 1, 2, 3, 4]);
+        assert_eq!(values(&mut s, "rows"), vec![0, 1, 2, 3, 4]);
+        drop(s); // crash: nothing saved, the lock goes with the process
+                 // Units 1 and 3 are lost.
+        for k in ["u/1", "u/3"] {
+            let udir = fs_unit_dir(&dir, k);
+            std::fs::remove_dir_all(udir).unwrap();
+        }
+        let mut s = session(Run::resume(&dir, "").unwrap());
+        batch(&mut s, &[0, 1, 2, 3, 4]);
+        assert_eq!((s.units_reused, s.units_run), (3, 2));
+        assert_eq!(values(&mut s, "rows"), vec![0, 1, 2, 3, 4]);
+        // Every unit reused: the table keeps its partitioned layout.
+        drop(s);
+        let mut s = session(Run::resume(&dir, "").unwrap());
+        batch(&mut s, &[0, 1, 2, 3, 4]);
+        assert_eq!(s.units_reused, 5);
+        s.save_dirty().unwrap();
+        let run = s.into_run();
+        assert_eq!(
+            run.manifest().tables["rows"].partition_by.as_deref(),
+            Some("g")
+        );
+        assert!(dir.join("rows/g=a/part-0.parquet").is_file());
+        assert!(!dir.join("rows.parquet").exists());
+        run.finish(RunStatus::Completed, None).unwrap();
+    }
+
+    #[test]
+    fn a_failed_unit_does_not_hold_back_later_rows() {
+        let root = tempfile::tempdir().unwrap();
+        let run = Run::create(root.path(), RunSpec::for_test()).unwrap();
+        let mut s = session(run);
+        for i in 0..3i64 {
+            let key = format!("u/{i}");
+            assert!(s.reuse_unit(&key).unwrap().is_none());
+            s.begin_unit(&key).unwrap();
+            s.append_frame("rows", "rows", df!("i" => [i]).unwrap())
+                .unwrap();
+            if i == 1 {
+                s.rollback_unit().unwrap();
+            } else {
+                s.commit_unit(serde_json::Value::Null).unwrap();
+            }
+        }
+        assert_eq!(values(&mut s, "rows"), vec![0, 2]);
+    }
+
+    fn fs_unit_dir(run: &std::path::Path, key: &str) -> PathBuf {
+        std::fs::read_dir(run.join("units"))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .find(|d| {
+                std::fs::read_to_string(d.join("unit.json"))
+                    .unwrap()
+                    .contains(&format!("\"key\": \"{key}\""))
+            })
+            .unwrap()
     }
 }

@@ -4,8 +4,9 @@
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 
-/// Lifecycle of a run. `crashed` is never written: it is inferred by readers for a `running`
-/// run whose process is gone.
+/// Lifecycle of a run. `crashed` and `unreadable` are never written: readers infer `crashed` for
+/// a `running` run whose lock nobody holds, and show `unreadable` for a folder without a readable
+/// manifest.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum RunStatus {
@@ -14,6 +15,7 @@ pub enum RunStatus {
     Failed,
     Interrupted,
     Crashed,
+    Unreadable,
 }
 
 impl RunStatus {
@@ -24,6 +26,7 @@ impl RunStatus {
             RunStatus::Failed => "failed",
             RunStatus::Interrupted => "interrupted",
             RunStatus::Crashed => "crashed",
+            RunStatus::Unreadable => "unreadable",
         }
     }
 }
@@ -56,6 +59,16 @@ pub struct TableColumn {
     pub unit: String,
 }
 
+/// How a table is stored — a property of the table, declared once and applied to every write,
+/// whatever part of the run produced its rows: its kind and, for a hive-partitioned table, the
+/// partition column (`<name>/<column>=<value>/part-0.parquet`; else `<name>.parquet`).
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct TableLayout {
+    pub kind: String,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub partition_by: Option<String>,
+}
+
 /// One table of the run: its file(s) relative to the run folder, rows, schema, units.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TableRecord {
@@ -66,6 +79,16 @@ pub struct TableRecord {
     pub partition_by: Option<String>,
     pub schema: Vec<TableColumn>,
     pub units: BTreeMap<String, String>,
+}
+
+impl TableRecord {
+    /// The layout the table was written with.
+    pub fn layout(&self) -> TableLayout {
+        TableLayout {
+            kind: self.kind.clone(),
+            partition_by: self.partition_by.clone(),
+        }
+    }
 }
 
 /// One resumption of the run.

@@ -1,23 +1,28 @@
 //! The run store: one folder per run with a `manifest.json` (provenance, status, tables), crash-safe
 //! Parquet tables with units and key-value metadata, units of work for resume, and listing of
-//! past runs.
+//! past runs. A run is owned through an OS advisory lock on `<run>/.lock`, held for the run's
+//! lifetime (`lock.rs`); readers (`listing.rs`) never write.
 //!
 //! Architecture invariant: `store` knows nothing of Rhai, of the simulator or of the controller.
 //! It stores named polars frames and small JSON records; everything above decides what they mean.
 
+mod listing;
+mod lock;
 mod manifest;
 pub mod parquet;
 mod run;
 mod table;
+mod unit;
 
+pub use listing::{check_table, list_runs, open_manifest, summarize, RunSummary, TableSummary};
+pub use lock::{read_holder, LockHolder};
 pub use manifest::{
-    ErrorRecord, Manifest, ResumeRecord, RunStatus, ScriptRecord, TableColumn, TableRecord,
+    ErrorRecord, Manifest, ResumeRecord, RunStatus, ScriptRecord, TableColumn, TableLayout,
+    TableRecord,
 };
-pub use run::{
-    list_runs, open_manifest, process_alive, sha256_hex, summarize, Run, RunSpec, RunSummary,
-    UnitRecord, DEFAULT_RUNS_DIR,
-};
+pub use run::{sha256_hex, Run, RunSpec, DEFAULT_RUNS_DIR};
 pub use table::{unit_of, units_of, validate_name, TableBuf, Value};
+pub use unit::{committed_units, UnitChecksums, UnitRecord, UnitReuse};
 
 use std::path::Path;
 
@@ -52,10 +57,12 @@ pub enum StoreError {
     },
     #[error("invalid {kind} name `{name}`: use letters, digits, `_` or `-` (at most 128)")]
     InvalidName { kind: &'static str, name: String },
+    #[error("table name `{0}` is reserved: the run folder keeps its own `{0}/` folder")]
+    ReservedName(String),
     #[error("{path} is not a nanompc run folder (no readable manifest.json): {reason}")]
     NotARun { path: String, reason: String },
-    #[error("run {path} is still running (process {pid} holds its lock)")]
-    Live { path: String, pid: u32 },
+    #[error("run {path} is still running: {holder} holds its lock")]
+    Live { path: String, holder: String },
     #[error("run {path} already completed; nothing to resume")]
     AlreadyCompleted { path: String },
     #[error("no table `{0}` in this run")]

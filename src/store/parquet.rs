@@ -4,9 +4,10 @@
 
 use super::StoreError;
 use polars::prelude::*;
+use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
 use std::fs::{self, File};
-use std::io::BufWriter;
+use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 /// Key-value metadata keys written into every table file.
@@ -25,13 +26,23 @@ pub const SCHEMA_VERSION: &str = "1";
 /// Writes `df` to `path` atomically: the data goes to a hidden temporary file in the same
 /// folder, is fsynced, then renamed over `path`; the folder is fsynced so the rename is durable.
 /// A crash leaves either the old file, the new file, or a stray `.tmp` — never a half file under
-/// the final name. Returns the number of bytes written.
+/// the final name; an error removes the temporary. Returns the number of bytes written.
 pub fn write_atomic(
     df: &mut DataFrame,
     path: &Path,
     metadata: &BTreeMap<String, String>,
 ) -> Result<u64, StoreError> {
-    let dir = path.parent().unwrap_or(Path::new("."));
+    write_atomic_hashed(df, path, metadata).map(|(bytes, _)| bytes)
+}
+
+/// Like [`write_atomic`], also returning the lower-case hex SHA-256 of the bytes written (the
+/// checksum of a unit's rows).
+pub fn write_atomic_hashed(
+    df: &mut DataFrame,
+    path: &Path,
+    metadata: &BTreeMap<String, String>,
+) -> Result<(u64, String), StoreError> {
+    let dir = parent_dir(path);
     fs::create_dir_all(dir).map_err(|e| StoreError::io(dir, e))?;
     let tmp = temp_name(path);
     let result = (|| {
@@ -42,20 +53,25 @@ pub fn write_atomic(
                 .map(|(k, v)| (k.clone(), v.clone()))
                 .collect(),
         );
-        let mut writer = BufWriter::new(file);
+        let mut writer = HashingWriter {
+            inner: BufWriter::new(file),
+            hash: Sha256::new(),
+            bytes: 0,
+        };
         ParquetWriter::new(&mut writer)
             .with_compression(ParquetCompression::Zstd(None))
             .with_statistics(StatisticsOptions::full())
             .with_key_value_metadata(Some(kv))
-            .finish(df)?;
-        let file = writer
+            .finish(df)
+            .map_err(parquet_err(path))?;
+        let HashingWriter { inner, hash, bytes } = writer;
+        let file = inner
             .into_inner()
             .map_err(|e| StoreError::io(&tmp, e.into_error()))?;
         file.sync_all().map_err(|e| StoreError::io(&tmp, e))?;
-        let bytes = file.metadata().map_err(|e| StoreError::io(&tmp, e))?.len();
         fs::rename(&tmp, path).map_err(|e| StoreError::io(path, e))?;
         sync_dir(dir)?;
-        Ok(bytes)
+        Ok((bytes, hex(&hash.finalize())))
     })();
     if result.is_err() {
         let _ = fs::remove_file(&tmp);
@@ -63,16 +79,50 @@ pub fn write_atomic(
     result
 }
 
-/// Writes bytes (JSON, text) atomically, like [`write_atomic`].
+/// Passes bytes through to `inner` and hashes what was accepted.
+struct HashingWriter<W> {
+    inner: W,
+    hash: Sha256,
+    bytes: u64,
+}
+
+impl<W: Write> Write for HashingWriter<W> {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let n = self.inner.write(buf)?;
+        self.hash.update(&buf[..n]);
+        self.bytes += n as u64;
+        Ok(n)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.inner.flush()
+    }
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Writes bytes (JSON, text) atomically, like [`write_atomic`]: temporary name, fsync, rename,
+/// fsync of the folder; an error removes the temporary.
 pub fn write_bytes_atomic(path: &Path, bytes: &[u8]) -> Result<(), StoreError> {
-    let dir = path.parent().unwrap_or(Path::new("."));
+    write_file_atomic(path, |file| file.write_all(bytes))
+}
+
+/// Writes a file atomically through `write`, which fills the open temporary (a hidden name in
+/// the same folder that [`is_temporary`] recognizes): then fsync, rename over `path`, fsync of
+/// the folder. On any error the temporary is removed and an older file at `path` stays.
+pub fn write_file_atomic(
+    path: &Path,
+    write: impl FnOnce(&mut File) -> std::io::Result<()>,
+) -> Result<(), StoreError> {
+    let dir = parent_dir(path);
     fs::create_dir_all(dir).map_err(|e| StoreError::io(dir, e))?;
     let tmp = temp_name(path);
     let result = (|| {
-        fs::write(&tmp, bytes).map_err(|e| StoreError::io(&tmp, e))?;
-        File::open(&tmp)
-            .and_then(|f| f.sync_all())
-            .map_err(|e| StoreError::io(&tmp, e))?;
+        let mut file = File::create(&tmp).map_err(|e| StoreError::io(&tmp, e))?;
+        write(&mut file)
+            .and_then(|()| file.sync_all())
+            .map_err(|e| StoreError::io(path, e))?;
         fs::rename(&tmp, path).map_err(|e| StoreError::io(path, e))?;
         sync_dir(dir)
     })();
@@ -80,6 +130,13 @@ pub fn write_bytes_atomic(path: &Path, bytes: &[u8]) -> Result<(), StoreError> {
         let _ = fs::remove_file(&tmp);
     }
     result
+}
+
+/// The folder holding `path` (`.` for a bare file name).
+fn parent_dir(path: &Path) -> &Path {
+    path.parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."))
 }
 
 fn temp_name(path: &Path) -> PathBuf {
@@ -208,5 +265,28 @@ mod tests {
             .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
             .collect();
         assert_eq!(names, vec!["t.parquet"], "no temporary left behind");
+    }
+
+    #[test]
+    fn a_failed_write_keeps_the_old_file_and_removes_the_temporary() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("maps.json");
+        write_bytes_atomic(&path, b"old").unwrap();
+        let e = write_file_atomic(&path, |f| {
+            f.write_all(b"half")?;
+            Err(std::io::Error::from_raw_os_error(28)) // ENOSPC midway
+        })
+        .unwrap_err();
+        assert!(
+            e.to_string().starts_with(&path.display().to_string()),
+            "{e}"
+        );
+        assert_eq!(fs::read(&path).unwrap(), b"old");
+        let names: Vec<_> = fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        assert_eq!(names, vec!["maps.json"], "no temporary left behind");
+        assert_eq!(parent_dir(Path::new("maps.json")), Path::new("."));
     }
 }

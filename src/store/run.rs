@@ -1,13 +1,20 @@
-//! One run folder: creation with a unique id, the live lock, table writing, units of work (for
+//! One run folder: creation with a unique id, the run lock (an OS advisory lock held for the
+//! run's lifetime, see `lock.rs`), table writing with one layout per table, units of work (for
 //! resume) and the final status. Every file is written atomically, and the manifest is rewritten
 //! after each change, so a killed process leaves a folder that readers understand.
+//!
+//! Invariants: a run is owned by one process at a time (the lock is taken before the manifest is
+//! read for resume, so a completed run is never resumed or overwritten); a table has one layout
+//! (single file or hive partitions), recorded in the manifest and in the units that wrote it, and
+//! the other layout's files are removed only after the new one is written and recorded.
 
+use super::lock::RunLock;
 use super::manifest::*;
 use super::parquet::{self, keys, SCHEMA_VERSION};
 use super::table::{units_of, validate_name};
+use super::unit::{self, Found, UnitRecord, UnitReuse, UNITS};
 use super::StoreError;
 use polars::prelude::*;
-use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::collections::{BTreeMap, HashMap};
 use std::fs;
@@ -15,43 +22,18 @@ use std::path::{Path, PathBuf};
 
 /// Where `nanompc run` puts runs unless `--out` says otherwise.
 pub const DEFAULT_RUNS_DIR: &str = "data/runs";
-const MANIFEST: &str = "manifest.json";
-const LOCK: &str = ".lock";
-const UNITS: &str = "units";
-const UNIT_RECORD: &str = "unit.json";
+pub(crate) const MANIFEST: &str = "manifest.json";
 
-/// A completed unit of work: its key, order, the rows it appended per table, its result value.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct UnitRecord {
-    pub key: String,
-    pub index: usize,
-    /// Table name → file (relative to the unit folder) holding the rows the unit appended.
-    pub tables: BTreeMap<String, String>,
-    /// Table name → table kind, so a reused unit recreates tables of the right kind.
-    #[serde(default)]
-    pub kinds: BTreeMap<String, String>,
-    pub result: serde_json::Value,
-}
-
-/// What `nanompc runs` lists for each run.
-#[derive(Debug, Clone)]
-pub struct RunSummary {
-    pub dir: PathBuf,
-    pub run_id: String,
-    pub script: String,
-    pub started_at: String,
-    pub duration_s: Option<f64>,
-    pub status: RunStatus,
-    pub tables: Vec<(String, usize)>,
-}
-
-/// An open run folder owned by this process.
+/// An open run folder owned by this process (it holds the run's lock).
 #[derive(Debug)]
 pub struct Run {
     dir: PathBuf,
     manifest: Manifest,
     units: HashMap<String, (PathBuf, UnitRecord)>,
+    /// Unit folders of an earlier attempt that could not be read: (folder, reason).
+    rejected: Vec<(PathBuf, String)>,
     next_unit_index: usize,
+    lock: Option<RunLock>,
 }
 
 /// Provenance of a new run, supplied by the caller.
@@ -73,7 +55,7 @@ fn now() -> String {
     jiff::Timestamp::now().to_string()
 }
 
-fn host_name() -> String {
+pub(crate) fn host_name() -> String {
     fs::read_to_string("/proc/sys/kernel/hostname")
         .or_else(|_| fs::read_to_string("/etc/hostname"))
         .map(|s| s.trim().to_string())
@@ -103,16 +85,7 @@ fn git_revision(dir: &Path) -> Option<String> {
     Some(if dirty { format!("{rev}-dirty") } else { rev })
 }
 
-/// Whether a process with this pid exists (Linux `/proc`; elsewhere assumed alive).
-pub fn process_alive(pid: u32) -> bool {
-    if cfg!(target_os = "linux") {
-        Path::new(&format!("/proc/{pid}")).exists()
-    } else {
-        true
-    }
-}
-
-fn read_manifest(dir: &Path) -> Result<Manifest, StoreError> {
+pub(crate) fn read_manifest(dir: &Path) -> Result<Manifest, StoreError> {
     let path = dir.join(MANIFEST);
     let text = fs::read_to_string(&path).map_err(|e| StoreError::NotARun {
         path: dir.display().to_string(),
@@ -122,30 +95,6 @@ fn read_manifest(dir: &Path) -> Result<Manifest, StoreError> {
         path: dir.display().to_string(),
         reason: e.to_string(),
     })
-}
-
-fn lock_pid(dir: &Path) -> Option<u32> {
-    fs::read_to_string(dir.join(LOCK))
-        .ok()
-        .and_then(|s| s.trim().parse().ok())
-}
-
-/// The status a reader should show: a `running` run without a live lock holder has crashed.
-fn effective_status(dir: &Path, m: &Manifest) -> RunStatus {
-    if m.status == RunStatus::Running && !lock_pid(dir).is_some_and(process_alive) {
-        RunStatus::Crashed
-    } else {
-        m.status
-    }
-}
-
-fn slug(key: &str) -> String {
-    let s: String = key
-        .chars()
-        .map(|c| if c.is_ascii_alphanumeric() { c } else { '_' })
-        .take(60)
-        .collect();
-    format!("{s}-{}", &sha256_hex(key.as_bytes())[..10])
 }
 
 impl Run {
@@ -177,7 +126,10 @@ impl Run {
         let short = &sha256_hex(nonce.as_bytes())[..6];
         let run_id = format!("{}-{stem}-{short}", started.strftime("%Y%m%dT%H%M%SZ"));
         let dir = root.join(&run_id);
-        fs::create_dir_all(&dir).map_err(|e| StoreError::io(&dir, e))?;
+        fs::create_dir_all(root).map_err(|e| StoreError::io(root, e))?;
+        // Exclusive: a folder that exists already belongs to another run.
+        fs::create_dir(&dir).map_err(|e| StoreError::io(&dir, e))?;
+        let lock = RunLock::acquire(&dir)?;
         let script_dir = spec
             .script_path
             .parent()
@@ -206,56 +158,59 @@ impl Run {
             units_completed: 0,
             tables: BTreeMap::new(),
         };
-        let mut run = Run {
+        let run = Run {
             dir,
             manifest,
             units: HashMap::new(),
+            rejected: Vec::new(),
             next_unit_index: 0,
+            lock: Some(lock),
         };
-        run.take_lock()?;
         run.save_manifest()?;
         Ok(run)
     }
 
-    /// Re-opens an unfinished run for `--resume`: refuses a live or completed run, loads the
-    /// completed units of work, and removes unfinished unit folders and stray temporaries.
+    /// Re-opens an unfinished run for `--resume`: takes its lock (refusing a live run), then
+    /// refuses a completed run, loads the committed units of work (a unit folder whose record
+    /// cannot be read is set aside, see [`Run::rejected_units`]), and removes unfinished unit
+    /// folders, stray temporaries and files of a table's stale layout.
     pub fn resume(dir: &Path, script_text: &str) -> Result<Run, StoreError> {
+        // A folder without a manifest is not a run: check before creating a lock file in it.
+        read_manifest(dir)?;
+        let lock = RunLock::acquire(dir)?;
+        // Read again under the lock: the state another process left when it let go.
         let mut manifest = read_manifest(dir)?;
-        if let Some(pid) = lock_pid(dir) {
-            if process_alive(pid) && manifest.status == RunStatus::Running {
-                return Err(StoreError::Live {
-                    path: dir.display().to_string(),
-                    pid,
-                });
-            }
-        }
         if manifest.status == RunStatus::Completed {
             return Err(StoreError::AlreadyCompleted {
                 path: dir.display().to_string(),
             });
         }
         let mut units = HashMap::new();
+        let mut rejected = Vec::new();
         let units_dir = dir.join(UNITS);
         if units_dir.is_dir() {
             for entry in fs::read_dir(&units_dir).map_err(|e| StoreError::io(&units_dir, e))? {
                 let entry = entry.map_err(|e| StoreError::io(&units_dir, e))?;
                 let udir = entry.path();
-                let rec_path = udir.join(UNIT_RECORD);
-                match fs::read_to_string(&rec_path)
-                    .ok()
-                    .and_then(|t| serde_json::from_str::<UnitRecord>(&t).ok())
-                {
-                    Some(rec) => {
+                match unit::read_record(&udir) {
+                    Found::Committed(rec) => {
                         units.insert(rec.key.clone(), (udir, rec));
                     }
-                    None => {
-                        // Not committed: the unit will run again.
+                    Found::Uncommitted => {
+                        // Still running when the process died: the unit runs again.
                         let _ = fs::remove_dir_all(&udir);
+                    }
+                    Found::Unreadable(reason) => {
+                        let _ = fs::remove_dir_all(&udir);
+                        rejected.push((udir, reason));
                     }
                 }
             }
         }
         remove_temporaries(dir);
+        for (name, rec) in &manifest.tables {
+            remove_stale_layout(dir, name, rec);
+        }
         let next_unit_index = units.values().map(|(_, r)| r.index + 1).max().unwrap_or(0);
         manifest.status = RunStatus::Running;
         manifest.error = None;
@@ -265,22 +220,22 @@ impl Run {
             script_sha256: sha256_hex(script_text.as_bytes()),
             reused_units: units.len(),
         });
-        let mut run = Run {
+        let run = Run {
             dir: dir.to_path_buf(),
             manifest,
             units,
+            rejected,
             next_unit_index,
+            lock: Some(lock),
         };
-        run.take_lock()?;
         run.save_manifest()?;
         Ok(run)
     }
 
-    fn take_lock(&mut self) -> Result<(), StoreError> {
-        parquet::write_bytes_atomic(
-            &self.dir.join(LOCK),
-            std::process::id().to_string().as_bytes(),
-        )
+    /// Unit folders of an earlier attempt that were set aside when the run was resumed
+    /// (unreadable record): (folder, reason). Their units run again.
+    pub fn rejected_units(&self) -> &[(PathBuf, String)] {
+        &self.rejected
     }
 
     fn save_manifest(&self) -> Result<(), StoreError> {
@@ -362,6 +317,7 @@ impl Run {
         let rec = Self::record(df, vec![file], kind, None);
         self.manifest.tables.insert(name.to_string(), rec);
         self.save_manifest()?;
+        remove_stale_layout(&self.dir, name, &self.manifest.tables[name]);
         Ok(&self.manifest.tables[name])
     }
 
@@ -384,14 +340,6 @@ impl Run {
                 got: format!("{by}: {}", key_col.dtype()),
             });
         }
-        let root = self.dir.join(name);
-        // Old parts of an earlier write of this table are replaced below; remove stale ones.
-        let keep: Vec<String> = key_col
-            .as_materialized_series()
-            .unique_stable()?
-            .iter()
-            .map(|v| format!("{by}={}", any_to_path(&v)))
-            .collect();
         let mut files = Vec::new();
         let md = self.file_metadata(name, kind, df);
         for part in df.partition_by_stable([by], true)? {
@@ -401,18 +349,11 @@ impl Run {
             parquet::write_atomic(&mut data, &self.dir.join(&rel), &md)?;
             files.push(rel);
         }
-        if root.is_dir() {
-            for entry in fs::read_dir(&root).map_err(|e| StoreError::io(&root, e))? {
-                let entry = entry.map_err(|e| StoreError::io(&root, e))?;
-                let n = entry.file_name().to_string_lossy().into_owned();
-                if !keep.contains(&n) {
-                    let _ = fs::remove_dir_all(entry.path());
-                }
-            }
-        }
         let rec = Self::record(df, files, kind, Some(by));
         self.manifest.tables.insert(name.to_string(), rec);
         self.save_manifest()?;
+        // Parts of an earlier write that this one did not replace, and a single-file copy.
+        remove_stale_layout(&self.dir, name, &self.manifest.tables[name]);
         Ok(&self.manifest.tables[name])
     }
 
@@ -439,25 +380,35 @@ impl Run {
         self.units.get(key).map(|(_, r)| r)
     }
 
-    /// The rows a completed unit appended, per table, in the unit's order.
-    pub fn unit_tables(&self, key: &str) -> Result<Vec<(String, DataFrame)>, StoreError> {
-        let (udir, rec) = self.units.get(key).ok_or_else(|| StoreError::Unit {
-            key: key.into(),
-            reason: "not completed".into(),
-        })?;
-        rec.tables
-            .iter()
-            .map(|(t, f)| Ok((t.clone(), parquet::read_file(&udir.join(f))?)))
-            .collect()
+    /// Looks for unit `key` among the units of earlier attempts and verifies it against its
+    /// checksums. A unit that fails verification is forgotten (its folder removed), so it can
+    /// be run and committed again under the same key.
+    pub fn reuse_unit(&mut self, key: &str) -> UnitReuse {
+        let Some((udir, rec)) = self.units.get(key) else {
+            return UnitReuse::NotDone;
+        };
+        match unit::verify_and_read(udir, rec) {
+            Ok(tables) => UnitReuse::Valid {
+                result: rec.result.clone(),
+                tables,
+                layouts: rec.layouts.clone(),
+            },
+            Err(reason) => {
+                let (udir, _) = self.units.remove(key).expect("looked up above");
+                let _ = fs::remove_dir_all(&udir);
+                UnitReuse::Rejected { reason }
+            }
+        }
     }
 
-    /// Commits a unit of work: its appended rows per table and its result, durably. The unit's
-    /// `unit.json` is written last; a unit folder without it is ignored on resume.
+    /// Commits a unit of work: its appended rows per table (with each table's layout) and its
+    /// result, durably and with checksums. The unit's `unit.json` is written last; a unit folder
+    /// without it is ignored on resume.
     pub fn commit_unit(
         &mut self,
         key: &str,
         tables: Vec<(String, DataFrame)>,
-        kinds: BTreeMap<String, String>,
+        layouts: BTreeMap<String, TableLayout>,
         result: serde_json::Value,
     ) -> Result<(), StoreError> {
         if self.units.contains_key(key) {
@@ -466,27 +417,17 @@ impl Run {
                 reason: "this key was already used by another unit of work in this run".into(),
             });
         }
-        let udir = self.dir.join(UNITS).join(slug(key));
-        let mut files = BTreeMap::new();
-        for (name, mut df) in tables {
-            if df.height() == 0 {
-                continue;
-            }
-            let file = format!("{name}.parquet");
-            let md = self.file_metadata(&name, "unit-part", &df);
-            parquet::write_atomic(&mut df, &udir.join(&file), &md)?;
-            files.insert(name, file);
-        }
-        let rec = UnitRecord {
-            key: key.into(),
-            index: self.next_unit_index,
-            tables: files,
-            kinds,
+        let udir = self.dir.join(UNITS).join(unit::slug(key));
+        let rec = unit::write_unit(
+            &udir,
+            key,
+            self.next_unit_index,
+            tables,
+            layouts,
             result,
-        };
+            |name, df| self.file_metadata(name, "unit-part", df),
+        )?;
         self.next_unit_index += 1;
-        let text = serde_json::to_string_pretty(&rec).expect("unit record serializes");
-        parquet::write_bytes_atomic(&udir.join(UNIT_RECORD), text.as_bytes())?;
         self.units.insert(key.into(), (udir, rec));
         self.manifest.units_completed = self.units.len();
         Ok(())
@@ -497,8 +438,9 @@ impl Run {
         self.units.len()
     }
 
-    /// Ends the run: status, end time, error; releases the lock. On success the unit parts are
-    /// removed (their rows live in the final tables).
+    /// Ends the run: status, end time, error; releases the lock (last, so no other process
+    /// takes the run before its final state is on disk). On success the unit parts are removed
+    /// (their rows live in the final tables).
     pub fn finish(
         mut self,
         status: RunStatus,
@@ -513,7 +455,9 @@ impl Run {
             let _ = fs::remove_dir_all(self.dir.join(UNITS));
         }
         remove_temporaries(&self.dir);
-        let _ = fs::remove_file(self.dir.join(LOCK));
+        if let Some(lock) = self.lock.take() {
+            lock.release();
+        }
         Ok(())
     }
 }
@@ -523,6 +467,30 @@ fn any_to_path(v: &AnyValue) -> String {
         AnyValue::String(s) => s.to_string(),
         AnyValue::StringOwned(s) => s.to_string(),
         other => other.to_string(),
+    }
+}
+
+/// Removes the files of the layout table `name` does not have (a single `<name>.parquet`
+/// beside a partitioned `<name>/`, or the reverse) and partition parts not in its record. Called
+/// only after the record of the current layout is in the manifest.
+fn remove_stale_layout(dir: &Path, name: &str, rec: &TableRecord) {
+    let folder = dir.join(name);
+    if rec.partition_by.is_some() {
+        let _ = fs::remove_file(dir.join(format!("{name}.parquet")));
+        let Ok(rd) = fs::read_dir(&folder) else {
+            return;
+        };
+        for entry in rd.flatten() {
+            let part = format!(
+                "{name}/{}/part-0.parquet",
+                entry.file_name().to_string_lossy()
+            );
+            if !rec.files.contains(&part) {
+                let _ = fs::remove_dir_all(entry.path());
+            }
+        }
+    } else if folder.is_dir() {
+        let _ = fs::remove_dir_all(&folder);
     }
 }
 
@@ -542,72 +510,10 @@ fn remove_temporaries(dir: &Path) {
     }
 }
 
-/// Lists the runs under `root`, oldest first, with their effective status (a `running` run whose
-/// process is gone shows as `crashed`) and row counts read from the Parquet footers.
-pub fn list_runs(root: &Path) -> Result<Vec<RunSummary>, StoreError> {
-    let mut out = Vec::new();
-    if !root.is_dir() {
-        return Ok(out);
-    }
-    for entry in fs::read_dir(root).map_err(|e| StoreError::io(root, e))? {
-        let entry = entry.map_err(|e| StoreError::io(root, e))?;
-        let dir = entry.path();
-        if !dir.join(MANIFEST).is_file() {
-            continue;
-        }
-        let Ok(m) = read_manifest(&dir) else { continue };
-        out.push(summarize(&dir, &m));
-    }
-    out.sort_by(|a, b| {
-        a.started_at
-            .cmp(&b.started_at)
-            .then(a.run_id.cmp(&b.run_id))
-    });
-    Ok(out)
-}
-
-/// Summary of one run folder.
-pub fn summarize(dir: &Path, m: &Manifest) -> RunSummary {
-    let duration_s = m.ended_at.as_ref().and_then(|end| {
-        let s: jiff::Timestamp = m.started_at.parse().ok()?;
-        let e: jiff::Timestamp = end.parse().ok()?;
-        Some(e.duration_since(s).as_secs_f64())
-    });
-    let tables = m
-        .tables
-        .iter()
-        .map(|(name, rec)| {
-            let rows = rec
-                .files
-                .iter()
-                .map(|f| parquet::count_rows(&dir.join(f)).unwrap_or(0))
-                .sum();
-            (name.clone(), rows)
-        })
-        .collect();
-    RunSummary {
-        dir: dir.to_path_buf(),
-        run_id: m.run_id.clone(),
-        script: m.script.path.clone(),
-        started_at: m.started_at.clone(),
-        duration_s,
-        status: effective_status(dir, m),
-        tables,
-    }
-}
-
-/// Reads a run folder's manifest and effective status (for `nanompc show`).
-pub fn open_manifest(dir: &Path) -> Result<(Manifest, RunStatus), StoreError> {
-    let m = read_manifest(dir)?;
-    let status = effective_status(dir, &m);
-    Ok((m, status))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn spec() -> RunSpec {
+impl RunSpec {
+    /// A small spec for tests: script `scripts/demo.rhai`, seed 7.
+    #[cfg(test)]
+    pub(crate) fn for_test() -> RunSpec {
         RunSpec {
             script_path: PathBuf::from("scripts/demo.rhai"),
             script_text: "print(1);".into(),
@@ -615,6 +521,16 @@ mod tests {
             params: Default::default(),
             seed: 7,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::store::list_runs;
+
+    fn spec() -> RunSpec {
+        RunSpec::for_test()
     }
 
     #[test]
@@ -638,7 +554,12 @@ mod tests {
         run.finish(RunStatus::Completed, None).unwrap();
         let l = list_runs(root.path()).unwrap();
         assert_eq!(l[0].status, RunStatus::Completed);
-        assert_eq!(l[0].tables, vec![("trajectory".to_string(), 2)]);
+        assert_eq!(l[0].tables.len(), 1);
+        assert_eq!(
+            (l[0].tables[0].name.as_str(), l[0].tables[0].rows),
+            ("trajectory", 2)
+        );
+        assert!(!l[0].is_damaged());
     }
 
     #[test]
@@ -674,36 +595,184 @@ mod tests {
         assert_eq!(x, vec![1.0, 2.0, 3.0]);
     }
 
+    /// Names of the entries of a folder, sorted.
+    fn entries(dir: &Path) -> Vec<String> {
+        let mut v: Vec<String> = fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        v.sort();
+        v
+    }
+
+    #[test]
+    fn a_table_has_one_layout_on_disk_whatever_was_written_before() {
+        let root = tempfile::tempdir().unwrap();
+        let mut run = Run::create(root.path(), spec()).unwrap();
+        let dir = run.dir().to_path_buf();
+        let mut df = df!("experiment" => ["a", "b"], "x_um" => [1.0, 2.0]).unwrap();
+        run.write_partitioned("steps", "steps", &mut df, "experiment")
+            .unwrap();
+        // Written again as one file: the partition folder goes.
+        run.write_table("steps", "steps", &mut df).unwrap();
+        assert!(dir.join("steps.parquet").is_file());
+        assert!(!dir.join("steps").exists());
+        // And back: the single file goes, and so does a partition no longer present.
+        run.write_partitioned("steps", "steps", &mut df, "experiment")
+            .unwrap();
+        let mut only_a = df!("experiment" => ["a"], "x_um" => [1.0]).unwrap();
+        run.write_partitioned("steps", "steps", &mut only_a, "experiment")
+            .unwrap();
+        assert!(!dir.join("steps.parquet").exists());
+        assert_eq!(entries(&dir.join("steps")), vec!["experiment=a"]);
+        // A resume also removes a stale layout left by a crash between write and cleanup.
+        fs::write(dir.join("steps.parquet"), b"stale").unwrap();
+        drop(run);
+        let run = Run::resume(&dir, "").unwrap();
+        assert!(!dir.join("steps.parquet").exists());
+        assert_eq!(
+            run.manifest().tables["steps"].layout(),
+            TableLayout {
+                kind: "steps".into(),
+                partition_by: Some("experiment".into())
+            }
+        );
+    }
+
+    fn commit(run: &mut Run, key: &str, v: f64) {
+        let layout = TableLayout {
+            kind: "m".into(),
+            partition_by: Some("e".into()),
+        };
+        run.commit_unit(
+            key,
+            vec![("m".into(), df!("e" => ["x"], "v" => [v]).unwrap())],
+            BTreeMap::from([("m".to_string(), layout)]),
+            serde_json::json!({ "v": v }),
+        )
+        .unwrap();
+    }
+
     #[test]
     fn units_commit_and_resume_reuses_them() {
         let root = tempfile::tempdir().unwrap();
         let mut run = Run::create(root.path(), spec()).unwrap();
         let dir = run.dir().to_path_buf();
-        let part = df!("v" => [1.0, 2.0]).unwrap();
-        run.commit_unit(
-            "a/1",
-            vec![("m".into(), part.clone())],
-            BTreeMap::new(),
-            serde_json::json!(3),
-        )
-        .unwrap();
-        assert!(run
+        commit(&mut run, "a/1", 3.0);
+        let e = run
             .commit_unit("a/1", vec![], BTreeMap::new(), serde_json::Value::Null)
-            .is_err());
-        // Simulate a crash: drop without finish, and a half-written unit folder.
+            .unwrap_err();
+        assert!(e.to_string().contains("already used"), "{e}");
+        // Simulate a crash: drop without finish (the OS lock goes), and a half-written unit.
         drop(run);
-        fs::write(dir.join(LOCK), "999999999").unwrap(); // a pid above Linux's pid_max: dead
         fs::create_dir_all(dir.join(UNITS).join("half")).unwrap();
-        let run = Run::resume(&dir, "print(1);").unwrap();
-        assert_eq!(
-            run.completed_unit("a/1").unwrap().result,
-            serde_json::json!(3)
-        );
-        assert_eq!(run.unit_tables("a/1").unwrap()[0].1, part);
+        let mut run = Run::resume(&dir, "print(1);").unwrap();
         assert!(!dir.join(UNITS).join("half").exists());
+        assert!(run.rejected_units().is_empty());
+        match run.reuse_unit("a/1") {
+            UnitReuse::Valid {
+                result,
+                tables,
+                layouts,
+            } => {
+                assert_eq!(result, serde_json::json!({ "v": 3.0 }));
+                assert_eq!(tables[0].1, df!("e" => ["x"], "v" => [3.0]).unwrap());
+                assert_eq!(layouts["m"].partition_by.as_deref(), Some("e"));
+            }
+            other => panic!("{other:?}"),
+        }
+        assert!(matches!(run.reuse_unit("a/2"), UnitReuse::NotDone));
         assert_eq!(run.manifest().resumes.len(), 1);
         run.finish(RunStatus::Completed, None).unwrap();
         let e = Run::resume(&dir, "").unwrap_err();
         assert!(matches!(e, StoreError::AlreadyCompleted { .. }));
+    }
+
+    #[test]
+    fn units_failing_their_checksums_are_rejected_and_can_run_again() {
+        let root = tempfile::tempdir().unwrap();
+        let mut run = Run::create(root.path(), spec()).unwrap();
+        let dir = run.dir().to_path_buf();
+        for (i, key) in ["edited", "replaced", "old", "ok"].iter().enumerate() {
+            commit(&mut run, key, i as f64);
+        }
+        drop(run);
+        let udir = |key: &str| dir.join(UNITS).join(unit::slug(key));
+        // An edited result.
+        let rec = udir("edited").join("unit.json");
+        let text = fs::read_to_string(&rec).unwrap();
+        fs::write(&rec, text.replace("\"v\": 0.0", "\"v\": 9.0")).unwrap();
+        // A unit file replaced by another valid Parquet file (another unit's rows).
+        fs::copy(
+            udir("ok").join("m.parquet"),
+            udir("replaced").join("m.parquet"),
+        )
+        .unwrap();
+        // A record of a version before checksums.
+        let rec = udir("old").join("unit.json");
+        let mut v: serde_json::Value =
+            serde_json::from_str(&fs::read_to_string(&rec).unwrap()).unwrap();
+        v.as_object_mut().unwrap().remove("checksums");
+        fs::write(&rec, v.to_string()).unwrap();
+        // An unreadable record.
+        fs::create_dir_all(dir.join(UNITS).join("broken")).unwrap();
+        fs::write(dir.join(UNITS).join("broken/unit.json"), "{").unwrap();
+
+        let mut run = Run::resume(&dir, "").unwrap();
+        assert_eq!(run.rejected_units().len(), 1);
+        assert!(run.rejected_units()[0].1.contains("unit.json"));
+        let reason = |r: UnitReuse| match r {
+            UnitReuse::Rejected { reason } => reason,
+            other => panic!("{other:?}"),
+        };
+        assert!(reason(run.reuse_unit("edited")).contains("result"));
+        assert!(reason(run.reuse_unit("replaced")).contains("m.parquet does not match"));
+        assert!(reason(run.reuse_unit("old")).contains("no checksums"));
+        assert!(matches!(run.reuse_unit("ok"), UnitReuse::Valid { .. }));
+        // Rejected units are forgotten: they run and commit again under their key.
+        assert!(matches!(run.reuse_unit("edited"), UnitReuse::NotDone));
+        commit(&mut run, "edited", 0.0);
+        drop(run);
+        let mut run = Run::resume(&dir, "").unwrap();
+        assert!(matches!(run.reuse_unit("edited"), UnitReuse::Valid { .. }));
+    }
+
+    #[test]
+    fn a_live_run_cannot_be_resumed_and_concurrent_resumes_let_one_through() {
+        let root = tempfile::tempdir().unwrap();
+        let run = Run::create(root.path(), spec()).unwrap();
+        let dir = run.dir().to_path_buf();
+        let e = Run::resume(&dir, "").unwrap_err();
+        assert!(matches!(e, StoreError::Live { .. }), "{e}");
+        assert!(e
+            .to_string()
+            .contains(&format!("process {}", std::process::id())));
+        drop(run); // crashed
+        let barrier = std::sync::Arc::new(std::sync::Barrier::new(6));
+        let handles: Vec<_> = (0..6)
+            .map(|_| {
+                let (dir, barrier) = (dir.clone(), barrier.clone());
+                std::thread::spawn(move || {
+                    barrier.wait();
+                    let run = Run::resume(&dir, "")?;
+                    std::thread::sleep(std::time::Duration::from_millis(800));
+                    run.finish(RunStatus::Completed, None).map(|()| ())
+                })
+            })
+            .collect();
+        let results: Vec<_> = handles.into_iter().map(|h| h.join().unwrap()).collect();
+        assert_eq!(
+            results.iter().filter(|r| r.is_ok()).count(),
+            1,
+            "{results:?}"
+        );
+        assert!(results
+            .iter()
+            .filter_map(|r| r.as_ref().err())
+            .all(|e| matches!(e, StoreError::Live { .. })));
+        // After the winner completed, a late resume never reopens (or overwrites) the run.
+        let e = Run::resume(&dir, "").unwrap_err();
+        assert!(matches!(e, StoreError::AlreadyCompleted { .. }), "{e}");
+        assert_eq!(read_manifest(&dir).unwrap().status, RunStatus::Completed);
     }
 }

@@ -357,8 +357,16 @@ pub(crate) fn schema_text(schema: &Schema) -> String {
         .join(", ")
 }
 
-/// Table and column names: letters, digits, `_`, `-` (tables may not start with `.`).
+/// Folder names of a run folder that no table may take (`units/` of units of work, `figures/`
+/// of the report): a table's files and stale layouts live at `<name>.parquet` and `<name>/`.
+pub const RESERVED_TABLE_NAMES: &[&str] = &["units", "figures"];
+
+/// Table and column names: letters, digits, `_`, `-` (not starting with `-`); table names
+/// other than [`RESERVED_TABLE_NAMES`].
 pub fn validate_name(kind: &'static str, name: &str) -> Result<(), StoreError> {
+    if kind == "table" && RESERVED_TABLE_NAMES.contains(&name) {
+        return Err(StoreError::ReservedName(name.to_string()));
+    }
     let ok = !name.is_empty()
         && name.len() <= 128
         && name
@@ -443,6 +451,8 @@ mod tests {
         assert!(e.to_string().contains("`c`"), "{e}");
         assert_eq!(t.len(), 1, "failed rows are not appended");
         assert!(TableBuf::new("../etc").is_err());
+        let e = TableBuf::new("units").unwrap_err();
+        assert!(matches!(e, StoreError::ReservedName(_)), "{e}");
     }
 
     #[test]

@@ -23,7 +23,9 @@ pub const MAP_FORMAT_VERSION: u32 = 1;
 pub struct Provenance {
     /// Run id of the sweep that produced the rows.
     pub sweep_run_id: Option<String>,
-    /// Path of the sweep table as given to the fit.
+    /// Path of the sweep table, never a machine's absolute path: relative to its run folder
+    /// when it is a table of a run (`sweep.parquet`; the run id names the run), else relative to
+    /// the repository holding it, else its file name (see [`portable_path`]).
     pub sweep_file: Option<String>,
     /// Lower-case hex SHA-256 of the sweep table file.
     pub sweep_sha256: Option<String>,
@@ -32,7 +34,7 @@ pub struct Provenance {
 }
 
 impl Provenance {
-    /// Provenance of a fit from a sweep file: its path, SHA-256 and the run id.
+    /// Provenance of a fit from a sweep file: its portable path, SHA-256 and the run id.
     pub fn from_sweep_file(
         path: impl AsRef<Path>,
         sweep_run_id: Option<String>,
@@ -40,11 +42,36 @@ impl Provenance {
         let path = path.as_ref();
         Ok(Provenance {
             sweep_run_id,
-            sweep_file: Some(path.display().to_string()),
+            sweep_file: Some(portable_path(path)),
             sweep_sha256: Some(sha256_file(path)?),
             note: None,
         })
     }
+}
+
+/// How a file is named in provenance so that the name means the same on every machine: the
+/// path relative to the nearest folder above it that is a run folder (holds `manifest.json`)
+/// or a repository root (holds `.git`), with `/` separators; the bare file name when there is
+/// neither. Never an absolute path.
+pub fn portable_path(path: &Path) -> String {
+    let abs = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
+    let abs = abs.canonicalize().unwrap_or(abs);
+    let join = |rel: &Path| {
+        rel.components()
+            .map(|c| c.as_os_str().to_string_lossy().into_owned())
+            .collect::<Vec<_>>()
+            .join("/")
+    };
+    for base in abs.ancestors().skip(1) {
+        if base.join("manifest.json").is_file() || base.join(".git").exists() {
+            if let Ok(rel) = abs.strip_prefix(base) {
+                return join(rel);
+            }
+        }
+    }
+    abs.file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default()
 }
 
 /// Fit statistics of one map kept in the file (the residual table is not).
@@ -258,21 +285,22 @@ impl MapFile {
         Ok(file)
     }
 
-    /// Writes the file atomically (temporary file in the same folder, then rename).
+    /// Writes the file atomically: a temporary name in the same folder, fsync, rename, fsync of
+    /// the folder; on an error the temporary is removed and the old file (if any) stays.
     pub fn save(&self, path: impl AsRef<Path>) -> Result<(), MapFileError> {
         let path = path.as_ref();
-        let mut tmp = path.as_os_str().to_owned();
-        tmp.push(".tmp");
-        let tmp = PathBuf::from(tmp);
-        let io = |action, source| MapFileError::Io {
-            action,
-            path: path.to_path_buf(),
-            source,
-        };
-        std::fs::write(&tmp, self.to_json() + "\n").map_err(|e| io("write", e))?;
-        std::fs::rename(&tmp, path).map_err(|e| {
-            let _ = std::fs::remove_file(&tmp);
-            io("rename into", e)
+        let text = self.to_json() + "\n";
+        crate::store::parquet::write_bytes_atomic(path, text.as_bytes()).map_err(|e| match e {
+            crate::store::StoreError::Io { source, .. } => MapFileError::Io {
+                action: "write",
+                path: path.to_path_buf(),
+                source,
+            },
+            other => MapFileError::Io {
+                action: "write",
+                path: path.to_path_buf(),
+                source: std::io::Error::other(other.to_string()),
+            },
         })
     }
 
@@ -326,6 +354,93 @@ fn hex(bytes: &[u8]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn provenance_paths_are_relative_to_the_run_or_the_repository() {
+        let d = tempfile::tempdir().unwrap();
+        let run = d.path().join("repo/data/runs/r1");
+        std::fs::create_dir_all(run.join("sweep")).unwrap();
+        std::fs::create_dir_all(d.path().join("repo/.git")).unwrap();
+        std::fs::write(run.join("manifest.json"), "{}").unwrap();
+        for f in ["sweep.parquet", "sweep/part.parquet"] {
+            std::fs::write(run.join(f), b"x").unwrap();
+        }
+        assert_eq!(portable_path(&run.join("sweep.parquet")), "sweep.parquet");
+        assert_eq!(
+            portable_path(&run.join("sweep/part.parquet")),
+            "sweep/part.parquet"
+        );
+        let other = d.path().join("repo/characterization/s.parquet");
+        std::fs::create_dir_all(other.parent().unwrap()).unwrap();
+        std::fs::write(&other, b"x").unwrap();
+        assert_eq!(portable_path(&other), "characterization/s.parquet");
+        // Neither a run nor a repository around it: only the file name.
+        let lone = tempfile::tempdir().unwrap();
+        let p = lone.path().join("s.parquet");
+        std::fs::write(&p, b"x").unwrap();
+        let name = portable_path(&p);
+        assert!(
+            !Path::new(&name).is_absolute() && name.ends_with("s.parquet"),
+            "{name}"
+        );
+        let prov = Provenance::from_sweep_file(&run.join("sweep.parquet"), None).unwrap();
+        assert_eq!(prov.sweep_file.as_deref(), Some("sweep.parquet"));
+    }
+
+    #[test]
+    fn the_shipped_map_names_no_absolute_path() {
+        let text = include_str!("../../characterization/maps/isir-robotex-sim.json");
+        let file = MapFile::from_json(text, "isir-robotex-sim.json").unwrap();
+        let sweep = file
+            .provenance
+            .sweep_file
+            .expect("the shipped map names its sweep");
+        assert!(!Path::new(&sweep).is_absolute(), "{sweep}");
+        assert!(!sweep.contains("/tmp"), "{sweep}");
+    }
+
+    #[test]
+    fn a_failed_save_keeps_the_old_file_and_leaves_no_temporary() {
+        let d = tempfile::tempdir().unwrap();
+        let file = MapFile::from_json(
+            include_str!("../../characterization/maps/isir-robotex-sim.json"),
+            "m.json",
+        )
+        .unwrap();
+        // The target is a non-empty folder: the final rename fails after the temporary exists.
+        let target = d.path().join("maps.json");
+        std::fs::create_dir(&target).unwrap();
+        std::fs::write(target.join("keep"), b"x").unwrap();
+        let e = file.save(&target).unwrap_err();
+        assert!(e.to_string().contains("maps.json"), "{e}");
+        let names: Vec<_> = std::fs::read_dir(d.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        assert_eq!(names, vec!["maps.json"], "no temporary left");
+        let ok = d.path().join("ok.json");
+        file.save(&ok).unwrap();
+        assert!(MapFile::load(&ok).unwrap().same_content_as(&file));
+        // A full disk while writing: the temporary (a hidden name that run cleanup knows) is
+        // removed and the old file is untouched. /dev/full fails every write with ENOSPC.
+        #[cfg(target_os = "linux")]
+        if Path::new("/dev/full").exists() {
+            let tmp = d
+                .path()
+                .join(format!(".ok.json.{}.tmp", std::process::id()));
+            assert!(crate::store::parquet::is_temporary(
+                &tmp.file_name().unwrap().to_string_lossy()
+            ));
+            std::os::unix::fs::symlink("/dev/full", &tmp).unwrap();
+            let e = file.save(&ok).unwrap_err();
+            assert!(e.to_string().contains("os error 28"), "{e}");
+            assert!(
+                std::fs::symlink_metadata(&tmp).is_err(),
+                "temporary left behind"
+            );
+            assert!(MapFile::load(&ok).unwrap().same_content_as(&file));
+        }
+    }
 
     #[test]
     fn sha256_of_known_string() {

@@ -183,14 +183,11 @@ impl Frame {
         )
     }
 
-    /// Writes the frame as a grey PNG (values clamped to 0..1 and rounded to the bit depth).
+    /// Writes the frame as a grey PNG (values clamped to 0..1 and rounded to the bit depth),
+    /// atomically.
     pub fn save_png(&self, path: &Path, depth: BitDepth) -> Result<(), VisionError> {
         let w = self.width as u32;
         let h = self.height as u32;
-        let err = |e: image::ImageError| VisionError::Write {
-            path: path.display().to_string(),
-            reason: e.to_string(),
-        };
         match depth {
             BitDepth::Eight => {
                 let data: Vec<u8> = self
@@ -200,8 +197,7 @@ impl Frame {
                     .collect();
                 let img = ImageBuffer::<Luma<u8>, _>::from_raw(w, h, data)
                     .expect("buffer length matches the frame size");
-                img.save_with_format(path, image::ImageFormat::Png)
-                    .map_err(err)
+                write_png_atomic(path, |f| img.write_to(f, image::ImageFormat::Png))
             }
             BitDepth::Sixteen => {
                 let data: Vec<u16> = self
@@ -211,11 +207,25 @@ impl Frame {
                     .collect();
                 let img = ImageBuffer::<Luma<u16>, _>::from_raw(w, h, data)
                     .expect("buffer length matches the frame size");
-                img.save_with_format(path, image::ImageFormat::Png)
-                    .map_err(err)
+                write_png_atomic(path, |f| img.write_to(f, image::ImageFormat::Png))
             }
         }
     }
+}
+
+/// Writes an image file atomically (temporary, fsync, rename): a killed run leaves no half file.
+fn write_png_atomic(
+    path: &Path,
+    encode: impl FnOnce(&mut std::fs::File) -> image::ImageResult<()>,
+) -> Result<(), VisionError> {
+    crate::store::parquet::write_file_atomic(path, |f| encode(f).map_err(std::io::Error::other))
+        .map_err(|e| VisionError::Write {
+            path: path.display().to_string(),
+            reason: match e {
+                crate::store::StoreError::Io { source, .. } => source.to_string(),
+                other => other.to_string(),
+            },
+        })
 }
 
 pub(crate) fn check_size(width: usize, height: usize) -> Result<(), VisionError> {
