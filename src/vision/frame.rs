@@ -183,27 +183,21 @@ impl Frame {
         )
     }
 
-    /// Writes the frame as a grey PNG (values clamped to 0..1 and rounded to the bit depth).
+    /// Writes the frame as a grey PNG (values clamped to 0..1 and rounded to the bit depth),
+    /// atomically.
     pub fn save_png(&self, path: &Path, depth: BitDepth) -> Result<(), VisionError> {
         let w = self.width as u32;
         let h = self.height as u32;
-        let err = |reason: String| VisionError::Write {
-            path: path.display().to_string(),
-            reason,
-        };
-        // Encoded in memory, then written to a temporary name and renamed: a reader (a folder
-        // source, another tool) never sees a half-written image under the final name.
-        let mut png = std::io::Cursor::new(Vec::new());
-        let encoded = match depth {
+        match depth {
             BitDepth::Eight => {
                 let data: Vec<u8> = self
                     .pixels
                     .iter()
                     .map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
                     .collect();
-                ImageBuffer::<Luma<u8>, _>::from_raw(w, h, data)
-                    .expect("buffer length matches the frame size")
-                    .write_to(&mut png, image::ImageFormat::Png)
+                let img = ImageBuffer::<Luma<u8>, _>::from_raw(w, h, data)
+                    .expect("buffer length matches the frame size");
+                write_png_atomic(path, |f| img.write_to(f, image::ImageFormat::Png))
             }
             BitDepth::Sixteen => {
                 let data: Vec<u16> = self
@@ -211,15 +205,27 @@ impl Frame {
                     .iter()
                     .map(|&v| (v.clamp(0.0, 1.0) * 65535.0).round() as u16)
                     .collect();
-                ImageBuffer::<Luma<u16>, _>::from_raw(w, h, data)
-                    .expect("buffer length matches the frame size")
-                    .write_to(&mut png, image::ImageFormat::Png)
+                let img = ImageBuffer::<Luma<u16>, _>::from_raw(w, h, data)
+                    .expect("buffer length matches the frame size");
+                write_png_atomic(path, |f| img.write_to(f, image::ImageFormat::Png))
             }
-        };
-        encoded.map_err(|e| err(e.to_string()))?;
-        crate::store::parquet::write_bytes_atomic(path, png.get_ref())
-            .map_err(|e| err(e.to_string()))
+        }
     }
+}
+
+/// Writes an image file atomically (temporary, fsync, rename): a killed run leaves no half file.
+fn write_png_atomic(
+    path: &Path,
+    encode: impl FnOnce(&mut std::fs::File) -> image::ImageResult<()>,
+) -> Result<(), VisionError> {
+    crate::store::parquet::write_file_atomic(path, |f| encode(f).map_err(std::io::Error::other))
+        .map_err(|e| VisionError::Write {
+            path: path.display().to_string(),
+            reason: match e {
+                crate::store::StoreError::Io { source, .. } => source.to_string(),
+                other => other.to_string(),
+            },
+        })
 }
 
 pub(crate) fn check_size(width: usize, height: usize) -> Result<(), VisionError> {
