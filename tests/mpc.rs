@@ -8,7 +8,7 @@ use nanompc::geometry::{Obstacle, Path};
 use nanompc::mpc::testing::{AnalyticVelocityModel, KinematicStage};
 use nanompc::mpc::{
     run_closed_loop, AvoidanceDirection, AvoidanceSide, ClosedLoopConfig, Controller, IdealSensor,
-    MpcConfig, StepStatus, TrialOutcome, TrialRun,
+    MpcConfig, PositionSensor, SensorReading, StepStatus, TrialOutcome, TrialRun,
 };
 
 /// SEM scan mode 1 frame interval [s].
@@ -563,5 +563,175 @@ fn obstacle_bypass_hugs_the_safety_circle() {
     assert!(
         s.max_error_um > MAX_BYPASS_DEVIATION_UM || s.min_rho_um > MAX_CLOSEST_APPROACH_UM,
         "{s:?}"
+    );
+}
+
+/// Issue 10 item 2: a measurement a few 0.01 µm off the path must not flip the direction of
+/// an axis that moves along the path. Starts on a line heading 30° (δ = −1 of the paper's
+/// sign rule turns y backward), a polyline heading 60° (δ = +1 turns x backward) and the
+/// eight (its start heads 45°, where v_s ± j_s has a zero component), each with a normal
+/// offset of ±0.04 µm: the first step's model velocity has a positive tangent component, and
+/// every driven axis with |v_s,h| ≥ 0.2 moves the way the tangent does.
+#[test]
+fn first_step_moves_along_the_tangent() {
+    let deg = std::f64::consts::PI / 180.0;
+    let (c30, s30) = ((30.0 * deg).cos(), (30.0 * deg).sin());
+    let (c60, s60) = ((60.0 * deg).cos(), (60.0 * deg).sin());
+    let paths = [
+        (
+            "line 30°",
+            Path::line([0.0, 0.0], [200.0 * c30, 200.0 * s30]).unwrap(),
+        ),
+        (
+            "polyline 60°",
+            Path::polyline(vec![[0.0, 0.0], [100.0 * c60, 100.0 * s60], [150.0, 0.0]]).unwrap(),
+        ),
+        ("eight", Path::eight([0.0, 0.0], 300.0, 150.0).unwrap()),
+    ];
+    for (name, path) in paths {
+        let f = path.frame_at(0.0);
+        for offset_um in [-0.04, 0.04] {
+            for switch_off in [true, false] {
+                let cfg = MpcConfig {
+                    axis_switch_off: switch_off,
+                    ..MpcConfig::default()
+                };
+                let model = AnalyticVelocityModel::paper_like();
+                let mut ctl =
+                    Controller::new(cfg, Arc::new(path.clone()), &[], Arc::new(model)).unwrap();
+                let p = [
+                    f.origin_um[0] + offset_um * f.normal[0],
+                    f.origin_um[1] + offset_um * f.normal[1],
+                ];
+                ctl.observe(SensorReading::Measured {
+                    position_um: p,
+                    timestamp_s: 0.0,
+                });
+                let out = ctl.step(0.0);
+                let v = out.velocity_um_s;
+                let along = v[0] * f.tangent[0] + v[1] * f.tangent[1];
+                assert!(
+                    along > 0.5 * (v[0].hypot(v[1])),
+                    "{name}, offset {offset_um} µm: v = {v:?}, tangent {:?}",
+                    f.tangent
+                );
+                for h in 0..2 {
+                    if !out.command[h].stopped && f.tangent[h].abs() >= 0.2 {
+                        assert!(
+                            v[h] * f.tangent[h] > 0.0,
+                            "{name}, offset {offset_um} µm: axis {h} moves against the tangent: \
+                             v = {v:?}, tangent {:?}",
+                            f.tangent
+                        );
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// A sensor that reports the true position shifted by a constant offset (a calibration error).
+struct BiasedSensor {
+    inner: IdealSensor,
+    bias_um: [f64; 2],
+}
+
+impl PositionSensor for BiasedSensor {
+    fn next_event_s(&self) -> f64 {
+        self.inner.next_event_s()
+    }
+    fn poll(&mut self, stage: &dyn nanompc::plant::Stage) -> Option<SensorReading> {
+        self.inner.poll(stage).map(|r| match r {
+            SensorReading::Measured {
+                position_um,
+                timestamp_s,
+            } => SensorReading::Measured {
+                position_um: [
+                    position_um[0] + self.bias_um[0],
+                    position_um[1] + self.bias_um[1],
+                ],
+                timestamp_s,
+            },
+            lost => lost,
+        })
+    }
+}
+
+/// Issue 10 item 1: `completed` needs the TRUE tip within `end_radius_um` of the end point.
+/// The controller follows a measurement 8 µm off the truth, so it reaches the end of the path
+/// by its own account while the true tip is 8 µm away: that is not completed, and the reason
+/// and the end distance say so. Without the bias the same trial completes with the tip within
+/// the radius.
+#[test]
+fn completed_requires_the_true_tip_at_the_end_point() {
+    let model = AnalyticVelocityModel::paper_like();
+    for (bias, expect) in [
+        ([0.0, 8.0], TrialOutcome::Stalled),
+        ([0.0, 0.0], TrialOutcome::Completed),
+    ] {
+        let mut stage = KinematicStage::new(model.clone(), [0.0, 0.0]);
+        let mut sensor = BiasedSensor {
+            inner: IdealSensor::new(FRAME_INTERVAL_S, NOISE_UM, 4).unwrap(),
+            bias_um: bias,
+        };
+        let path = Arc::new(Path::line([0.0, 0.0], [60.0, 0.0]).unwrap());
+        let mut ctl =
+            Controller::new(MpcConfig::default(), path, &[], Arc::new(model.clone())).unwrap();
+        let lc = ClosedLoopConfig::default();
+        let r = run_closed_loop(&mut stage, &mut sensor, &mut ctl, &lc).unwrap();
+        let s = &r.summary;
+        assert_eq!(s.outcome, expect, "{s:?}");
+        if expect == TrialOutcome::Completed {
+            assert!(s.end_distance_um <= lc.end_radius_um, "{s:?}");
+            assert!(s.reason.is_empty(), "{s:?}");
+        } else {
+            assert!((s.end_distance_um - 8.0).abs() < 1.5, "{s:?}");
+            assert!(s.reason.contains("from the end point"), "{s:?}");
+        }
+    }
+}
+
+/// Issue 10 item 1: a bypass that ends near the path's end. The obstacle sits on the line 30 µm
+/// before its end, so the tip is still ≈ 20 µm off the path when its projection reaches the
+/// end; the controller must bring it to the end point (within `end_radius_um`) instead of
+/// reporting the trial completed beside it.
+#[test]
+fn a_bypass_near_the_end_still_reaches_the_end_point() {
+    let path = Path::line([0.0, 0.0], [180.0, 0.0]).unwrap();
+    let obs = [Obstacle::new([150.0, 0.0], 18.0, 20.0).unwrap()];
+    for seed in 0..3 {
+        let r = run(
+            path.clone(),
+            &obs,
+            MpcConfig::default(),
+            seed,
+            [0.0, 0.0],
+            0.05,
+            0.0,
+        );
+        let s = &r.summary;
+        assert_eq!(s.outcome, TrialOutcome::Completed, "{s:?}");
+        assert!(s.end_distance_um <= 5.0, "{s:?}");
+        assert!(s.min_rho_um >= 20.0, "{s:?}");
+        let last = r.steps.last().unwrap();
+        let d_end = (last.x_true_um - 180.0).hypot(last.y_true_um);
+        assert!(d_end <= 5.0, "last step {d_end} µm from the end");
+    }
+}
+
+/// Outcome names (the `outcome` column) and the new `aborted`.
+#[test]
+fn outcome_names() {
+    let all = [
+        TrialOutcome::Completed,
+        TrialOutcome::Timeout,
+        TrialOutcome::Collision,
+        TrialOutcome::Stalled,
+        TrialOutcome::Aborted,
+    ];
+    let names: Vec<&str> = all.iter().map(|o| o.as_str()).collect();
+    assert_eq!(
+        names,
+        ["completed", "timeout", "collision", "stalled", "aborted"]
     );
 }

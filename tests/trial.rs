@@ -288,3 +288,222 @@ fn chosen_qps_are_exported_as_clarabel_json() {
     }
     assert!(!run.join("qp/qp/qp_trial0_k1.json").exists());
 }
+
+/// Runs a script text with `nanompc run --out <tmp>` (not quiet); returns (exit code, stdout,
+/// stderr, run folder).
+fn run_script(text: &str) -> (tempfile::TempDir, i32, String, String, PathBuf) {
+    let d = tempfile::tempdir().unwrap();
+    let script = d.path().join("s.rhai");
+    std::fs::write(&script, text).unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_nanompc"))
+        .arg("run")
+        .arg(&script)
+        .arg("--out")
+        .arg(d.path().join("runs"))
+        .output()
+        .unwrap();
+    let run = std::fs::read_dir(d.path().join("runs"))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    (
+        d,
+        o.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&o.stdout).into_owned(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+        run,
+    )
+}
+
+/// Issue 10 item 1, the reported case: a user polyline zig-zag of four points with two
+/// obstacles near it (one below the first corner, one on the last segment ≈ 21 µm before the
+/// end). Before, every trial was `completed` while the tip ended 14–17 µm from the end point
+/// (a tip beside the last segment projects onto its end). Now a `completed` trial has its true
+/// tip within 5 µm of the end point (summary and last control step) and visited the whole
+/// path; any other trial says why in `reason`.
+#[test]
+fn zigzag_with_obstacles_completes_only_at_the_end_point() {
+    let (_d, code, _out, err, run) = run_script(
+        "let p = path_points([[0, 0], [60, 60], [120, 0], [180, 60]], false);\n\
+         let obs = [obstacle([60, 40], 18, 20), obstacle([170, 40], 18, 20)];\n\
+         let rs = trials(4, #{ experiment: \"zig\", path: p, obstacles: obs });\n",
+    );
+    assert_eq!(code, 0, "{err}");
+    let t = trials(&run);
+    let outcome = strs(&t, "outcome");
+    let end = f64s(&t, "end_distance_um");
+    let reason = strs(&t, "reason");
+    let steps = parquet::read_table(&run.join("steps"))
+        .unwrap()
+        .sort(["trial", "k"], Default::default())
+        .unwrap();
+    let (tr, x, y) = (
+        f64s(&steps, "trial"),
+        f64s(&steps, "x_true_um"),
+        f64s(&steps, "y_true_um"),
+    );
+    let mut completed = 0;
+    for i in 0..t.height() {
+        if outcome[i] == "completed" {
+            completed += 1;
+            assert!(end[i] <= 5.0, "trial {i}: {} µm from the end", end[i]);
+            assert!(reason[i].is_empty());
+            // The last control step's true tip is at the end point too.
+            let last = (0..tr.len()).rfind(|&k| tr[k] == i as f64).unwrap();
+            let d = (x[last] - 180.0).hypot(y[last] - 60.0);
+            assert!(d <= 5.0, "trial {i}: last step {d} µm from the end");
+        } else {
+            assert!(
+                !reason[i].is_empty(),
+                "trial {i}: {} without reason",
+                outcome[i]
+            );
+            assert!(
+                err.contains(&format!("experiment zig trial {i}: {}", outcome[i])),
+                "no warning for trial {i}: {err}"
+            );
+        }
+    }
+    assert!(
+        err.contains(&format!("experiment zig: {completed}/4 completed")),
+        "{err}"
+    );
+}
+
+/// A map set fitted on 40–100 V × 2–18 Hz (narrower than the controller's box 35–80 V ×
+/// 5–20 Hz) and an x-only set, from a quick truth-probed sweep.
+const NARROW_MAPS: &str = "\
+sweep(#{ frequencies_hz: [2, 6, 10, 14, 18], amplitudes_v: [40, 60, 80, 100], settle_s: 0.5, \
+         window_s: 2 }, #{ source: \"truth\", rate_hz: 20 });\n\
+let narrow = fit_map(\"sweep\", #{ degree: [2, 2] });\n\
+sweep(#{ axes: [\"x\"], settle_s: 0.5, window_s: 2 }, #{ source: \"truth\", rate_hz: 20, table: \"sweep_x\" });\n\
+let x_only = fit_map(\"sweep_x\", #{});\n\
+let line = path(#{ kind: \"line\", start_um: [0, 0], end_um: [120, 0] });\n";
+
+/// Issue 10 item 3: maps that do not cover the controller's input box (15) are refused with
+/// the axis, direction, the map's box and the needed box; an x-only map set is refused.
+#[test]
+fn maps_not_covering_the_input_box_are_refused() {
+    for (maps, expect) in [
+        (
+            "narrow",
+            [
+                "x forward map is fitted on a 40–100 V × f 2–18 Hz",
+                "a 35–80 V × f 5–20 Hz",
+                "fit_bounds_to_map",
+            ],
+        ),
+        (
+            "x_only",
+            [
+                "no velocity map for y forward",
+                "a 35–80 V × f 5–20 Hz",
+                "trial()",
+            ],
+        ),
+    ] {
+        let (_d, code, _out, err, _run) = run_script(&format!(
+            "{NARROW_MAPS}trial(#{{ experiment: \"m\", path: line, maps: {maps} }});\n"
+        ));
+        assert_ne!(code, 0, "{maps}: accepted");
+        for e in expect {
+            assert!(err.contains(e), "{maps}: `{e}` missing in: {err}");
+        }
+    }
+}
+
+/// Issue 10 item 3: with `fit_bounds_to_map: true` the controller's bounds shrink to the maps'
+/// box (logged), every applied input stays inside that box, and the obstacle trials complete.
+#[test]
+fn fit_bounds_to_map_shrinks_the_controller_bounds() {
+    let (_d, code, _out, err, run) = run_script(&format!(
+        "{NARROW_MAPS}let rs = trials(3, #{{ experiment: \"fit\", path: line, maps: narrow, \
+         obstacles: [obstacle([60, 0], 18, 20)], controller: #{{ fit_bounds_to_map: true }} }});\n"
+    ));
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        err.contains("controller bounds of x shrunk to the maps' box: a 40–80 V × f 5–18 Hz"),
+        "{err}"
+    );
+    let log = std::fs::read_to_string(run.join("run.log")).unwrap();
+    assert!(log.contains("shrunk to the maps' box"), "{log}");
+    let t = trials(&run);
+    assert_eq!(
+        strs(&t, "outcome"),
+        ["completed"; 3],
+        "{:?}",
+        strs(&t, "reason")
+    );
+    let steps = parquet::read_table(&run.join("steps")).unwrap();
+    for (a, f, stopped) in [
+        ("amplitude_x_v", "frequency_x_hz", "stopped_x"),
+        ("amplitude_y_v", "frequency_y_hz", "stopped_y"),
+    ] {
+        let (a, f) = (f64s(&steps, a), f64s(&steps, f));
+        let st: Vec<bool> = steps
+            .column(stopped)
+            .unwrap()
+            .bool()
+            .unwrap()
+            .iter()
+            .map(|v| v.unwrap_or(false))
+            .collect();
+        for i in 0..a.len() {
+            if !st[i] {
+                assert!(
+                    (40.0 - LIMIT_TOL..=80.0 + LIMIT_TOL).contains(&a[i]),
+                    "a {}",
+                    a[i]
+                );
+                assert!(
+                    (5.0 - LIMIT_TOL..=18.0 + LIMIT_TOL).contains(&f[i]),
+                    "f {}",
+                    f[i]
+                );
+            }
+        }
+    }
+}
+
+/// Issue 10 items 3 and 10: a stall is visible (a warning line with its reason, the count in
+/// the summary `trials` logs), and summaries print rounded numbers and "–" for a missing min ρ.
+#[test]
+fn stalls_are_warned_and_counted_and_summaries_are_rounded() {
+    let (_d, code, out, err, run) = run_script(
+        "let line = path(#{ kind: \"line\", start_um: [0, 0], end_um: [300, 0] });\n\
+         let rs = trials(1, #{ experiment: \"stall\", path: line, obstacles: [obstacle([150, 0], 18, 20)],\n\
+                               controller: #{ avoidance_side: \"paper_toward_path\" } });\n\
+         let free = trials(1, #{ experiment: \"free\", path: path(#{ kind: \"line\", start_um: [0, 0], end_um: [30, 0] }) });\n\
+         print(`free: ${trials_summary(free)}`);\n",
+    );
+    assert_eq!(code, 0, "{err}");
+    let t = trials(&run);
+    assert_eq!(strs(&t, "outcome"), ["stalled", "completed"]);
+    let reason = &strs(&t, "reason")[0];
+    assert!(reason.starts_with("no progress"), "{reason}");
+    let log = std::fs::read_to_string(run.join("run.log")).unwrap();
+    for text in [&err, &log] {
+        assert!(
+            text.contains("experiment stall trial 0: stalled: no progress"),
+            "warning missing: {text}"
+        );
+        assert!(
+            text.contains("experiment stall: 0/1 completed (1 stalled)"),
+            "summary missing: {text}"
+        );
+    }
+    let line = out
+        .lines()
+        .find(|l| l.starts_with("free: "))
+        .unwrap_or_else(|| panic!("{out}"));
+    assert!(line.contains("1/1 completed, mean error "), "{line}");
+    assert!(line.contains("min ρ – µm"), "{line}");
+    // Two decimals at most: no raw float like 2.1811927887417863.
+    for word in line.split_whitespace() {
+        if let Some((_, frac)) = word.trim_end_matches(',').split_once('.') {
+            assert!(frac.len() <= 2, "{word} in {line}");
+        }
+    }
+}

@@ -1,6 +1,9 @@
 //! Generic closed-loop core: a [`Stage`], a [`PositionSensor`] and the [`Controller`], run
 //! until the path end, a timeout, a collision or a stall, with per-step records (table `steps`),
 //! a finely sampled true trajectory (table `trace`) and a trial summary (table `trials`).
+//! The loop decides to stop from controller information only (projection and estimate at the
+//! end); the outcome is judged on the true tip: `completed` only within `end_radius_um` of the
+//! end point after a traversal in order ([`TrialOutcome`]).
 //!
 //! The controller only receives sensor readings; the true position is read here for evaluation
 //! (tracking error against the path as a set, clearance ρ sampled every `eval_dt_s`), never fed
@@ -137,15 +140,28 @@ impl PositionSensor for IdealSensor {
     }
 }
 
-/// How a trial ended.
+/// How a trial ended (docs/scripting.md, "Outcomes"). Exactly one applies; the summary's
+/// `reason` says why for every outcome but `Completed`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum TrialOutcome {
+    /// The goal was reached: the loop stopped at the path end (controller projection within
+    /// `end_tolerance_um` of L and its estimate within `end_radius_um` of the end point), the
+    /// TRUE tip (the estimate where there is no truth) is within `end_radius_um` of the end
+    /// point, and the path was traversed in order (the true tip's continued projection reached
+    /// L − `end_tolerance_um`).
     Completed,
+    /// `max_duration_s` elapsed first.
     Timeout,
-    /// True ρ < r_c for some obstacle.
+    /// True ρ < r_c for some obstacle (checked at every trace sample and control instant).
     Collision,
-    /// No progress along the path over the stall window.
+    /// The trial ended short of the goal: no progress of the controller's projection by
+    /// `stall_min_progress_um` over `stall_window_s` (e.g. repeated safe stops, an infeasible
+    /// QP), or the loop stopped at the path end while the true tip was outside `end_radius_um`
+    /// of the end point or had not traversed the path in order.
     Stalled,
+    /// Stopped from outside the controller (a watchdog or an operator): the axes were stopped
+    /// safely and the reason is recorded.
+    Aborted,
 }
 
 impl TrialOutcome {
@@ -155,6 +171,7 @@ impl TrialOutcome {
             TrialOutcome::Timeout => "timeout",
             TrialOutcome::Collision => "collision",
             TrialOutcome::Stalled => "stalled",
+            TrialOutcome::Aborted => "aborted",
         }
     }
 }
@@ -170,8 +187,12 @@ pub struct ClosedLoopConfig {
     pub eval_dt_s: f64,
     /// Timeout [s]; None: 3·L/V_d + 60 s.
     pub max_duration_s: Option<f64>,
-    /// The path counts as completed when the controller's projection reaches L − this [µm].
+    /// The loop stops at the path end when the controller's projection reaches L − this [µm]
+    /// and its estimate is within `end_radius_um` of the end point.
     pub end_tolerance_um: f64,
+    /// Radius round the path's end point [µm]: the estimate must be inside it for the loop to
+    /// stop at the end, the true tip for the trial to count as completed.
+    pub end_radius_um: f64,
     /// Stalled when the projection advanced less than `stall_min_progress_um` over
     /// `stall_window_s`.
     pub stall_window_s: f64,
@@ -191,6 +212,7 @@ impl Default for ClosedLoopConfig {
             eval_dt_s: 0.1,
             max_duration_s: None,
             end_tolerance_um: 2.0,
+            end_radius_um: 5.0,
             stall_window_s: 60.0,
             stall_min_progress_um: 2.0,
             first_measurement_timeout_s: 10.0,
@@ -283,6 +305,11 @@ pub struct TrialSummary {
     pub mean_model_speed_um_s: f64,
     /// Arclength progress / duration [µm/s].
     pub progress_speed_um_s: f64,
+    /// Distance of the true tip (the estimate where there is no truth) to the path's end point
+    /// when the trial ended [µm].
+    pub end_distance_um: f64,
+    /// Why the trial ended, for every outcome but `completed` (empty then).
+    pub reason: String,
     /// Smallest true ρ over trace samples and control instants [µm] (NaN: no obstacle).
     pub min_rho_um: f64,
     pub duration_s: f64,
@@ -306,6 +333,20 @@ pub struct TrialRun {
     pub summary: TrialSummary,
 }
 
+/// Window of the true tip's continued projection behind / ahead of the previous one [µm]
+/// (evaluated every `eval_dt_s` and at control instants, ≤ 1 µm of travel apart).
+const PROGRESS_BACK_UM: f64 = 10.0;
+const PROGRESS_FORWARD_UM: f64 = 30.0;
+/// First projection of the true tip: searched this far from s = 0 [µm].
+const PROGRESS_INITIAL_UM: f64 = 100.0;
+/// Checkpoints along the path every this arclength [µm]: each must be visited by the tip.
+const CHECKPOINT_STEP_UM: f64 = 5.0;
+/// A checkpoint is visited when the tip comes within this distance [µm] of it, widened near an
+/// obstacle by how far the point lies inside r_s + `CHECKPOINT_OBSTACLE_MARGIN_UM` (the detour
+/// round it must pass outside r_s).
+const CHECKPOINT_RADIUS_UM: f64 = 10.0;
+const CHECKPOINT_OBSTACLE_MARGIN_UM: f64 = 30.0;
+
 struct Evaluator {
     path: std::sync::Arc<crate::geometry::Path>,
     obstacles: Vec<crate::geometry::Obstacle>,
@@ -314,7 +355,13 @@ struct Evaluator {
     err_max: f64,
     min_rho: f64,
     clearance_violations: u64,
-    collided: bool,
+    /// (obstacle index, true ρ) of the first collision.
+    collision: Option<(usize, f64)>,
+    /// Continued (windowed) projection of the true tip: it can only advance along the path
+    /// in order, so reaching L means the path was traversed.
+    s_true_um: Option<f64>,
+    /// Checkpoints (point, visit radius, visited) every `CHECKPOINT_STEP_UM` of arclength.
+    checkpoints: Vec<(Vec2, f64, bool)>,
 }
 
 impl Evaluator {
@@ -326,13 +373,14 @@ impl Evaluator {
         };
         let q = [p[0], p[1]];
         let err = self.path.distance_um(q);
+        self.track(q);
         if sample {
             self.err_sum += err;
             self.err_n += 1;
             self.err_max = self.err_max.max(err);
         }
         let mut rho = f64::NAN;
-        for o in &self.obstacles {
+        for (i, o) in self.obstacles.iter().enumerate() {
             let r = norm(sub(q, o.center_um()));
             if rho.is_nan() || r < rho {
                 rho = r;
@@ -340,8 +388,8 @@ impl Evaluator {
             if sample && r < o.r_s_um() {
                 self.clearance_violations += 1;
             }
-            if r < o.r_c_um() {
-                self.collided = true;
+            if r < o.r_c_um() && self.collision.is_none() {
+                self.collision = Some((i, r));
             }
         }
         if !rho.is_nan() && (self.min_rho.is_nan() || rho < self.min_rho) {
@@ -349,6 +397,113 @@ impl Evaluator {
         }
         (err, rho, q)
     }
+
+    fn new(
+        path: std::sync::Arc<crate::geometry::Path>,
+        obstacles: Vec<crate::geometry::Obstacle>,
+    ) -> Evaluator {
+        let l = path.length_um();
+        let n = (l / CHECKPOINT_STEP_UM).ceil().max(1.0) as usize;
+        let checkpoints = (0..=n)
+            .map(|i| {
+                let p = path.point_at(l * i as f64 / n as f64);
+                let widen = obstacles
+                    .iter()
+                    .map(|o| {
+                        (o.r_s_um() + CHECKPOINT_OBSTACLE_MARGIN_UM - norm(sub(p, o.center_um())))
+                            .max(0.0)
+                    })
+                    .fold(0.0, f64::max);
+                (p, CHECKPOINT_RADIUS_UM + widen, false)
+            })
+            .collect();
+        Evaluator {
+            path,
+            obstacles,
+            err_sum: 0.0,
+            err_n: 0,
+            err_max: 0.0,
+            min_rho: f64::NAN,
+            clearance_violations: 0,
+            collision: None,
+            s_true_um: None,
+            checkpoints,
+        }
+    }
+
+    /// Arclength of the first checkpoint not visited, with the count missed.
+    fn missed(&self) -> Option<(f64, usize)> {
+        let n = self.checkpoints.len();
+        let first = self.checkpoints.iter().position(|c| !c.2)?;
+        let missed = self.checkpoints.iter().filter(|c| !c.2).count();
+        let l = self.path.length_um();
+        Some((l * first as f64 / (n - 1).max(1) as f64, missed))
+    }
+
+    /// Advances the continued projection of the tip at `q` and marks checkpoints visited.
+    fn track(&mut self, q: Vec2) {
+        for c in self.checkpoints.iter_mut().filter(|c| !c.2) {
+            c.2 = norm(sub(q, c.0)) <= c.1;
+        }
+        let l = self.path.length_um();
+        let pr = match self.s_true_um {
+            Some(s) => self
+                .path
+                .project_near(q, s, PROGRESS_BACK_UM, PROGRESS_FORWARD_UM),
+            None => self
+                .path
+                .project_near(q, 0.0, 0.0, PROGRESS_INITIAL_UM.min(l)),
+        };
+        self.s_true_um = Some(pr.s_um);
+    }
+}
+
+/// Outcome and reason of a trial that reached the loop's end criterion at the path end:
+/// completed only if the tip (true, else the estimate) is within `end_radius_um` of the end
+/// point and its continued projection reached L − `end_tolerance_um`.
+fn end_outcome(
+    cfg: &ClosedLoopConfig,
+    l_um: f64,
+    end_distance_um: f64,
+    s_true_um: f64,
+    missed: Option<(f64, usize)>,
+) -> (TrialOutcome, String) {
+    if end_distance_um.is_nan() || end_distance_um > cfg.end_radius_um {
+        (
+            TrialOutcome::Stalled,
+            format!(
+                "stopped at the path end but the tip is {} µm from the end point (allowed {} µm)",
+                fmt_um(end_distance_um),
+                cfg.end_radius_um
+            ),
+        )
+    } else if s_true_um.is_nan() || s_true_um < l_um - cfg.end_tolerance_um {
+        (
+            TrialOutcome::Stalled,
+            format!(
+                "path not traversed in order: the tip's continued projection reached s = {} of \
+                 {} µm",
+                fmt_um(s_true_um),
+                fmt_um(l_um)
+            ),
+        )
+    } else if let Some((s_um, n)) = missed {
+        (
+            TrialOutcome::Stalled,
+            format!(
+                "path not traversed: the tip never came near the path at s = {} µm ({n} of the \
+                 checkpoints every {CHECKPOINT_STEP_UM} µm missed)",
+                fmt_um(s_um)
+            ),
+        )
+    } else {
+        (TrialOutcome::Completed, String::new())
+    }
+}
+
+/// A length for a reason text: two decimals.
+fn fmt_um(v: f64) -> String {
+    format!("{v:.2}")
 }
 
 fn apply(stage: &mut dyn Stage, step: &ControlStep) -> Result<(), MpcError> {
@@ -410,16 +565,15 @@ pub fn run_closed_loop(
     }
     let t_begin = stage.time_s();
     let max_t = t_begin + cfg.max_duration_s.unwrap_or(3.0 * l / vd + 60.0);
-    let mut ev = Evaluator {
-        path: path.clone(),
-        obstacles: controller.obstacles().iter().map(|o| o.obstacle).collect(),
-        err_sum: 0.0,
-        err_n: 0,
-        err_max: 0.0,
-        min_rho: f64::NAN,
-        clearance_violations: 0,
-        collided: false,
-    };
+    let mut ev = Evaluator::new(
+        path.clone(),
+        controller.obstacles().iter().map(|o| o.obstacle).collect(),
+    );
+    let end_pt = path.end_um();
+    let mut reason = String::new();
+    // Last failure reported by the controller (status, detail, case, ρ), for a stall reason.
+    let mut last_failure: Option<(StepStatus, String, u8, f64)> = None;
+    let mut estimate: Vec2;
     let mut steps: Vec<StepRecord> = Vec::new();
     let mut trace: Vec<TracePoint> = Vec::new();
     let mut next_sample_s = t_begin;
@@ -447,7 +601,11 @@ pub fn run_closed_loop(
             stall_mark = (now, s);
         }
         s_last = s;
-        let completed = s >= l - cfg.end_tolerance_um;
+        estimate = step.estimate_um;
+        // The end criterion (controller information only): projection at the end and the
+        // estimate inside the end radius.
+        let completed = s >= l - cfg.end_tolerance_um
+            && norm(sub(step.estimate_um, end_pt)) <= cfg.end_radius_um;
         if completed {
             for c in &mut step.command {
                 c.stopped = true;
@@ -501,6 +659,14 @@ pub fn run_closed_loop(
         if bad {
             violations += 1;
         }
+        if !step.detail.is_empty() {
+            last_failure = Some((
+                step.status,
+                step.detail.clone(),
+                step.decision.case.number(),
+                step.decision.rho_um,
+            ));
+        }
         solve_sum += step.solve_us;
         solve_max = solve_max.max(step.solve_us);
         let th = step.decision.th_s;
@@ -542,7 +708,7 @@ pub fn run_closed_loop(
             map_gain_x: step.map_gain[0],
             map_gain_y: step.map_gain[1],
         });
-        if ev.collided {
+        if ev.collision.is_some() {
             outcome = TrialOutcome::Collision;
             break;
         }
@@ -554,10 +720,17 @@ pub fn run_closed_loop(
             stall_mark = (now, s);
         } else if now - stall_mark.0 > cfg.stall_window_s {
             outcome = TrialOutcome::Stalled;
+            reason = stall_reason(cfg, s, l, safe_stops, last_failure.as_ref());
             break;
         }
         if now >= max_t {
             outcome = TrialOutcome::Timeout;
+            reason = format!(
+                "timeout: {:.1} s elapsed at s = {} of {} µm",
+                now - t_begin,
+                fmt_um(s),
+                fmt_um(l)
+            );
             break;
         }
         // Advance one sampling period, sampling the true trajectory finely.
@@ -584,7 +757,7 @@ pub fn run_closed_loop(
                     err_um: err,
                     rho_true_um: rho,
                 });
-                if ev.collided {
+                if ev.collision.is_some() {
                     outcome = TrialOutcome::Collision;
                     break 'outer;
                 }
@@ -593,6 +766,30 @@ pub fn run_closed_loop(
         model_speed_int += speed * (stage.time_s() - now);
     }
     let duration = (stage.time_s() - t_begin).max(TIME_EPS_S);
+    let tip = match stage.true_position_um() {
+        Some(p) => [p[0], p[1]],
+        None => estimate,
+    };
+    let end_distance_um = norm(sub(tip, end_pt));
+    let mut outcome = outcome;
+    if outcome == TrialOutcome::Completed {
+        if stage.true_position_um().is_none() {
+            // Without truth the continued projection follows the estimate.
+            ev.track(estimate);
+        }
+        let s_true = ev.s_true_um.unwrap_or(f64::NAN);
+        (outcome, reason) = end_outcome(cfg, l, end_distance_um, s_true, ev.missed());
+    }
+    if let Some((i, rho)) = ev.collision {
+        let o = &ev.obstacles[i];
+        reason = format!(
+            "collision: true ρ = {} µm < r_c = {} µm of obstacle {i} at ({}, {}) µm",
+            fmt_um(rho),
+            o.r_c_um(),
+            o.center_um()[0],
+            o.center_um()[1]
+        );
+    }
     let n_steps = steps.len() as u64;
     let summary = TrialSummary {
         trial: cfg.trial,
@@ -608,6 +805,8 @@ pub fn run_closed_loop(
         mean_speed_um_s: true_len / duration,
         mean_model_speed_um_s: model_speed_int / duration,
         progress_speed_um_s: (s_last - s_first) / duration,
+        end_distance_um,
+        reason,
         min_rho_um: ev.min_rho,
         duration_s: duration,
         steps: n_steps,
@@ -627,6 +826,35 @@ pub fn run_closed_loop(
         trace,
         summary,
     })
+}
+
+/// Reason of a stall: where, how often the controller stopped, and its last failure.
+fn stall_reason(
+    cfg: &ClosedLoopConfig,
+    s_um: f64,
+    l_um: f64,
+    safe_stops: u64,
+    last: Option<&(StepStatus, String, u8, f64)>,
+) -> String {
+    let mut r = format!(
+        "no progress: the projection advanced less than {} µm in {} s at s = {} of {} µm; {} \
+         safe stops",
+        cfg.stall_min_progress_um,
+        cfg.stall_window_s,
+        fmt_um(s_um),
+        fmt_um(l_um),
+        safe_stops
+    );
+    if let Some((status, detail, case, rho)) = last {
+        r.push_str(&format!(
+            "; last failure: {} ({detail}) in case {case}",
+            status.as_str()
+        ));
+        if rho.is_finite() {
+            r.push_str(&format!(" at ρ = {} µm", fmt_um(*rho)));
+        }
+    }
+    r
 }
 
 /// Everything one trial needs, built per seed by the caller's factory.

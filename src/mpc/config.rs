@@ -3,7 +3,17 @@
 //! implementation adds. Every field is validated at construction with an error naming it.
 
 use super::MpcError;
+use crate::axis::{Axis, Direction};
+use crate::velocity_map::{Domain, MapSet};
 use serde::{Deserialize, Serialize};
+
+/// A drive box as `a 35–80 V × f 5–20 Hz`.
+fn fmt_box(b: &Domain) -> String {
+    format!(
+        "a {}–{} V × f {}–{} Hz",
+        b.amplitude_min_v, b.amplitude_max_v, b.frequency_min_hz, b.frequency_max_hz
+    )
+}
 
 /// How δ is chosen in cases 2–3 of the upper layer (§VI).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -158,6 +168,17 @@ pub struct MpcConfig {
     pub axis_on_ratio: f64,
     /// Time over which the position error to the path is to be closed in w_h [s].
     pub axis_off_error_time_s: f64,
+    /// Width of the blend of δ in case 1 [µm] (an addition to §VI, docs/mpc.md): δ =
+    /// clamp(e/b, −1, 1) with e = PP_s·j_s the signed normal offset, instead of the paper's
+    /// sign(e). The direction vector v_s + δ j_s is then continuous in e: on the path d follows
+    /// the tangent, and a measurement offset of a few 0.01 µm cannot flip an axis that moves
+    /// along the path. 0 gives the paper's sign rule.
+    pub direction_blend_um: f64,
+    /// Used by `trial()`/`trials()`, not by the controller: when the velocity maps do not cover
+    /// the box the controller can command ([`MpcConfig::input_box`]), shrink the limits (15)
+    /// and the optimizer floor to the maps' fitted box (and say so in the log) instead of
+    /// refusing the maps.
+    pub fit_bounds_to_map: bool,
     /// Clarabel iteration limit and tolerances.
     pub solver_max_iter: u32,
     pub solver_tol: f64,
@@ -201,6 +222,8 @@ impl Default for MpcConfig {
             axis_off_ratio: 0.5,
             axis_on_ratio: 0.8,
             axis_off_error_time_s: 4.0,
+            direction_blend_um: 1.0,
+            fit_bounds_to_map: false,
             solver_max_iter: 100,
             solver_tol: 1e-7,
             solver_iterative_refinement: false,
@@ -424,6 +447,12 @@ impl MpcConfig {
             "greater than 0 and at most 10".into(),
         )?;
         range(
+            "direction_blend_um",
+            c.direction_blend_um,
+            (0.0..=100.0).contains(&c.direction_blend_um),
+            "0 to 100 µm".into(),
+        )?;
+        range(
             "solver_max_iter",
             c.solver_max_iter as f64,
             c.solver_max_iter >= 5,
@@ -436,6 +465,110 @@ impl MpcConfig {
             "between 0 and 1e-2".into(),
         )?;
         Ok(())
+    }
+
+    /// The drive box the controller can command on axis `h` (0 = x, 1 = y): amplitude from the
+    /// optimizer floor to the upper bound of (15), frequency over (15). A velocity map of each
+    /// direction of the axis must cover it.
+    pub fn input_box(&self, h: usize) -> Domain {
+        let l = &self.limits;
+        Domain {
+            amplitude_min_v: self.optimizer_amplitude_min_v[h],
+            amplitude_max_v: l.amplitude_max_v[h],
+            frequency_min_hz: l.frequency_min_hz[h],
+            frequency_max_hz: l.frequency_max_hz[h],
+        }
+    }
+
+    /// Checks that `maps` has a map for both directions of x and y whose fitted box covers
+    /// [`MpcConfig::input_box`] (paper eq. 15 with the optimizer floor). The error names the
+    /// axis and direction, the map's box and the needed box.
+    pub fn check_map_coverage(&self, maps: &MapSet) -> Result<(), MpcError> {
+        for (h, axis) in Axis::PLANE.into_iter().enumerate() {
+            let need = self.input_box(h);
+            for d in Direction::BOTH {
+                let Some(m) = maps.get(axis, d) else {
+                    return Err(MpcError::MapCoverage(format!(
+                        "no velocity map for {} {}: the controller drives both axes in both \
+                         directions over {}",
+                        axis.as_str(),
+                        d.as_str(),
+                        fmt_box(&need)
+                    )));
+                };
+                let have = m.domain();
+                let tol = 1e-9;
+                if have.amplitude_min_v > need.amplitude_min_v + tol
+                    || have.amplitude_max_v < need.amplitude_max_v - tol
+                    || have.frequency_min_hz > need.frequency_min_hz + tol
+                    || have.frequency_max_hz < need.frequency_max_hz - tol
+                {
+                    return Err(MpcError::MapCoverage(format!(
+                        "the {} {} map is fitted on {} but the controller's input box (15) is \
+                         {}; fit the map on a box that covers it, or set \
+                         `fit_bounds_to_map: true` in `controller` to shrink the controller's \
+                         bounds to the map",
+                        axis.as_str(),
+                        d.as_str(),
+                        fmt_box(have),
+                        fmt_box(&need)
+                    )));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Shrinks the limits (15) and the optimizer floor of each axis to the intersection of
+    /// the fitted boxes of its two maps ([`MpcConfig::fit_bounds_to_map`]). Returns one line
+    /// per axis whose bounds changed, for the log. Errors when a map is missing or the
+    /// intersection leaves no drive range.
+    pub fn fit_bounds_to_maps(&mut self, maps: &MapSet) -> Result<Vec<String>, MpcError> {
+        let mut notes = Vec::new();
+        for (h, axis) in Axis::PLANE.into_iter().enumerate() {
+            let need = self.input_box(h);
+            let mut b = need;
+            for d in Direction::BOTH {
+                let m = maps.get(axis, d).ok_or_else(|| {
+                    MpcError::MapCoverage(format!(
+                        "no velocity map for {} {}: the controller drives both axes in both \
+                         directions",
+                        axis.as_str(),
+                        d.as_str()
+                    ))
+                })?;
+                let have = m.domain();
+                b.amplitude_min_v = b.amplitude_min_v.max(have.amplitude_min_v);
+                b.amplitude_max_v = b.amplitude_max_v.min(have.amplitude_max_v);
+                b.frequency_min_hz = b.frequency_min_hz.max(have.frequency_min_hz);
+                b.frequency_max_hz = b.frequency_max_hz.min(have.frequency_max_hz);
+            }
+            if b.amplitude_min_v >= b.amplitude_max_v || b.frequency_min_hz >= b.frequency_max_hz {
+                return Err(MpcError::MapCoverage(format!(
+                    "the {} maps' fitted boxes and the controller's input box {} leave no drive \
+                     range ({})",
+                    axis.as_str(),
+                    fmt_box(&need),
+                    fmt_box(&b)
+                )));
+            }
+            if b != need {
+                self.optimizer_amplitude_min_v[h] = b.amplitude_min_v;
+                let l = &mut self.limits;
+                l.amplitude_min_v[h] = l.amplitude_min_v[h].min(b.amplitude_min_v);
+                l.amplitude_max_v[h] = b.amplitude_max_v;
+                l.frequency_min_hz[h] = b.frequency_min_hz;
+                l.frequency_max_hz[h] = b.frequency_max_hz;
+                notes.push(format!(
+                    "controller bounds of {} shrunk to the maps' box: {} (was {})",
+                    axis.as_str(),
+                    fmt_box(&b),
+                    fmt_box(&need)
+                ));
+            }
+        }
+        self.validate()?;
+        Ok(notes)
     }
 
     /// Planning radius for an obstacle of safety radius r_s at sampling period T_h [µm].

@@ -18,7 +18,7 @@ use super::qp::{LtvQp, QpData, SolveInfo};
 use super::upper::{self, AvoidanceMemory, AxisSwitchMemory, BypassMemory, UpperDecision};
 use super::MpcError;
 use crate::axis::{Axis, Direction, VelocityModel};
-use crate::geometry::path::{add, norm, scale, sub, Projection, Vec2};
+use crate::geometry::path::{add, norm, scale, sub, Frame, Projection, Vec2};
 use crate::geometry::{Obstacle, ObstacleFrame, Path};
 
 /// Tolerance on constraint rows when accepting a candidate plan [row units: V, Hz, µm].
@@ -158,6 +158,30 @@ fn scaled_sample(
         d_da_um_s_per_v: gain * s.d_da_um_s_per_v,
         d_df_um_s_per_hz: gain * s.d_df_um_s_per_hz,
     }
+}
+
+/// Distance below which the tip counts as at the end point for the end approach [µm].
+const END_POINT_EPS_UM: f64 = 1e-6;
+
+/// The frame of the end approach ([`Controller::step`]): when the projection is clamped to the
+/// path's end (s = L, the tip beside or beyond the last point) and the tip is off the end
+/// point, the frame at the end point whose tangent points from the tip to it. `None` otherwise.
+fn end_approach_frame(path: &Path, proj: &Projection, p_um: Vec2) -> Option<Frame> {
+    let l = path.length_um();
+    let end = path.end_um();
+    let to_end = sub(end, p_um);
+    let d = norm(to_end);
+    if proj.s_um < l - END_POINT_EPS_UM || d <= END_POINT_EPS_UM {
+        return None;
+    }
+    let t = scale(to_end, 1.0 / d);
+    Some(Frame {
+        s_um: l,
+        origin_um: end,
+        tangent: t,
+        normal: [-t[1], t[0]],
+        curvature_per_um: 0.0,
+    })
 }
 
 impl Controller {
@@ -491,7 +515,11 @@ impl Controller {
                 .project_near(p0, 0.0, 0.0, INITIAL_SEARCH_UM.min(l)),
         };
         self.s_prev = Some(proj.s_um);
-        let frame = self.path.frame_at(proj.s_um);
+        // End approach: with the projection clamped to the end (the tip beside or beyond the
+        // last point), the last stretch is the segment from the tip to the end point, so the
+        // tip converges to the end point instead of following the final tangent away from it.
+        let end_target = end_approach_frame(&self.path, &proj, p0);
+        let frame = end_target.unwrap_or_else(|| self.path.frame_at(proj.s_um));
         let mut dec = upper::decide(&self.cfg, p0, &frame, &self.obstacles, &mut self.memory);
         let n = self.cfg.horizon_steps;
         // Minor-axis switch-off against each axis' slowest driven speed (map at the floor).
@@ -581,7 +609,10 @@ impl Controller {
         let end_frame = self.path.frame_at(l);
         for m in 1..=n {
             let s = proj.s_um + m as f64 * th * self.cfg.desired_speed_um_s;
-            self.data.refs_um[m - 1] = if s <= l {
+            self.data.refs_um[m - 1] = if end_target.is_some() {
+                // End approach: every reference is the end point.
+                end_frame.origin_um
+            } else if s <= l {
                 self.path.point_at(s)
             } else {
                 add(end_frame.origin_um, scale(end_frame.tangent, s - l))

@@ -32,6 +32,9 @@ pub enum MpcError {
     Solver(String),
     #[error("QP export: {0}")]
     Export(String),
+    /// The velocity maps do not cover the controller's input box (15) (axis, direction, boxes).
+    #[error("velocity maps: {0}")]
+    MapCoverage(String),
     #[error("no position measurement within {0} s")]
     NoMeasurement(f64),
     #[error(transparent)]

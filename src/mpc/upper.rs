@@ -2,6 +2,10 @@
 //! the path and the obstacles, choose the motion direction d = (d_x, d_y) (which velocity maps
 //! the lower layer uses) and the sampling period T_h.
 //!
+//! In case 1 the direction vector v_s + δ j_s is continuous in the normal offset (δ blended
+//! over `direction_blend_um`), so measurement noise on the path cannot flip an axis that moves
+//! along it.
+//!
 //! Several obstacles: the governing obstacle is the one in case 2/3 (ρ ≤ r_h1 and γ·v_b > 0)
 //! with the smallest ρ; the chosen avoidance side is remembered while any obstacle keeps the
 //! tip in case 2/3, so that overlapping safety discs are bypassed on one side instead of
@@ -66,6 +70,17 @@ fn sgn(v: f64) -> f64 {
     }
 }
 
+/// δ of case 1 for the signed normal offset e = PP_s·j_s [µm]: the paper's sign(e) when
+/// `direction_blend_um` is 0, else clamp(e/b, −1, 1), continuous in e.
+fn case_one_delta(cfg: &MpcConfig, e_um: f64) -> f64 {
+    let b = cfg.direction_blend_um;
+    if b > 0.0 {
+        (e_um / b).clamp(-1.0, 1.0)
+    } else {
+        sgn(e_um)
+    }
+}
+
 /// The paper's cases 1–3. `p` is the (estimated) tip, `frame_s` the Frenet frame at its
 /// projection P_s.
 pub fn decide(
@@ -92,9 +107,10 @@ pub fn decide(
         }
     }
     let Some((oi, rho)) = governing else {
-        // Case 1: δ = sign(PP_s·j_s), d from v_s + δ j_s, T_h = T_h^min.
+        // Case 1: δ = sign(PP_s·j_s) (paper), here blended over `direction_blend_um` so that
+        // v_s + δ j_s is continuous in the normal offset; d from it, T_h = T_h^min.
         memory.side = None;
-        let delta = sgn(dot(pp_s, frame_s.normal));
+        let delta = case_one_delta(cfg, dot(pp_s, frame_s.normal));
         let dv = add(frame_s.tangent, scale(frame_s.normal, delta));
         return UpperDecision {
             case: Case::One,

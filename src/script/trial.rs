@@ -11,7 +11,7 @@ use super::{characterize::MapHandle, ScriptModule};
 use crate::geometry::{Obstacle, Path, PathSpec};
 use crate::mpc::{
     run_closed_loop, ClosedLoopConfig, Controller, IdealSensor, MpcConfig, MpcError,
-    PositionSensor, StepRecord, TracePoint, TrialRun, TrialSummary,
+    PositionSensor, StepRecord, TracePoint, TrialOutcome, TrialRun, TrialSummary,
 };
 use crate::plant::PlatformParams;
 use crate::velocity_map::{MapFile, MapSet};
@@ -260,6 +260,8 @@ fn summary_frame(exp: &str, s: &TrialSummary) -> PolarsResult<DataFrame> {
         "mean_speed_um_s" => [s.mean_speed_um_s],
         "mean_model_speed_um_s" => [s.mean_model_speed_um_s],
         "progress_speed_um_s" => [s.progress_speed_um_s],
+        "end_distance_um" => [s.end_distance_um],
+        "reason" => [s.reason.as_str()],
         "min_rho_um" => [s.min_rho_um],
         "duration_s" => [s.duration_s],
         "steps" => [s.steps as i64],
@@ -281,6 +283,8 @@ fn summary_map(exp: &str, s: &TrialSummary) -> Map {
     m.insert("max_err_um".into(), s.max_error_um.into());
     m.insert("mean_speed_um_s".into(), s.mean_speed_um_s.into());
     m.insert("progress_speed_um_s".into(), s.progress_speed_um_s.into());
+    m.insert("end_distance_um".into(), s.end_distance_um.into());
+    m.insert("reason".into(), s.reason.as_str().into());
     m.insert("min_rho_um".into(), s.min_rho_um.into());
     m.insert("duration_s".into(), s.duration_s.into());
     m.insert("steps".into(), (s.steps as i64).into());
@@ -397,7 +401,7 @@ fn experiment(session: &SessionRef, opts: &Map, func: &str) -> RhaiResult<Experi
             ))
         }
     };
-    let mpc: MpcConfig = match o.raw("controller") {
+    let mut mpc: MpcConfig = match o.raw("controller") {
         Some(v) => match v.clone().try_cast::<Map>() {
             Some(m) => strict(&m, func, "controller")?,
             None => return fail(format!("{func}(): option `controller` must be a map")),
@@ -405,6 +409,7 @@ fn experiment(session: &SessionRef, opts: &Map, func: &str) -> RhaiResult<Experi
         None => MpcConfig::default(),
     };
     mpc.validate().map_err(lib_err(func))?;
+    fit_controller_to_maps(&mut mpc, &maps, &name, func)?;
     let mut closed_loop = ClosedLoopConfig {
         max_duration_s: o.num_opt("max_duration_s", 1.0, 1e6, "s")?,
         ..ClosedLoopConfig::default()
@@ -423,6 +428,86 @@ fn experiment(session: &SessionRef, opts: &Map, func: &str) -> RhaiResult<Experi
         mpc,
         closed_loop,
     })
+}
+
+/// Checks the maps against the controller's input box (15), both axes and directions, or —
+/// with `fit_bounds_to_map` — shrinks the controller's bounds to the maps' box, logging it.
+fn fit_controller_to_maps(
+    mpc: &mut MpcConfig,
+    maps: &MapSet,
+    experiment: &str,
+    func: &str,
+) -> RhaiResult<()> {
+    if mpc.fit_bounds_to_map {
+        for note in mpc.fit_bounds_to_maps(maps).map_err(lib_err(func))? {
+            tracing::warn!(target: "trial", "{func}(): experiment {experiment}: {note}");
+        }
+        Ok(())
+    } else {
+        mpc.check_map_coverage(maps).map_err(lib_err(func))
+    }
+}
+
+/// A number with `digits` decimals, or "–" when it does not exist (NaN, missing).
+fn fmt_num(v: Option<f64>, digits: usize) -> String {
+    match v {
+        Some(x) if x.is_finite() => format!("{x:.digits$}"),
+        _ => "–".into(),
+    }
+}
+
+/// One line summarising trial results (the maps `trial()` returns): outcome counts, mean and
+/// worst error, mean speed, min ρ ("–" without obstacles), mean duration.
+pub fn trials_summary(results: &[Map]) -> String {
+    let num = |m: &Map, k: &str| m.get(k).and_then(|v| v.as_float().ok());
+    let n = results.len();
+    let mut counts: Vec<(String, usize)> = Vec::new();
+    for r in results {
+        let o = r
+            .get("outcome")
+            .map(|v| v.to_string())
+            .unwrap_or_else(|| "unknown".into());
+        match counts.iter_mut().find(|(k, _)| *k == o) {
+            Some((_, c)) => *c += 1,
+            None => counts.push((o, 1)),
+        }
+    }
+    let done = counts
+        .iter()
+        .find(|(k, _)| k == "completed")
+        .map_or(0, |c| c.1);
+    let others: Vec<String> = counts
+        .iter()
+        .filter(|(k, _)| k != "completed")
+        .map(|(k, c)| format!("{c} {k}"))
+        .collect();
+    let finite = |k: &str| -> Vec<f64> {
+        results
+            .iter()
+            .filter_map(|r| num(r, k))
+            .filter(|x| x.is_finite())
+            .collect()
+    };
+    let mean = |k: &str| {
+        let v = finite(k);
+        (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+    };
+    let fold = |k: &str, f: fn(f64, f64) -> f64| finite(k).into_iter().reduce(f);
+    let mut line = format!("{done}/{n} completed");
+    if !others.is_empty() {
+        line.push_str(&format!(" ({})", others.join(", ")));
+    }
+    line.push_str(&format!(
+        ", mean error {} µm, worst {} µm, mean speed {} µm/s, min ρ {} µm, mean end distance {} \
+         µm, mean duration {} s",
+        fmt_num(mean("mean_err_um"), 2),
+        fmt_num(fold("max_err_um", f64::max), 2),
+        fmt_num(mean("mean_speed_um_s"), 2),
+        fmt_num(fold("min_rho_um", f64::min), 1),
+        fmt_num(mean("end_distance_um"), 2),
+        fmt_num(mean("duration_s"), 1),
+    ));
+    line
 }
 
 /// Records the experiment's path and obstacles once (for figures and analysis).
@@ -540,6 +625,15 @@ fn run_experiment(session: &SessionRef, n: usize, opts: &Map, func: &str) -> Rha
             .collect();
         for (&i, out) in batch.iter().zip(runs) {
             let (run, localizations) = out.map_err(lib_err(func))?;
+            if run.summary.outcome != TrialOutcome::Completed {
+                tracing::warn!(
+                    target: "trial",
+                    "{func}(): experiment {} trial {i}: {}: {}",
+                    exp.name,
+                    run.summary.outcome.as_str(),
+                    run.summary.reason
+                );
+            }
             session
                 .borrow_mut()
                 .begin_unit(&keys[i])
@@ -554,10 +648,21 @@ fn run_experiment(session: &SessionRef, n: usize, opts: &Map, func: &str) -> Rha
             results[i] = Some(value);
         }
     }
-    Ok(results
+    let results: Array = results
         .into_iter()
         .map(|r| r.expect("every trial ran"))
-        .collect())
+        .collect();
+    let maps: Vec<Map> = results
+        .iter()
+        .filter_map(|r| r.clone().try_cast::<Map>())
+        .collect();
+    tracing::info!(
+        target: "trial",
+        "{func}(): experiment {}: {}",
+        exp.name,
+        trials_summary(&maps)
+    );
+    Ok(results)
 }
 
 fn xy(v: &Dynamic, func: &str, arg: &str) -> RhaiResult<[f64; 2]> {
@@ -667,6 +772,24 @@ impl ScriptModule for TrialModule {
                 let sess = s.upgrade().expect("session");
                 let mut out = run_experiment(&sess, 1, &opts, "trial")?;
                 Ok(out.remove(0).cast::<Map>())
+            }
+        );
+        reg!(
+            engine,
+            "trials_summary",
+            ["results: array", "string"],
+            |results: Array| -> RhaiResult<String> {
+                let maps = results
+                    .into_iter()
+                    .enumerate()
+                    .map(|(i, r)| {
+                        r.try_cast::<Map>().ok_or_else(|| {
+                            format!("trials_summary(): results[{i}] must be a trial summary map")
+                                .into()
+                        })
+                    })
+                    .collect::<RhaiResult<Vec<Map>>>()?;
+                Ok(trials_summary(&maps))
             }
         );
         let s = Rc::downgrade(session);

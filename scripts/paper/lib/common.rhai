@@ -19,15 +19,8 @@ fn options(experiment, path) {
     }
 }
 
-/// Prints the mean of the per-trial metrics of `results` (the array trials() returns).
+/// Prints the summary of `results` (the array trials() returns): outcome counts, mean and
+/// worst error, speed, min ρ ("–" without obstacles), end distance, duration.
 fn summarize(name, results) {
-    let n = results.len();
-    let err = 0.0; let worst = 0.0; let speed = 0.0; let rho = 1e9; let done = 0; let dur = 0.0;
-    for r in results {
-        err += r.mean_err_um; speed += r.mean_speed_um_s; dur += r.duration_s;
-        if r.max_err_um > worst { worst = r.max_err_um; }
-        if r.min_rho_um < rho { rho = r.min_rho_um; }
-        if r.outcome == "completed" { done += 1; }
-    }
-    print(`${name}: ${done}/${n} completed, mean error ${err / n} µm, worst ${worst} µm, mean speed ${speed / n} µm/s, min rho ${rho} µm, mean duration ${dur / n} s`);
+    print(`${name}: ${trials_summary(results)}`);
 }
