@@ -148,7 +148,7 @@ pub enum TrialOutcome {
     /// `end_tolerance_um` of L and its estimate within `end_radius_um` of the end point), the
     /// TRUE tip (the estimate where there is no truth) is within `end_radius_um` of the end
     /// point, and the path was traversed in order (the true tip's continued projection reached
-    /// L − `end_tolerance_um`).
+    /// L − `end_radius_um` and every checkpoint of the path was visited).
     Completed,
     /// `max_duration_s` elapsed first.
     Timeout,
@@ -342,10 +342,10 @@ const PROGRESS_INITIAL_UM: f64 = 100.0;
 /// Checkpoints along the path every this arclength [µm]: each must be visited by the tip.
 const CHECKPOINT_STEP_UM: f64 = 5.0;
 /// A checkpoint is visited when the tip comes within this distance [µm] of it, widened near an
-/// obstacle by how far the point lies inside r_s + `CHECKPOINT_OBSTACLE_MARGIN_UM` (the detour
-/// round it must pass outside r_s).
+/// obstacle by how far the point lies inside r_h1 + `CHECKPOINT_OBSTACLE_MARGIN_UM` (the
+/// detour round it runs outside r_s and rejoins the path after l_border).
 const CHECKPOINT_RADIUS_UM: f64 = 10.0;
-const CHECKPOINT_OBSTACLE_MARGIN_UM: f64 = 30.0;
+const CHECKPOINT_OBSTACLE_MARGIN_UM: f64 = 20.0;
 
 struct Evaluator {
     path: std::sync::Arc<crate::geometry::Path>,
@@ -410,7 +410,7 @@ impl Evaluator {
                 let widen = obstacles
                     .iter()
                     .map(|o| {
-                        (o.r_s_um() + CHECKPOINT_OBSTACLE_MARGIN_UM - norm(sub(p, o.center_um())))
+                        (o.r_h1_um() + CHECKPOINT_OBSTACLE_MARGIN_UM - norm(sub(p, o.center_um())))
                             .max(0.0)
                     })
                     .fold(0.0, f64::max);
@@ -460,7 +460,7 @@ impl Evaluator {
 
 /// Outcome and reason of a trial that reached the loop's end criterion at the path end:
 /// completed only if the tip (true, else the estimate) is within `end_radius_um` of the end
-/// point and its continued projection reached L − `end_tolerance_um`.
+/// point, its continued projection reached L − `end_radius_um` and no checkpoint was missed.
 fn end_outcome(
     cfg: &ClosedLoopConfig,
     l_um: f64,
@@ -477,7 +477,7 @@ fn end_outcome(
                 cfg.end_radius_um
             ),
         )
-    } else if s_true_um.is_nan() || s_true_um < l_um - cfg.end_tolerance_um {
+    } else if s_true_um.is_nan() || s_true_um < l_um - cfg.end_radius_um {
         (
             TrialOutcome::Stalled,
             format!(
