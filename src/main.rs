@@ -172,7 +172,7 @@ fn cmd_serve(platform: Option<PathBuf>, listen: std::net::SocketAddr, data: Path
     let _ = rx.recv();
     eprintln!("stopping: a run in progress is stopped safely and its tables saved");
     server.shutdown();
-    Ok(EXIT_INTERRUPTED)
+    Ok(exit_interrupted(SIGINT))
 }
 
 #[derive(Args)]
@@ -924,7 +924,7 @@ fn cmd_emulate(cmd: &nanompc::instrument::emulator::EmulateCommand) -> Result<u8
         println!("listening on {addr}");
         let _ = std::io::stdout().flush();
     })?;
-    Ok(EXIT_INTERRUPTED)
+    Ok(exit_interrupted(SIGINT))
 }
 
 fn main() -> ExitCode {

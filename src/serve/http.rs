@@ -217,7 +217,8 @@ async fn runs(State(app): State<Arc<App>>) -> ApiResult<Json<Value>> {
             "started_at": r.started_at,
             "duration_s": r.duration_s,
             "status": r.status.as_str(),
-            "tables": r.tables.iter().map(|(n, rows)| json!({"name": n, "rows": rows})).collect::<Vec<_>>(),
+            "tables": r.tables.iter().map(|t| json!({"name": t.name, "rows": t.rows, "damage": t.damage})).collect::<Vec<_>>(),
+            "problem": r.problem,
         })).collect::<Vec<_>>()
     })))
 }
