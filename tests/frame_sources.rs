@@ -207,7 +207,8 @@ fn frames_written_while_waiting_arrive_in_order_and_localize_like_in_memory() {
             "frame {k}: {a:?} vs {b:?}"
         );
         assert!((a.x_um - b.x_um).abs() < 0.01 && (a.y_um - b.y_um).abs() < 0.01);
-        assert!((a.t_s - b.t_s).abs() < 1e-9);
+        // t_s = t_start + y_px · line period: the same up to the 0.01 px.
+        assert!((a.t_s - b.t_s).abs() < 0.01 * got.line_period_s());
         assert!((a.x_um - path_um(k)[0]).abs() < 0.5 && (a.y_um - path_um(k)[1]).abs() < 0.5);
         assert_eq!(a.x_true_um, None, "folder frames carry no truth");
     }
