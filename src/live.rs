@@ -29,6 +29,9 @@ pub struct LiveHooks {
     pub stop_request: Option<Arc<AtomicBool>>,
     /// Simulated seconds per wall-clock second (1 = real time); None: as fast as possible.
     pub pace: Option<f64>,
+    /// The run's interrupt flag (Ctrl-C, SIGTERM): the closed loop polls it at every event and
+    /// ends the trial with [`crate::interrupt::Interrupted`] (issue 10 item 20).
+    pub interrupt: Option<Arc<AtomicBool>>,
 }
 
 /// Hooks are compared by identity (configurations compare equal when they share the hooks).
@@ -44,11 +47,22 @@ impl PartialEq for LiveHooks {
             (None, None) => true,
             _ => false,
         };
-        sinks && same(&self.stop_request, &other.stop_request) && self.pace == other.pace
+        sinks
+            && same(&self.stop_request, &other.stop_request)
+            && same(&self.interrupt, &other.interrupt)
+            && self.pace == other.pace
     }
 }
 
 impl LiveHooks {
+    /// `Err(Interrupted)` once the run's interrupt flag is raised.
+    pub fn check_interrupt(&self) -> Result<(), crate::interrupt::Interrupted> {
+        match &self.interrupt {
+            Some(f) => crate::interrupt::Interrupted::check(f),
+            None => Ok(()),
+        }
+    }
+
     /// True once a stop was requested.
     pub fn stop_requested(&self) -> bool {
         self.stop_request

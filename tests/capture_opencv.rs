@@ -175,6 +175,9 @@ fn capture_errors_are_clear() {
     let t: toml::Table =
         toml::from_str("source = \"capture\"\ndevice = 0\npath = \"a.avi\"\nscale_um_per_px = 1")
             .unwrap();
-    let e = frame_source_from_toml(&t, dir.path()).unwrap_err();
+    let e = match frame_source_from_toml(&t, dir.path()) {
+        Ok(_) => panic!("a capture table with both `device` and `path` was accepted"),
+        Err(e) => e,
+    };
     assert!(e.to_string().contains("exactly one of"), "{e}");
 }

@@ -735,3 +735,79 @@ fn outcome_names() {
         ["completed", "timeout", "collision", "stalled", "aborted"]
     );
 }
+
+/// A stage that raises the run's interrupt flag once its clock passes `raise_at_s`.
+struct RaisingStage {
+    inner: KinematicStage<AnalyticVelocityModel>,
+    flag: Arc<std::sync::atomic::AtomicBool>,
+    raise_at_s: f64,
+}
+
+impl nanompc::plant::Stage for RaisingStage {
+    fn axes(&self) -> &[nanompc::axis::Axis] {
+        self.inner.axes()
+    }
+    fn set_drive(
+        &mut self,
+        axis: nanompc::axis::Axis,
+        drive: nanompc::plant::Drive,
+    ) -> Result<(), nanompc::plant::PlantError> {
+        self.inner.set_drive(axis, drive)
+    }
+    fn stop(&mut self, axis: nanompc::axis::Axis) -> Result<(), nanompc::plant::PlantError> {
+        self.inner.stop(axis)
+    }
+    fn drive(&self, axis: nanompc::axis::Axis) -> Option<nanompc::plant::Drive> {
+        self.inner.drive(axis)
+    }
+    fn advance(&mut self, dt_s: f64) -> Result<(), nanompc::plant::PlantError> {
+        self.inner.advance(dt_s)?;
+        if self.inner.time_s() >= self.raise_at_s {
+            self.flag.store(true, std::sync::atomic::Ordering::SeqCst);
+        }
+        Ok(())
+    }
+    fn time_s(&self) -> f64 {
+        self.inner.time_s()
+    }
+    fn true_position_um(&self) -> Option<[f64; 3]> {
+        self.inner.true_position_um()
+    }
+    fn max_frequency_hz(&self) -> f64 {
+        self.inner.max_frequency_hz()
+    }
+}
+
+/// Issue 10 item 20: the closed loop polls the run's interrupt flag at every event, not between
+/// trials — it ends the trial with `Interrupted` at its next event after the flag (in stage
+/// time: within one trace sample, 0.1 s) with both axes stopped.
+#[test]
+fn an_interrupt_ends_the_trial_at_its_next_event_with_the_axes_stopped() {
+    use nanompc::axis::Axis;
+    use nanompc::plant::Stage;
+    let model = AnalyticVelocityModel::paper_like();
+    let flag = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let raise_at_s = 7.0;
+    let mut stage = RaisingStage {
+        inner: KinematicStage::new(model.clone(), [0.0, 0.0]),
+        flag: flag.clone(),
+        raise_at_s,
+    };
+    let mut sensor = IdealSensor::new(FRAME_INTERVAL_S, NOISE_UM, 1).unwrap();
+    let path = Path::line([0.0, 0.0], [200.0, 0.0]).unwrap();
+    let mut ctl =
+        Controller::new(MpcConfig::default(), Arc::new(path), &[], Arc::new(model)).unwrap();
+    let mut lc = ClosedLoopConfig::default();
+    lc.live.interrupt = Some(flag);
+    let err = run_closed_loop(&mut stage, &mut sensor, &mut ctl, &lc).unwrap_err();
+    assert!(
+        nanompc::interrupt::is_interrupt(&err),
+        "expected an interrupt, got {err}"
+    );
+    let t = stage.time_s();
+    assert!(
+        (raise_at_s..=raise_at_s + lc.eval_dt_s + 1e-9).contains(&t),
+        "stopped at {t} s, flag raised at {raise_at_s} s"
+    );
+    assert!(stage.drive(Axis::X).is_none() && stage.drive(Axis::Y).is_none());
+}

@@ -529,6 +529,17 @@ fn apply(stage: &mut dyn Stage, step: &ControlStep) -> Result<(), MpcError> {
 
 /// Runs one closed-loop trial from the stage's current state (its clock and position). The
 /// stage stays idle until the sensor delivers the first measurement.
+/// On a raised interrupt flag: stop both axes, then end the trial with `Interrupted`.
+fn stop_if_interrupted(stage: &mut dyn Stage, cfg: &ClosedLoopConfig) -> Result<(), MpcError> {
+    if let Err(i) = cfg.live.check_interrupt() {
+        for axis in [crate::axis::Axis::X, crate::axis::Axis::Y] {
+            stage.stop(axis)?;
+        }
+        return Err(MpcError::Interrupted(i));
+    }
+    Ok(())
+}
+
 pub fn run_closed_loop(
     stage: &mut dyn Stage,
     sensor: &mut dyn PositionSensor,
@@ -556,6 +567,7 @@ pub fn run_closed_loop(
         let t_next = sensor.next_event_s().min(deadline).max(now + TIME_EPS_S);
         stage.advance(t_next - now)?;
         pacer.wait(stage.time_s(), &cfg.live);
+        stop_if_interrupted(stage, cfg)?;
         if let Some(r) = sensor.poll(stage) {
             let measured = matches!(r, SensorReading::Measured { .. });
             controller.observe(r);
@@ -755,6 +767,7 @@ pub fn run_closed_loop(
                 .max(t + TIME_EPS_S);
             stage.advance(t_next - t)?;
             pacer.wait(stage.time_s(), &cfg.live);
+            stop_if_interrupted(stage, cfg)?;
             if let Some(r) = sensor.poll(stage) {
                 controller.observe(r);
             }

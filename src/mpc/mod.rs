@@ -35,6 +35,9 @@ pub enum MpcError {
     /// The velocity maps do not cover the controller's input box (15) (axis, direction, boxes).
     #[error("velocity maps: {0}")]
     MapCoverage(String),
+    /// The run's interrupt flag was raised during the trial (Ctrl-C, SIGTERM).
+    #[error("trial stopped: {0}")]
+    Interrupted(#[source] crate::interrupt::Interrupted),
     #[error("no position measurement within {0} s")]
     NoMeasurement(f64),
     #[error(transparent)]

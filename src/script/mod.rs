@@ -323,6 +323,7 @@ pub fn execute(
         sink: options.live.clone(),
         stop_request: Some(options.stop_request.clone()),
         pace: options.pace,
+        interrupt: Some(options.interrupt.clone()),
     };
     let engine = build_engine(&session, options, sources.clone());
     let registry = calls::Registry::from_engine(&engine);

@@ -21,7 +21,7 @@ use super::source::LiveConfig;
 use super::{check_positive, Frame, FrameSource, VisionError};
 use crate::plant::Stage;
 use opencv::core::{Mat, MatTraitConst, Vector, CV_16U, CV_8U};
-use opencv::prelude::{VideoCaptureTrait, VideoCaptureTraitConst};
+use opencv::prelude::{MatTraitConstManual, VideoCaptureTrait, VideoCaptureTraitConst};
 use opencv::{imgproc, videoio};
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
@@ -183,7 +183,7 @@ fn open_capture(
                     reason: "no such file".into(),
                 });
             }
-            videoio::VideoCapture::from_file(&p.to_string_lossy(), api)
+            videoio::VideoCapture::from_file(p.as_os_str(), api)
         }
         CaptureTarget::Url(u) => videoio::VideoCapture::from_file_with_params(u, api, &params),
     }
@@ -321,6 +321,7 @@ impl CaptureSource {
         });
         let (tx, rx) = std::sync::mpsc::channel();
         let reader = {
+            let name = target.to_string();
             let (target, cfg, shared) = (target.clone(), cfg.clone(), shared.clone());
             std::thread::Builder::new()
                 .name("nanompc-capture".into())
@@ -344,7 +345,7 @@ impl CaptureSource {
                     }
                 })
                 .map_err(|e| VisionError::SourceFailed {
-                    frame_source: target.to_string(),
+                    frame_source: name,
                     reason: format!("cannot start the reader thread: {e}"),
                 })?
         };
@@ -512,11 +513,10 @@ pub fn write_video(
     )
     .map_err(werr)?;
     let size = opencv::core::Size::new(w as i32, h as i32);
-    let mut writer =
-        match videoio::VideoWriter::new(&path.to_string_lossy(), code, fps, size, false) {
-            Ok(wr) => wr,
-            Err(_) => return Ok(false),
-        };
+    let mut writer = match videoio::VideoWriter::new(path.as_os_str(), code, fps, size, false) {
+        Ok(wr) => wr,
+        Err(_) => return Ok(false),
+    };
     use opencv::prelude::{VideoWriterTrait, VideoWriterTraitConst};
     if !writer.is_opened().map_err(werr)? {
         return Ok(false);
