@@ -546,12 +546,11 @@ fn run_campaign(
             None => pending.push(k),
         }
     }
-    trial::partition_trial_tables(session)?;
     session.borrow_mut().progress_batch();
     let threads = rayon::current_num_threads().max(1);
     for batch in pending.chunks(threads) {
         if session.borrow().interrupted() {
-            return fail("campaign(): interrupted");
+            return super::args::interrupted();
         }
         let mut drawn = Vec::with_capacity(batch.len());
         for &k in batch {
@@ -609,6 +608,8 @@ fn run_campaign(
         }
         session.borrow_mut().progress_batch();
     }
+    // After every unit, so the held rows of reused units keep their order.
+    trial::partition_trial_tables(session)?;
     Ok(results
         .into_iter()
         .map(|r| r.expect("every trial ran"))

@@ -634,7 +634,6 @@ fn run_experiment(session: &SessionRef, n: usize, opts: &Map, func: &str) -> Rha
             None => pending.push(i),
         }
     }
-    partition_trial_tables(session)?;
     session.borrow_mut().progress_batch();
     let threads = rayon::current_num_threads().max(1);
     for batch in pending.chunks(threads) {
@@ -676,6 +675,9 @@ fn run_experiment(session: &SessionRef, n: usize, opts: &Map, func: &str) -> Rha
         }
         session.borrow_mut().progress_batch();
     }
+    // After every unit: declaring the layout reads the tables, which adds held rows (the
+    // order of reused units' rows is kept only while units are still pending).
+    partition_trial_tables(session)?;
     let results: Array = results
         .into_iter()
         .map(|r| r.expect("every trial ran"))
