@@ -127,6 +127,10 @@ struct RunArgs {
     /// Resume an unfinished run: same seed and params, completed units of work are reused.
     #[arg(long, value_name = "RUN_DIR")]
     resume: Option<PathBuf>,
+    /// Platform file naming the run's stage and microscope
+    /// (characterization/platforms/*.toml); default: the embedded simulated platform.
+    #[arg(long, value_name = "FILE")]
+    platform: Option<PathBuf>,
     /// Only errors on the terminal (the run log keeps everything).
     #[arg(long, short)]
     quiet: bool,
@@ -314,6 +318,10 @@ fn cmd_run(args: RunArgs) -> Result<u8> {
         })
         .context("installing the Ctrl-C handler")?;
     }
+    let platform = match &args.platform {
+        Some(p) => Some(nanompc::device::Platform::from_file(p)?),
+        None => None,
+    };
     let options = RunOptions {
         limits: Limits {
             max_operations: args.max_ops,
@@ -323,6 +331,8 @@ fn cmd_run(args: RunArgs) -> Result<u8> {
         quiet: args.quiet,
         progress: !args.quiet && std::io::stdout().is_terminal(),
         interrupt,
+        platform,
+        ..RunOptions::default()
     };
     let report = script::execute(&args.script, &script_text, run, params, &options)?;
     tracing::info!(

@@ -20,10 +20,12 @@ pub mod characterize;
 mod core;
 pub mod error;
 mod modules;
+pub mod platform;
 mod resolver;
 pub mod session;
 pub mod stage;
 pub mod trial;
+pub mod units;
 pub mod vision;
 
 pub use self::core::{
@@ -84,6 +86,11 @@ pub struct RunOptions {
     pub progress: bool,
     /// Set by the Ctrl-C handler; the script stops at its next operation.
     pub interrupt: Arc<AtomicBool>,
+    /// Set by a stop request (the workspace's Stop button): the running trial is aborted
+    /// (stop sent to every axis, outcome `aborted`).
+    pub stop_request: Arc<AtomicBool>,
+    /// The platform selected with `--platform` (None: the embedded simulated platform).
+    pub platform: Option<crate::device::Platform>,
 }
 
 impl Default for RunOptions {
@@ -93,6 +100,8 @@ impl Default for RunOptions {
             quiet: true,
             progress: false,
             interrupt: Arc::new(AtomicBool::new(false)),
+            stop_request: Arc::new(AtomicBool::new(false)),
+            platform: None,
         }
     }
 }
@@ -225,6 +234,13 @@ pub fn execute(
         options.interrupt.clone(),
         options.progress,
     )));
+    {
+        let mut s = session.borrow_mut();
+        s.stop_request = options.stop_request.clone();
+        if let Some(p) = &options.platform {
+            s.devices.select(p.clone());
+        }
+    }
     let engine = build_engine(&session, options, sources.clone());
     let sigs = signatures(&engine);
 

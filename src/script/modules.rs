@@ -11,5 +11,6 @@ pub fn modules() -> Vec<Box<dyn ScriptModule>> {
         Box::new(super::characterize::CharacterizeModule),
         Box::new(super::trial::TrialModule),
         Box::new(super::vision::VisionModule),
+        Box::new(super::platform::PlatformModule),
     ]
 }

@@ -11,12 +11,10 @@ use super::{characterize::MapHandle, ScriptModule};
 use crate::geometry::{Obstacle, Path, PathSpec};
 use crate::mpc::{
     run_closed_loop, ClosedLoopConfig, Controller, IdealSensor, MpcConfig, MpcError,
-    PositionSensor, StepRecord, TracePoint, TrialRun, TrialSummary,
+    PositionSensor, StepRecord, TracePoint, TrialRun, TrialSummary, Watchdog,
 };
-use crate::plant::PlatformParams;
 use crate::velocity_map::{MapFile, MapSet};
 use polars::prelude::*;
-use rayon::prelude::*;
 use rhai::{Array, Dynamic, Engine, Map};
 use std::rc::Rc;
 use std::sync::{Arc, OnceLock};
@@ -112,7 +110,12 @@ impl Sensor {
 }
 
 impl SensorSpec {
-    fn build(&self, seed: u64, obstacles: &[Obstacle]) -> Result<Sensor, MpcError> {
+    fn build(
+        &self,
+        seed: u64,
+        obstacles: &[Obstacle],
+        truth: crate::device::TruthHandle,
+    ) -> Result<Sensor, MpcError> {
         match *self {
             SensorSpec::Sem {
                 scan_mode,
@@ -136,8 +139,9 @@ impl SensorSpec {
                         .collect(),
                     ..Default::default()
                 };
-                let sensor = crate::feedback::SemSensor::new(cfg, scene, sample_every_lines)
-                    .map_err(|e| MpcError::Solver(format!("SEM sensor: {e}")))?;
+                let sensor =
+                    crate::feedback::SemSensor::simulated(cfg, scene, sample_every_lines, truth)
+                        .map_err(|e| MpcError::Solver(format!("SEM sensor: {e}")))?;
                 Ok(Sensor::Sem(Box::new(sensor)))
             }
             SensorSpec::Ideal {
@@ -146,12 +150,21 @@ impl SensorSpec {
                 latency_s,
                 loss_probability,
             } => Ok(Sensor::Ideal(
-                IdealSensor::new(interval_s, noise_um, seed)?
+                IdealSensor::new(truth, interval_s, noise_um, seed)?
                     .with_latency(latency_s)?
                     .with_loss_probability(loss_probability)?,
             )),
         }
     }
+}
+
+/// Where an experiment's trials run.
+#[derive(Clone)]
+enum StageChoice {
+    /// A simulation: every trial builds its own copy (parallel, seeded per trial).
+    Sim(StageSpec),
+    /// The platform's physical stage, opened once for the run; trials run one after another.
+    Run,
 }
 
 /// Everything one experiment's trials share.
@@ -161,7 +174,11 @@ struct Experiment {
     path: Arc<Path>,
     obstacles: Vec<Obstacle>,
     maps: Arc<MapSet>,
-    stage: StageSpec,
+    stage: StageChoice,
+    /// Pace a simulated stage to the wall clock.
+    realtime: bool,
+    /// The platform's microscope (used on a physical stage).
+    microscope: crate::device::MicroscopeConfig,
     sensor: SensorSpec,
     mpc: MpcConfig,
     closed_loop: ClosedLoopConfig,
@@ -173,10 +190,87 @@ type TrialOutput = (TrialRun, Vec<crate::vision::Measurement>);
 /// Builds and runs trial `trial` with `seed` (stage, sensor and controller are all built here, so
 /// trials are independent and can run on any thread).
 fn run_one(exp: &Experiment, trial: u64, seed: u64) -> Result<TrialOutput, MpcError> {
-    let mut stage = exp.stage.build_send(derived_seed(seed, "stage"))?;
-    let mut sensor = exp
-        .sensor
-        .build(derived_seed(seed, "sensor"), &exp.obstacles)?;
+    let StageChoice::Sim(spec) = &exp.stage else {
+        unreachable!("trials on the run's stage go through run_on_device")
+    };
+    let mut stage = spec.device(derived_seed(seed, "stage"))?;
+    if exp.realtime {
+        stage = stage.paced_to_wall_clock();
+    }
+    let truth = stage.truth();
+    let mut sensor =
+        exp.sensor
+            .build(derived_seed(seed, "sensor"), &exp.obstacles, truth.clone())?;
+    let run = run_built(
+        exp,
+        trial,
+        seed,
+        &mut stage,
+        Some(truth.as_ref()),
+        &mut sensor,
+    )?;
+    Ok((run, sensor.localizations().to_vec()))
+}
+
+/// Runs trial `trial` on the run's physical stage, from where the stage is, with the platform's
+/// microscope (no ground truth: the true-position columns are NaN).
+fn run_on_device(
+    exp: &Experiment,
+    trial: u64,
+    seed: u64,
+    stage: &mut dyn crate::device::Positioner,
+) -> Result<TrialOutput, MpcError> {
+    let mut sensor = Sensor::Sem(Box::new(
+        live_sensor(&exp.microscope).map_err(MpcError::Solver)?,
+    ));
+    let run = run_built(exp, trial, seed, stage, None, &mut sensor)?;
+    Ok((run, sensor.localizations().to_vec()))
+}
+
+/// A sensor on the platform's (non-simulated) microscope.
+fn live_sensor(m: &crate::device::MicroscopeConfig) -> Result<crate::feedback::SemSensor, String> {
+    use crate::device::MicroscopeConfig as M;
+    // The localizer's template: cut from the simulated SEM's probe (the emulated world renders
+    // the same probe).
+    let (sem, localizer) = crate::feedback::simulated_sem(
+        crate::vision::SemConfig::default(),
+        crate::vision::SceneConfig::default(),
+    )
+    .map_err(|e| e.to_string())?;
+    let timing = crate::feedback::FrameTiming::of_sem(&sem);
+    let source: crate::feedback::BoxedFrameSource = match m {
+        M::Sim { .. } => {
+            return Err(
+                "the simulated microscope draws the probe at the true position, which a \
+                        physical stage does not have: set [microscope] source to replay, folder \
+                        or capture"
+                    .into(),
+            )
+        }
+        M::Replay { dir, config } => Box::new(
+            crate::vision::ReplayFolder::open(dir, config.clone()).map_err(|e| e.to_string())?,
+        ),
+        M::Live { source, .. } => {
+            return Err(format!(
+                "frame source `{source}` is not built in this branch (it comes with the \
+                 `frames` branch)"
+            ))
+        }
+    };
+    Ok(crate::feedback::SemSensor::new(
+        source, localizer, timing, 1, None,
+    ))
+}
+
+/// Runs one closed-loop trial on built devices.
+fn run_built(
+    exp: &Experiment,
+    trial: u64,
+    seed: u64,
+    stage: &mut dyn crate::device::Positioner,
+    truth: Option<&dyn crate::device::Truth>,
+    sensor: &mut Sensor,
+) -> Result<TrialRun, MpcError> {
     let mut controller = Controller::new(
         exp.mpc.clone(),
         exp.path.clone(),
@@ -186,8 +280,7 @@ fn run_one(exp: &Experiment, trial: u64, seed: u64) -> Result<TrialOutput, MpcEr
     let mut config = exp.closed_loop.clone();
     config.trial = trial;
     config.seed = seed;
-    let run = run_closed_loop(stage.as_mut(), sensor.as_dyn(), &mut controller, &config)?;
-    Ok((run, sensor.localizations().to_vec()))
+    run_closed_loop(stage, truth, sensor.as_dyn(), &mut controller, &config)
 }
 
 fn step_frame(exp: &str, rows: &[StepRecord]) -> PolarsResult<DataFrame> {
@@ -233,6 +326,10 @@ fn step_frame(exp: &str, rows: &[StepRecord]) -> PolarsResult<DataFrame> {
         "stopped_y" => col!(stopped_y),
         "map_gain_x" => col!(map_gain_x),
         "map_gain_y" => col!(map_gain_y),
+        "compute_s" => col!(compute_s),
+        "frame_age_s" => col!(frame_age_s),
+        "late_s" => col!(late_s),
+        "deadline_miss" => col!(deadline_miss),
     )
 }
 
@@ -269,6 +366,9 @@ fn summary_frame(exp: &str, s: &TrialSummary) -> PolarsResult<DataFrame> {
         "qp_fallbacks" => [s.qp_fallbacks as i64],
         "mean_solve_us" => [s.mean_solve_us],
         "max_solve_us" => [s.max_solve_us],
+        "reason" => [s.reason.as_str()],
+        "stop_latency_s" => [s.stop_latency_s],
+        "deadline_misses" => [s.deadline_misses as i64],
     )
 }
 
@@ -285,6 +385,7 @@ fn summary_map(exp: &str, s: &TrialSummary) -> Map {
     m.insert("duration_s".into(), s.duration_s.into());
     m.insert("steps".into(), (s.steps as i64).into());
     m.insert("violations".into(), (s.constraint_violations as i64).into());
+    m.insert("reason".into(), s.reason.as_str().into());
     m
 }
 
@@ -327,6 +428,10 @@ const TRIAL_OPTIONS: &[&str] = &[
     "controller",
     "max_duration_s",
     "export_qp_steps",
+    "realtime",
+    "max_lost_frames",
+    "max_frame_age_s",
+    "deadline_s",
 ];
 
 fn experiment(session: &SessionRef, opts: &Map, func: &str) -> RhaiResult<Experiment> {
@@ -368,13 +473,19 @@ fn experiment(session: &SessionRef, opts: &Map, func: &str) -> RhaiResult<Experi
         },
         None => default_maps(),
     };
+    let platform = session.borrow().devices.platform();
     let stage = match o.raw("stage") {
         Some(v) => match v.clone().try_cast::<StageHandle>() {
-            Some(h) => h.spec,
+            Some(h) => StageChoice::Sim(h.spec),
             None => return fail(format!("{func}(): option `stage` must be a Stage")),
         },
-        None => StageSpec::Physics(Arc::new(PlatformParams::default_platform())),
+        None => match platform.sim_stage() {
+            Some(spec) => StageChoice::Sim(spec.clone()),
+            None => StageChoice::Run,
+        },
     };
+    let realtime = o.bool_or("realtime", platform.realtime)?;
+    let on_device = matches!(stage, StageChoice::Run);
     let sensor = match o.text_or("sensor", "ideal")?.as_str() {
         "ideal" => {
             let interval_s = o.num_or("interval_s", 1.3, 1e-3, 1e3, "s")?;
@@ -405,8 +516,46 @@ fn experiment(session: &SessionRef, opts: &Map, func: &str) -> RhaiResult<Experi
         None => MpcConfig::default(),
     };
     mpc.validate().map_err(lib_err(func))?;
+    if on_device && o.text_or("sensor", "ideal")? == "ideal" {
+        return fail(format!(
+            "{func}(): sensor `ideal` reads the true position, which {} with stage driver `{}` \
+             does not have: use sensor: \"sem\" (the platform's microscope)",
+            platform.describe(),
+            platform.stage_driver()
+        ));
+    }
+    // On a wall clock the watchdog defaults to: 5 lost frames, frames older than 5 frame periods,
+    // steps applied more than 0.5 s late (hardware only). Off in simulated time.
+    let wall = on_device || realtime;
+    let frame_s = match sensor {
+        SensorSpec::Ideal { interval_s, .. } => interval_s,
+        SensorSpec::Sem { scan_mode, .. } => crate::vision::SemConfig {
+            scan_mode,
+            ..Default::default()
+        }
+        .effective_frame_time_s(),
+    };
+    let session_ref = session.borrow();
+    let watchdog = Watchdog {
+        max_lost_frames: match o.raw("max_lost_frames") {
+            Some(_) => Some(o.count_or("max_lost_frames", 5, 1_000_000)?.max(1) as u32),
+            None => wall.then_some(5),
+        },
+        max_frame_age_s: match o.num_opt("max_frame_age_s", 1e-3, 1e6, "s")? {
+            Some(a) => Some(a),
+            None => wall.then_some(5.0 * frame_s),
+        },
+        deadline_s: match o.num_opt("deadline_s", 1e-3, 1e6, "s")? {
+            Some(d) => Some(d),
+            None => on_device.then_some(0.5),
+        },
+        interrupt: Some(session_ref.interrupt.clone()),
+        stop_request: Some(session_ref.stop_request.clone()),
+    };
+    drop(session_ref);
     let mut closed_loop = ClosedLoopConfig {
         max_duration_s: o.num_opt("max_duration_s", 1.0, 1e6, "s")?,
+        watchdog,
         ..ClosedLoopConfig::default()
     };
     if let Some(steps) = o.nums_opt("export_qp_steps", 0.0, 1e9, "")? {
@@ -419,6 +568,8 @@ fn experiment(session: &SessionRef, opts: &Map, func: &str) -> RhaiResult<Experi
         obstacles,
         maps,
         stage,
+        realtime,
+        microscope: platform.microscope.clone(),
         sensor,
         mpc,
         closed_loop,
@@ -506,57 +657,60 @@ fn append_run(
 }
 
 /// Runs trials `0..n` of an experiment: each a unit of work `trial/<experiment>/<i>` seeded by
-/// (run seed, key); pending trials run in parallel batches and are committed in order.
+/// (run seed, key), run by the session's unit runner ([`super::units::run_units`]).
 fn run_experiment(session: &SessionRef, n: usize, opts: &Map, func: &str) -> RhaiResult<Array> {
     let exp = experiment(session, opts, func)?;
     record_geometry(session, &exp)?;
     let run_seed = session.borrow().seed;
     let keys: Vec<String> = (0..n).map(|i| format!("trial/{}/{i}", exp.name)).collect();
     let mut results: Vec<Option<Dynamic>> = vec![None; n];
-    let mut pending = Vec::new();
-    for (i, key) in keys.iter().enumerate() {
-        match session
-            .borrow_mut()
-            .reuse_unit(key)
-            .map_err(lib_err(func))?
-        {
-            Some(json) => results[i] = Some(super::from_json_exact(&json)),
-            None => pending.push(i),
+    let seed_of = |i: usize| derived_seed(run_seed, &keys[i]);
+    // A simulated trial stopped by Ctrl-C or a stop request is not committed: resume re-runs
+    // it, so a resumed run equals an uninterrupted one. On the run's devices an aborted trial is
+    // always committed (what the hardware did is kept).
+    let run = |i: usize| -> Result<TrialOutput, String> {
+        let out = run_one(&exp, i as u64, seed_of(i)).map_err(|e| e.to_string())?;
+        let s = &out.0.summary;
+        let flags = &exp.closed_loop.watchdog;
+        let stopped = [&flags.interrupt, &flags.stop_request]
+            .into_iter()
+            .flatten()
+            .any(|f| f.load(std::sync::atomic::Ordering::Relaxed));
+        if s.outcome == crate::mpc::TrialOutcome::Aborted && stopped {
+            return Err(format!("trial {i}: {}", s.reason));
         }
-    }
-    let threads = rayon::current_num_threads().max(1);
-    for batch in pending.chunks(threads) {
-        if session.borrow().interrupted() {
-            return fail(format!("{func}(): interrupted"));
-        }
-        let seeds: Vec<u64> = batch
-            .iter()
-            .map(|&i| derived_seed(run_seed, &keys[i]))
-            .collect();
-        let runs: Vec<Result<TrialOutput, MpcError>> = batch
-            .par_iter()
-            .zip(&seeds)
-            .map(|(&i, &seed)| run_one(&exp, i as u64, seed))
-            .collect();
-        for (&i, out) in batch.iter().zip(runs) {
-            let (run, localizations) = out.map_err(lib_err(func))?;
-            session
-                .borrow_mut()
-                .begin_unit(&keys[i])
-                .map_err(lib_err(func))?;
+        Ok(out)
+    };
+    let mut on_device = |i: usize| -> Result<TrialOutput, String> {
+        let mut s = session.borrow_mut();
+        let stage = s.devices.stage().map_err(|e| e.to_string())?;
+        run_on_device(&exp, i as u64, seed_of(i), stage).map_err(|e| e.to_string())
+    };
+    let work = match exp.stage {
+        StageChoice::Sim(_) => super::units::Work::PerUnitCopies(&run),
+        StageChoice::Run => super::units::Work::OnRunDevices(&mut on_device),
+    };
+    let mut values: Vec<Option<Dynamic>> = vec![None; n];
+    super::units::run_units(
+        session,
+        func,
+        &keys,
+        work,
+        &mut |i, json| results[i] = Some(super::from_json_exact(&json)),
+        &mut |i, (run, localizations): TrialOutput| {
             append_run(session, &exp.name, &run, i as u64, &localizations)?;
             let value = Dynamic::from_map(summary_map(&exp.name, &run.summary));
             let json = super::to_json_exact(&value).expect("plain summary");
-            session
-                .borrow_mut()
-                .commit_unit(json)
-                .map_err(lib_err(func))?;
-            results[i] = Some(value);
-        }
-    }
+            values[i] = Some(value);
+            let abort = (run.summary.outcome == crate::mpc::TrialOutcome::Aborted)
+                .then(|| format!("trial {i} aborted: {}", run.summary.reason));
+            Ok((json, abort))
+        },
+    )?;
     Ok(results
         .into_iter()
-        .map(|r| r.expect("every trial ran"))
+        .zip(values)
+        .map(|(r, v)| r.or(v).expect("every trial ran"))
         .collect())
 }
 
