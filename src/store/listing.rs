@@ -253,6 +253,7 @@ mod tests {
         let dir = run.dir().to_path_buf();
         assert_eq!(open_manifest(&dir).unwrap().1, RunStatus::Running);
         drop(run); // as if the process died: the OS drops the lock
+        assert!(lock::wait_released(&dir));
         assert_eq!(open_manifest(&dir).unwrap().1, RunStatus::Crashed);
         assert_eq!(
             list_runs(root.path()).unwrap()[0].status,

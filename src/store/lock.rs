@@ -183,6 +183,20 @@ pub fn is_held(dir: &Path) -> bool {
     }
 }
 
+/// Waits (up to 5 s) until nobody holds the lock of `dir`. For tests: a child process that
+/// another thread forks (to run `git`, say) shares this process's open files until it execs,
+/// so an `flock` can outlive its `File` by that window; a dying process frees it the same way.
+#[cfg(test)]
+pub(crate) fn wait_released(dir: &Path) -> bool {
+    for _ in 0..500 {
+        if !is_held(dir) {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    false
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -207,7 +221,7 @@ mod tests {
         );
         // Dropping (as a dying process does) frees it; the stale file stays and is reused.
         drop(lock);
-        assert!(!is_held(d.path()));
+        assert!(wait_released(d.path()));
         let lock = RunLock::acquire(d.path()).unwrap();
         lock.release();
         assert!(!d.path().join(LOCK).exists());
