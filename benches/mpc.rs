@@ -7,15 +7,16 @@ use std::time::{Duration, Instant};
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use nanompc::axis::Axis;
+use nanompc::device::{Actuator, Clock, SimStage};
 use nanompc::geometry::{Obstacle, Path};
-use nanompc::mpc::testing::{AnalyticVelocityModel, KinematicStage};
+use nanompc::mpc::testing::{sim_device, AnalyticVelocityModel, KinematicStage};
 use nanompc::mpc::{Controller, IdealSensor, MpcConfig, PositionSensor};
-use nanompc::plant::{Drive, Stage};
+use nanompc::plant::Drive;
 
 /// A controller embedded in a loop: `step` advances the loop by one control period and returns
 /// the wall time of the controller step alone.
 struct Loop {
-    stage: KinematicStage<AnalyticVelocityModel>,
+    stage: SimStage,
     sensor: IdealSensor,
     ctl: Controller,
 }
@@ -30,9 +31,10 @@ impl Loop {
             horizon_steps: n,
             ..MpcConfig::default()
         };
+        let (stage, truth) = sim_device(KinematicStage::new(model.clone(), [0.0, 0.0]));
         let mut l = Loop {
-            stage: KinematicStage::new(model.clone(), [0.0, 0.0]),
-            sensor: IdealSensor::new(1.3, 0.1, 1).unwrap(),
+            stage,
+            sensor: IdealSensor::new(truth, 1.3, 0.1, 1).unwrap(),
             ctl: Controller::new(cfg, path, &obs, Arc::new(model)).unwrap(),
         };
         l.advance(1.4);
@@ -40,19 +42,19 @@ impl Loop {
     }
 
     fn advance(&mut self, dt: f64) {
-        let t_end = self.stage.time_s() + dt;
-        while self.stage.time_s() < t_end - 1e-9 {
-            let t = self.stage.time_s();
+        let t_end = self.stage.now_s() + dt;
+        while self.stage.now_s() < t_end - 1e-9 {
+            let t = self.stage.now_s();
             let next = t_end.min(self.sensor.next_event_s()).max(t + 1e-9);
             self.stage.advance(next - t).unwrap();
-            if let Some(r) = self.sensor.poll(&self.stage) {
+            if let Some(r) = self.sensor.poll(self.stage.now_s()).unwrap() {
                 self.ctl.observe(r);
             }
         }
     }
 
     fn step(&mut self) -> Duration {
-        let now = self.stage.time_s();
+        let now = self.stage.now_s();
         let t0 = Instant::now();
         let out = black_box(self.ctl.step(now));
         let el = t0.elapsed();

@@ -1,18 +1,53 @@
-//! SEM feedback adapters: the simulated microscope plus the template-matching localizer as the
-//! closed loop's [`PositionSensor`] and as the sweeps' [`PositionProbe`]. This is what the paper's
-//! controller sees: one position per frame (scan mode 1: every 1.3 s), timestamped with the
-//! acquisition time of the tip's image line, with the frame's skew, noise and lost frames.
+//! Microscope feedback adapters: any [`FrameSource`] (the simulated SEM, a replayed or live
+//! folder, a capture device) plus the template-matching localizer as the closed loop's
+//! [`PositionSensor`] and as the sweeps' [`PositionProbe`]. This is what the paper's controller
+//! sees: one position per frame (scan mode 1: every 1.3 s), timestamped with the acquisition
+//! time of the tip's image line, with the frame's skew, noise and lost frames.
 //!
-//! Architecture invariant: the adapters read the stage's true position only to let the simulated
-//! SEM draw the probe; what they return is what the localizer measured in the image.
+//! Architecture invariant: the adapters hold a truth handle only when the frame source is a
+//! simulation that has to draw the probe; what they return is what the localizer measured in
+//! the image.
 
 use crate::axis::Axis;
 use crate::characterize::{PositionProbe, ProbeError, ProbeSample};
-use crate::mpc::{PositionSensor, SensorReading};
+use crate::device::{Positioner, Truth, TruthHandle, World};
+use crate::mpc::{PositionSensor, SensorError, SensorReading};
 use crate::plant::{Drive, PlantError, Stage};
 use crate::vision::{
     FrameSource, Localizer, LocalizerConfig, Measurement, SceneConfig, Sem, SemConfig, VisionError,
 };
+
+/// A frame source that can move to a worker thread.
+pub type BoxedFrameSource = Box<dyn FrameSource + Send>;
+
+/// Raster timing of a frame source in the loop's clock.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameTiming {
+    /// Time between lines [s].
+    pub line_period_s: f64,
+    /// Time from line 0 of one frame to line 0 of the next [s].
+    pub frame_time_s: f64,
+    pub height_px: usize,
+}
+
+impl FrameTiming {
+    /// The timing of a simulated SEM.
+    pub fn of_sem(sem: &Sem) -> FrameTiming {
+        FrameTiming {
+            line_period_s: sem.line_period_s(),
+            frame_time_s: sem.config().effective_frame_time_s(),
+            height_px: sem.config().height_px,
+        }
+    }
+}
+
+/// A simulated SEM with the probe template cut from a clean render and the default localizer.
+pub fn simulated_sem(cfg: SemConfig, scene: SceneConfig) -> Result<(Sem, Localizer), VisionError> {
+    let mut sem = Sem::new(cfg, scene)?;
+    let template = sem.probe_template(TEMPLATE_SIZE_PX, TEMPLATE_SIZE_PX)?;
+    let localizer = Localizer::new(template, LocalizerConfig::default())?;
+    Ok((sem, localizer))
+}
 
 /// Side of the square probe template cut from a clean render [px].
 pub const TEMPLATE_SIZE_PX: usize = 41;
@@ -72,12 +107,14 @@ impl Stage for SampledStage<'_> {
     }
 }
 
-/// The simulated SEM and localizer as a closed-loop position sensor. Frames follow each other
-/// without a gap from t = 0; during a frame the real stage is sampled every
-/// `sample_every_lines` lines (at the events the loop advances it to), and at the end of the
-/// frame the SEM scans those samples and the localizer measures the tip.
+/// A frame source and localizer as a closed-loop position sensor, in the loop's clock. Frames
+/// follow each other without a gap from t = 0; with a truth handle (a simulated SEM) the true
+/// position is sampled every `sample_every_lines` lines (at the events the loop advances to),
+/// and at the end of the frame the source scans those samples and the localizer measures the
+/// tip. Without truth the source is asked for its next frame at each frame end.
 pub struct SemSensor {
-    sem: Sem,
+    source: BoxedFrameSource,
+    truth: Option<TruthHandle>,
     localizer: Localizer,
     line_period_s: f64,
     frame_time_s: f64,
@@ -92,23 +129,41 @@ pub struct SemSensor {
 }
 
 impl SemSensor {
-    /// A sensor on a new SEM with `cfg` and `scene`; the probe template is cut from a clean
-    /// render of the scene's probe.
-    pub fn new(
+    /// A sensor on a new simulated SEM with `cfg` and `scene` drawing the probe at the true
+    /// position of `truth`; the probe template is cut from a clean render of the scene's probe.
+    pub fn simulated(
         cfg: SemConfig,
         scene: SceneConfig,
         sample_every_lines: usize,
+        truth: TruthHandle,
     ) -> Result<SemSensor, VisionError> {
-        let mut sem = Sem::new(cfg, scene)?;
-        let template = sem.probe_template(TEMPLATE_SIZE_PX, TEMPLATE_SIZE_PX)?;
-        let localizer = Localizer::new(template, LocalizerConfig::default())?;
-        let height = sem.config().height_px;
-        Ok(SemSensor {
-            line_period_s: sem.line_period_s(),
-            frame_time_s: sem.config().effective_frame_time_s(),
+        let (sem, localizer) = simulated_sem(cfg, scene)?;
+        let timing = FrameTiming::of_sem(&sem);
+        Ok(SemSensor::new(
+            Box::new(sem),
+            localizer,
+            timing,
+            sample_every_lines,
+            Some(truth),
+        ))
+    }
+
+    /// A sensor on any frame source; `truth` only for a simulated source that draws the probe.
+    pub fn new(
+        source: BoxedFrameSource,
+        localizer: Localizer,
+        timing: FrameTiming,
+        sample_every_lines: usize,
+        truth: Option<TruthHandle>,
+    ) -> SemSensor {
+        let height = timing.height_px.max(1);
+        SemSensor {
+            line_period_s: timing.line_period_s,
+            frame_time_s: timing.frame_time_s,
             height,
             sample_every_lines: sample_every_lines.clamp(1, height),
-            sem,
+            source,
+            truth,
             localizer,
             frame_start_s: 0.0,
             next_line: 0,
@@ -116,7 +171,7 @@ impl SemSensor {
             pending: None,
             measurements: Vec::new(),
             live: None,
-        })
+        }
     }
 
     /// Shows every scanned frame and its measurement to `sink` (live view).
@@ -142,7 +197,7 @@ impl SemSensor {
             samples: &self.samples,
             t_s: self.frame_start_s,
         };
-        let measured = self.sem.acquire(&mut replay).and_then(|frame| {
+        let measured = self.source.acquire(&mut replay).and_then(|frame| {
             let m = self.localizer.localize(&frame, None);
             if let Some(sink) = &self.live {
                 sink.on_frame(&frame, m.as_ref().ok());
@@ -183,17 +238,18 @@ impl PositionSensor for SemSensor {
         self.next_sample_s().min(publish)
     }
 
-    fn poll(&mut self, stage: &dyn Stage) -> Option<SensorReading> {
+    fn poll(&mut self, t: f64) -> Result<Option<SensorReading>, SensorError> {
         const EPS_S: f64 = 1e-9;
-        let t = stage.time_s();
         while t >= self.next_sample_s() - EPS_S {
             if self.next_line >= self.height {
                 let reading = self.finish_frame();
                 self.pending = Some((self.frame_start_s + PROCESSING_LATENCY_S, reading));
                 continue;
             }
-            let p = stage.true_position_um()?;
-            self.samples.push((t, [p[0], p[1]]));
+            if let Some(truth) = &self.truth {
+                let p = truth.true_position_um();
+                self.samples.push((t, [p[0], p[1]]));
+            }
             let last = self.height - 1;
             self.next_line = if self.next_line == last {
                 self.height
@@ -201,29 +257,70 @@ impl PositionSensor for SemSensor {
                 (self.next_line + self.sample_every_lines).min(last)
             };
         }
-        match self.pending {
+        Ok(match self.pending {
             Some((at, reading)) if at <= t + EPS_S => {
                 self.pending = None;
                 Some(reading)
             }
             _ => None,
-        }
+        })
     }
 }
 
-/// The simulated SEM and localizer as a sweep position probe (`source = "sem"`): frames are
-/// scanned back to back over the window, one localized position per frame.
+/// Field of view of a probe's images: world position of pixel (0, 0) and size [µm].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FieldGeometry {
+    pub origin_um: [f64; 2],
+    pub size_um: [f64; 2],
+}
+
+/// A frame source and localizer as a sweep position probe (`source = "sem"`): frames are
+/// acquired back to back over the window (a simulated SEM scans while the run's clock
+/// advances), one localized position per frame.
 pub struct SemProbe {
-    sem: Sem,
+    source: BoxedFrameSource,
+    truth: Option<TruthHandle>,
     localizer: Localizer,
+    field: Option<FieldGeometry>,
 }
 
 impl SemProbe {
-    pub fn new(cfg: SemConfig, scene: SceneConfig) -> Result<SemProbe, VisionError> {
-        let mut sem = Sem::new(cfg, scene)?;
-        let template = sem.probe_template(TEMPLATE_SIZE_PX, TEMPLATE_SIZE_PX)?;
-        let localizer = Localizer::new(template, LocalizerConfig::default())?;
-        Ok(SemProbe { sem, localizer })
+    /// A probe on a new simulated SEM drawing the probe at the true position of `truth`.
+    pub fn simulated(
+        cfg: SemConfig,
+        scene: SceneConfig,
+        truth: TruthHandle,
+    ) -> Result<SemProbe, VisionError> {
+        let (sem, localizer) = simulated_sem(cfg, scene)?;
+        let c = sem.config();
+        let field = FieldGeometry {
+            origin_um: c.origin_um(),
+            size_um: [
+                c.width_px as f64 * c.scale_um_per_px,
+                c.height_px as f64 * c.scale_um_per_px,
+            ],
+        };
+        Ok(SemProbe::new(
+            Box::new(sem),
+            localizer,
+            Some(field),
+            Some(truth),
+        ))
+    }
+
+    /// A probe on any frame source; `truth` only for a simulated source that draws the probe.
+    pub fn new(
+        source: BoxedFrameSource,
+        localizer: Localizer,
+        field: Option<FieldGeometry>,
+        truth: Option<TruthHandle>,
+    ) -> SemProbe {
+        SemProbe {
+            source,
+            truth,
+            localizer,
+            field,
+        }
     }
 }
 
@@ -241,14 +338,20 @@ impl PositionProbe for SemProbe {
 
     fn measure(
         &mut self,
-        stage: &mut dyn Stage,
+        stage: &mut dyn Positioner,
         axis: Axis,
         window_s: f64,
     ) -> Result<Vec<ProbeSample>, ProbeError> {
-        let end = stage.time_s() + window_s;
+        let end = stage.now_s() + window_s;
         let mut out = Vec::new();
         loop {
-            let frame = self.sem.acquire(stage).map_err(probe_err)?;
+            let truth: Option<&dyn Truth> = self.truth.as_deref();
+            let mut world = World::new(stage, truth);
+            let acquired = self.source.acquire(&mut world);
+            if let Some(e) = world.take_error() {
+                return Err(ProbeError::Device(e));
+            }
+            let frame = acquired.map_err(probe_err)?;
             let m = self.localizer.localize(&frame, None).map_err(probe_err)?;
             let value = match axis {
                 Axis::X => m.x_um,
@@ -258,7 +361,7 @@ impl PositionProbe for SemProbe {
                 t_s: m.t_s,
                 position_um: m.status.is_valid().then_some(value),
             });
-            if stage.time_s() >= end - 1e-9 {
+            if stage.now_s() >= end - 1e-9 {
                 break;
             }
         }
@@ -266,12 +369,121 @@ impl PositionProbe for SemProbe {
     }
 
     fn field_centre_um(&self, axis: Axis) -> Option<f64> {
-        let c = self.sem.config();
-        let o = c.origin_um();
-        let centre = match axis {
-            Axis::X => o[0] + c.width_px as f64 * c.scale_um_per_px / 2.0,
-            _ => o[1] + c.height_px as f64 * c.scale_um_per_px / 2.0,
-        };
-        Some(centre)
+        let f = self.field?;
+        let k = if axis == Axis::X { 0 } else { 1 };
+        Some(f.origin_um[k] + f.size_um[k] / 2.0)
     }
+}
+
+/// The frame source, localizer and raster timing of a platform's non-simulated microscope
+/// (`[microscope] source = "replay" | "folder" | "capture"`).
+///
+/// The probe template is `template` (an image, its tip at `template_anchor_px` — default the
+/// centre — or a `.json` written by `Template::save`), else it is cut (`template_size_px`, 41)
+/// from the simulated SEM's probe, which is what the emulator's SEM draws; `localizer` holds
+/// [`LocalizerConfig`] settings. The simulated `sim` microscope has no place here: it draws the
+/// probe at the true position, which a physical stage does not have.
+pub fn live_source(
+    m: &crate::device::MicroscopeConfig,
+) -> Result<(BoxedFrameSource, Localizer, FrameTiming), String> {
+    use crate::device::MicroscopeConfig as M;
+    let empty = toml::Table::new();
+    let (table, base_dir) = match m {
+        M::Live {
+            table, base_dir, ..
+        } => (table, base_dir.as_path()),
+        _ => (&empty, std::path::Path::new(".")),
+    };
+    let localizer = live_localizer(table, base_dir)?;
+    let default_sem = SemConfig::default();
+    let mut timing = FrameTiming {
+        line_period_s: default_sem.effective_frame_time_s() / default_sem.height_px as f64,
+        frame_time_s: default_sem.effective_frame_time_s(),
+        height_px: default_sem.height_px,
+    };
+    let source: BoxedFrameSource = match m {
+        M::Sim { .. } => {
+            return Err(
+                "the simulated microscope draws the probe at the true position, which a \
+                 physical stage does not have: set [microscope] source to replay, folder or \
+                 capture"
+                    .into(),
+            )
+        }
+        M::Replay { dir, config } => Box::new(
+            crate::vision::ReplayFolder::open(dir, config.clone()).map_err(|e| e.to_string())?,
+        ),
+        M::Live {
+            table, base_dir, ..
+        } => crate::vision::frame_source_from_toml(table, base_dir)
+            .map_err(|e| format!("[microscope]: {e}"))?,
+    };
+    if let Some(p) = source.frame_period_s() {
+        timing.frame_time_s = p;
+        timing.line_period_s = p / timing.height_px as f64;
+    }
+    Ok((source, localizer, timing))
+}
+
+/// The localizer of a live microscope from the `[microscope]` keys `template`,
+/// `template_anchor_px`, `template_size_px` and `localizer` (see [`live_source`]).
+fn live_localizer(table: &toml::Table, base_dir: &std::path::Path) -> Result<Localizer, String> {
+    let key = |k: &str| format!("[microscope] {k}");
+    let config: LocalizerConfig = match table.get("localizer") {
+        None => LocalizerConfig::default(),
+        Some(v) => v
+            .clone()
+            .try_into()
+            .map_err(|e| format!("{}: {e}", key("localizer")))?,
+    };
+    let anchor = match table.get("template_anchor_px") {
+        None => None,
+        Some(v) => {
+            let a: Vec<f64> = v.clone().try_into().map_err(|e| {
+                format!("{}: {e} (expected [x_px, y_px])", key("template_anchor_px"))
+            })?;
+            match a.as_slice() {
+                [x, y] if x.is_finite() && y.is_finite() => Some([*x, *y]),
+                _ => {
+                    return Err(format!(
+                        "{}: expected two finite numbers [x_px, y_px], found {v}",
+                        key("template_anchor_px")
+                    ))
+                }
+            }
+        }
+    };
+    let template = match table.get("template") {
+        Some(toml::Value::String(p)) => {
+            let path = base_dir.join(p);
+            let t = if path.extension().is_some_and(|e| e == "json") {
+                crate::vision::Template::load_saved(&path)
+            } else {
+                crate::vision::Template::load(&path, anchor)
+            };
+            t.map_err(|e| format!("{}: {e}", key("template")))?
+        }
+        Some(v) => {
+            return Err(format!(
+                "{}: must be a file path, found {v}",
+                key("template")
+            ))
+        }
+        None => {
+            let size = match table.get("template_size_px") {
+                None => TEMPLATE_SIZE_PX,
+                Some(toml::Value::Integer(n)) if (9..=401).contains(n) => *n as usize,
+                Some(v) => {
+                    return Err(format!(
+                        "{}: must be an integer from 9 to 401, found {v}",
+                        key("template_size_px")
+                    ))
+                }
+            };
+            let mut sem = Sem::new(SemConfig::default(), SceneConfig::default())
+                .map_err(|e| e.to_string())?;
+            sem.probe_template(size, size).map_err(|e| e.to_string())?
+        }
+    };
+    Localizer::new(template, config).map_err(|e| format!("{}: {e}", key("localizer")))
 }

@@ -2,6 +2,7 @@
 
 pub mod axis;
 pub mod characterize;
+pub mod device;
 pub mod feedback;
 pub mod geometry;
 pub mod instrument;

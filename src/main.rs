@@ -240,6 +240,10 @@ struct RunArgs {
     /// shards with `nanompc merge`.
     #[arg(long, value_name = "I/N")]
     shard: Option<String>,
+    /// Platform file naming the run's stage and microscope
+    /// (characterization/platforms/*.toml); default: the embedded simulated platform.
+    #[arg(long, value_name = "FILE")]
+    platform: Option<PathBuf>,
     /// Only errors on the terminal (the run log keeps everything).
     #[arg(long, short)]
     quiet: bool,
@@ -433,6 +437,10 @@ fn cmd_run(args: RunArgs) -> Result<u8> {
     let interrupt = Arc::new(AtomicBool::new(false));
     let signal = Arc::new(AtomicI32::new(0));
     install_run_signals(&interrupt, &signal).context("installing the signal handlers")?;
+    let platform = match &args.platform {
+        Some(p) => Some(nanompc::device::Platform::from_file(p)?),
+        None => None,
+    };
     // The bar needs a terminal on both streams (script output is printed above it); otherwise
     // progress lines go to stderr every few seconds.
     let terminal = std::io::stdout().is_terminal() && std::io::stderr().is_terminal();
@@ -447,6 +455,7 @@ fn cmd_run(args: RunArgs) -> Result<u8> {
         progress_lines: !args.quiet && !terminal,
         interrupt,
         interrupt_signal: signal.clone(),
+        platform,
         ..RunOptions::default()
     };
     let report = script::execute(&args.script, &script_text, run, params, &options)?;
@@ -637,6 +646,8 @@ fn cmd_merge(run_dir: PathBuf, shards: &[PathBuf], quiet: bool) -> Result<u8> {
         set: Vec::new(),
         resume: Some(run_dir),
         shard: None,
+        // Merging reuses the shards' completed units; campaigns run on simulated stages.
+        platform: None,
         quiet,
         verbose: false,
         max_ops: Limits::default().max_operations,

@@ -5,10 +5,10 @@
 use std::sync::Arc;
 
 use nanompc::geometry::{Obstacle, Path};
-use nanompc::mpc::testing::{AnalyticVelocityModel, KinematicStage};
+use nanompc::mpc::testing::{sim_device, AnalyticVelocityModel, KinematicStage};
 use nanompc::mpc::{
     run_closed_loop, AvoidanceDirection, AvoidanceSide, ClosedLoopConfig, Controller, IdealSensor,
-    MpcConfig, PositionSensor, SensorReading, StepStatus, TrialOutcome, TrialRun,
+    MpcConfig, PositionSensor, SensorError, SensorReading, StepStatus, TrialOutcome, TrialRun,
 };
 
 /// SEM scan mode 1 frame interval [s].
@@ -48,9 +48,11 @@ fn run_with_model(
     step_variation: f64,
     loss: f64,
 ) -> TrialRun {
-    let mut stage = KinematicStage::new(model.clone(), start)
-        .with_step_variation(step_variation, seed ^ 0x5eed);
-    let mut sensor = IdealSensor::new(FRAME_INTERVAL_S, NOISE_UM, seed)
+    let (mut stage, truth) = sim_device(
+        KinematicStage::new(model.clone(), start)
+            .with_step_variation(step_variation, seed ^ 0x5eed),
+    );
+    let mut sensor = IdealSensor::new(truth.clone(), FRAME_INTERVAL_S, NOISE_UM, seed)
         .unwrap()
         .with_loss_probability(loss)
         .unwrap();
@@ -60,7 +62,7 @@ fn run_with_model(
         seed,
         ..ClosedLoopConfig::default()
     };
-    run_closed_loop(&mut stage, &mut sensor, &mut ctl, &lc).unwrap()
+    run_closed_loop(&mut stage, Some(truth.as_ref()), &mut sensor, &mut ctl, &lc).unwrap()
 }
 
 /// (15) on every driven axis. A stopped axis (safe stop, path end, or switched off by the
@@ -302,8 +304,8 @@ fn qp_of_a_step_exports_as_clarabel_json() {
     let path = Path::line([0.0, 0.0], [60.0, 0.0]).unwrap();
     let obs = [Obstacle::new([40.0, 3.0], 5.0, 6.0).unwrap()];
     let model = AnalyticVelocityModel::paper_like();
-    let mut stage = KinematicStage::new(model.clone(), [0.0, 0.0]);
-    let mut sensor = IdealSensor::new(FRAME_INTERVAL_S, NOISE_UM, 1).unwrap();
+    let (mut stage, truth) = sim_device(KinematicStage::new(model.clone(), [0.0, 0.0]));
+    let mut sensor = IdealSensor::new(truth.clone(), FRAME_INTERVAL_S, NOISE_UM, 1).unwrap();
     let mut ctl =
         Controller::new(MpcConfig::default(), Arc::new(path), &obs, Arc::new(model)).unwrap();
     let lc = ClosedLoopConfig {
@@ -311,7 +313,7 @@ fn qp_of_a_step_exports_as_clarabel_json() {
         export_dir: Some(dir.path().to_path_buf()),
         ..ClosedLoopConfig::default()
     };
-    run_closed_loop(&mut stage, &mut sensor, &mut ctl, &lc).unwrap();
+    run_closed_loop(&mut stage, Some(truth.as_ref()), &mut sensor, &mut ctl, &lc).unwrap();
     let f = dir.path().join("qp_trial0_k3.json");
     let mut file = std::fs::File::open(&f).unwrap();
     let mut s = DefaultSolver::<f64>::load_from_file(&mut file, None).unwrap();
@@ -364,15 +366,15 @@ fn clicked_curves_are_followed() {
 #[test]
 fn timeout_is_reported() {
     let model = AnalyticVelocityModel::paper_like();
-    let mut stage = KinematicStage::new(model.clone(), [0.0, 0.0]);
-    let mut sensor = IdealSensor::new(FRAME_INTERVAL_S, NOISE_UM, 1).unwrap();
+    let (mut stage, truth) = sim_device(KinematicStage::new(model.clone(), [0.0, 0.0]));
+    let mut sensor = IdealSensor::new(truth.clone(), FRAME_INTERVAL_S, NOISE_UM, 1).unwrap();
     let path = Arc::new(Path::line([0.0, 0.0], [300.0, 0.0]).unwrap());
     let mut ctl = Controller::new(MpcConfig::default(), path, &[], Arc::new(model)).unwrap();
     let lc = ClosedLoopConfig {
         max_duration_s: Some(20.0),
         ..ClosedLoopConfig::default()
     };
-    let r = run_closed_loop(&mut stage, &mut sensor, &mut ctl, &lc).unwrap();
+    let r = run_closed_loop(&mut stage, Some(truth.as_ref()), &mut sensor, &mut ctl, &lc).unwrap();
     assert_eq!(r.summary.outcome, TrialOutcome::Timeout);
     assert!(
         r.summary.duration_s >= 20.0 && r.summary.duration_s < 25.0,
@@ -382,38 +384,6 @@ fn timeout_is_reported() {
     // The trace samples the true trajectory every 0.1 s.
     let dt = r.trace[1].t_s - r.trace[0].t_s;
     assert!((dt - 0.1).abs() < 1e-9, "{dt}");
-}
-
-#[test]
-fn parallel_trials_equal_sequential_trials() {
-    use nanompc::mpc::{run_trials, TrialSetup};
-    let make = |seed: u64| {
-        let model = AnalyticVelocityModel::paper_like();
-        let path = Arc::new(Path::line([0.0, 0.0], [80.0, 0.0]).unwrap());
-        let obs = [Obstacle::new([40.0, 2.0], 8.0, 10.0).unwrap()];
-        Ok(TrialSetup {
-            stage: Box::new(
-                KinematicStage::new(model.clone(), [0.0, 0.0]).with_step_variation(0.05, seed),
-            ),
-            sensor: Box::new(IdealSensor::new(FRAME_INTERVAL_S, NOISE_UM, seed)?),
-            controller: Controller::new(MpcConfig::default(), path, &obs, Arc::new(model))?,
-            config: ClosedLoopConfig {
-                trial: seed,
-                seed,
-                ..ClosedLoopConfig::default()
-            },
-        })
-    };
-    let seeds = [3, 1, 4, 1, 5];
-    let par = run_trials(&seeds, true, make);
-    let seq = run_trials(&seeds, false, make);
-    for ((p, s), seed) in par.iter().zip(&seq).zip(seeds) {
-        let (p, s) = (p.as_ref().unwrap(), s.as_ref().unwrap());
-        assert_eq!(p.summary.seed, seed);
-        assert_eq!(p.trace, s.trace);
-        assert_eq!(p.summary.min_rho_um, s.summary.min_rho_um);
-        assert_eq!(p.steps.len(), s.steps.len());
-    }
 }
 
 #[test]
@@ -430,13 +400,15 @@ fn obstacle_clearance_survives_a_biased_map() {
     let path = Arc::new(Path::line([0.0, 0.0], [300.0, 0.0]).unwrap());
     let obs = [Obstacle::new([150.0, 0.0], 18.0, 20.0).unwrap()];
     for seed in 20..23 {
-        let mut stage =
-            KinematicStage::new(plant.clone(), [0.0, 0.0]).with_step_variation(0.1, seed);
-        let mut sensor = IdealSensor::new(FRAME_INTERVAL_S, NOISE_UM, seed).unwrap();
+        let (mut stage, truth) = sim_device(
+            KinematicStage::new(plant.clone(), [0.0, 0.0]).with_step_variation(0.1, seed),
+        );
+        let mut sensor = IdealSensor::new(truth.clone(), FRAME_INTERVAL_S, NOISE_UM, seed).unwrap();
         let model = Arc::new(AnalyticVelocityModel::paper_like());
         let mut ctl = Controller::new(MpcConfig::default(), path.clone(), &obs, model).unwrap();
         let r = run_closed_loop(
             &mut stage,
+            Some(truth.as_ref()),
             &mut sensor,
             &mut ctl,
             &ClosedLoopConfig::default(),
@@ -461,6 +433,7 @@ fn high_floor_model() -> AnalyticVelocityModel {
     AnalyticVelocityModel {
         gain_um_per_v: [[g(2.25), g(1.9)], [g(2.0), g(2.7)], [g(2.0), g(2.0)]],
         dead_zone_v: 10.0,
+        curvature_per_hz: 0.0,
     }
 }
 
@@ -640,8 +613,8 @@ impl PositionSensor for BiasedSensor {
     fn next_event_s(&self) -> f64 {
         self.inner.next_event_s()
     }
-    fn poll(&mut self, stage: &dyn nanompc::plant::Stage) -> Option<SensorReading> {
-        self.inner.poll(stage).map(|r| match r {
+    fn poll(&mut self, t_s: f64) -> Result<Option<SensorReading>, SensorError> {
+        Ok(self.inner.poll(t_s)?.map(|r| match r {
             SensorReading::Measured {
                 position_um,
                 timestamp_s,
@@ -653,7 +626,7 @@ impl PositionSensor for BiasedSensor {
                 timestamp_s,
             },
             lost => lost,
-        })
+        }))
     }
 }
 
@@ -669,16 +642,17 @@ fn completed_requires_the_true_tip_at_the_end_point() {
         ([0.0, 8.0], TrialOutcome::Stalled),
         ([0.0, 0.0], TrialOutcome::Completed),
     ] {
-        let mut stage = KinematicStage::new(model.clone(), [0.0, 0.0]);
+        let (mut stage, truth) = sim_device(KinematicStage::new(model.clone(), [0.0, 0.0]));
         let mut sensor = BiasedSensor {
-            inner: IdealSensor::new(FRAME_INTERVAL_S, NOISE_UM, 4).unwrap(),
+            inner: IdealSensor::new(truth.clone(), FRAME_INTERVAL_S, NOISE_UM, 4).unwrap(),
             bias_um: bias,
         };
         let path = Arc::new(Path::line([0.0, 0.0], [60.0, 0.0]).unwrap());
         let mut ctl =
             Controller::new(MpcConfig::default(), path, &[], Arc::new(model.clone())).unwrap();
         let lc = ClosedLoopConfig::default();
-        let r = run_closed_loop(&mut stage, &mut sensor, &mut ctl, &lc).unwrap();
+        let r =
+            run_closed_loop(&mut stage, Some(truth.as_ref()), &mut sensor, &mut ctl, &lc).unwrap();
         let s = &r.summary;
         assert_eq!(s.outcome, expect, "{s:?}");
         if expect == TrialOutcome::Completed {
@@ -736,78 +710,40 @@ fn outcome_names() {
     );
 }
 
-/// A stage that raises the run's interrupt flag once its clock passes `raise_at_s`.
-struct RaisingStage {
-    inner: KinematicStage<AnalyticVelocityModel>,
-    flag: Arc<std::sync::atomic::AtomicBool>,
-    raise_at_s: f64,
-}
-
-impl nanompc::plant::Stage for RaisingStage {
-    fn axes(&self) -> &[nanompc::axis::Axis] {
-        self.inner.axes()
-    }
-    fn set_drive(
-        &mut self,
-        axis: nanompc::axis::Axis,
-        drive: nanompc::plant::Drive,
-    ) -> Result<(), nanompc::plant::PlantError> {
-        self.inner.set_drive(axis, drive)
-    }
-    fn stop(&mut self, axis: nanompc::axis::Axis) -> Result<(), nanompc::plant::PlantError> {
-        self.inner.stop(axis)
-    }
-    fn drive(&self, axis: nanompc::axis::Axis) -> Option<nanompc::plant::Drive> {
-        self.inner.drive(axis)
-    }
-    fn advance(&mut self, dt_s: f64) -> Result<(), nanompc::plant::PlantError> {
-        self.inner.advance(dt_s)?;
-        if self.inner.time_s() >= self.raise_at_s {
-            self.flag.store(true, std::sync::atomic::Ordering::SeqCst);
-        }
-        Ok(())
-    }
-    fn time_s(&self) -> f64 {
-        self.inner.time_s()
-    }
-    fn true_position_um(&self) -> Option<[f64; 3]> {
-        self.inner.true_position_um()
-    }
-    fn max_frequency_hz(&self) -> f64 {
-        self.inner.max_frequency_hz()
-    }
-}
-
 /// Issue 10 item 20: the closed loop polls the run's interrupt flag at every event, not between
 /// trials — it ends the trial with `Interrupted` at its next event after the flag (in stage
 /// time: within one trace sample, 0.1 s) with both axes stopped.
 #[test]
 fn an_interrupt_ends_the_trial_at_its_next_event_with_the_axes_stopped() {
     use nanompc::axis::Axis;
-    use nanompc::plant::Stage;
+    use nanompc::device::testing::{FaultySensor, SensorFault};
+    use nanompc::device::{Actuator, Clock};
     let model = AnalyticVelocityModel::paper_like();
     let flag = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let raise_at_s = 7.0;
-    let mut stage = RaisingStage {
-        inner: KinematicStage::new(model.clone(), [0.0, 0.0]),
-        flag: flag.clone(),
-        raise_at_s,
+    let (mut stage, truth) = sim_device(KinematicStage::new(model.clone(), [0.0, 0.0]));
+    let mut sensor = FaultySensor {
+        inner: IdealSensor::new(truth.clone(), FRAME_INTERVAL_S, NOISE_UM, 1).unwrap(),
+        after_s: raise_at_s,
+        fault: SensorFault::Raise(flag.clone()),
     };
-    let mut sensor = IdealSensor::new(FRAME_INTERVAL_S, NOISE_UM, 1).unwrap();
     let path = Path::line([0.0, 0.0], [200.0, 0.0]).unwrap();
     let mut ctl =
         Controller::new(MpcConfig::default(), Arc::new(path), &[], Arc::new(model)).unwrap();
     let mut lc = ClosedLoopConfig::default();
     lc.live.interrupt = Some(flag);
-    let err = run_closed_loop(&mut stage, &mut sensor, &mut ctl, &lc).unwrap_err();
+    let err =
+        run_closed_loop(&mut stage, Some(truth.as_ref()), &mut sensor, &mut ctl, &lc).unwrap_err();
     assert!(
         nanompc::interrupt::is_interrupt(&err),
         "expected an interrupt, got {err}"
     );
-    let t = stage.time_s();
+    let t = stage.now_s();
     assert!(
         (raise_at_s..=raise_at_s + lc.eval_dt_s + 1e-9).contains(&t),
         "stopped at {t} s, flag raised at {raise_at_s} s"
     );
-    assert!(stage.drive(Axis::X).is_none() && stage.drive(Axis::Y).is_none());
+    for axis in [Axis::X, Axis::Y] {
+        assert!(stage.status(axis).unwrap().requested.is_none());
+    }
 }

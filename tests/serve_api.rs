@@ -9,7 +9,7 @@ use futures_util::{SinkExt, StreamExt};
 use nanompc::serve::{Config, Server};
 use nanompc::store::{Run, RunSpec, RunStatus};
 use serde_json::{json, Value};
-use serve_common::{assert_plan_reruns_to_same_tables, bools, strings, table};
+use serve_common::{assert_plan_reruns_to_same_tables, floats, strings, table};
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream};
 use std::path::{Path, PathBuf};
@@ -505,11 +505,13 @@ async fn one_client_controls_stop_ends_the_run_aborted_and_garbage_never_stops_i
     let dir = run_dir_of(data.path(), &id);
     let trials = table(&dir, "trials");
     assert_eq!(strings(&trials, "outcome"), vec!["aborted"]);
-    let steps = table(&dir, "steps");
+    // The stop went to every axis (its latency from the request is recorded).
+    let latency = floats(&trials, "stop_latency_s")[0];
     assert!(
-        *bools(&steps, "stopped").last().unwrap(),
-        "axes stopped at the last step"
+        latency.is_finite() && latency >= 0.0,
+        "stop sent: {latency}"
     );
+    assert_eq!(strings(&trials, "reason"), vec!["stop requested"]);
     assert!(dir.join("plan.rhai").is_file() && dir.join("plan.json").is_file());
     // Details and the same report as `nanompc report`.
     let d = get(a, &format!("/api/runs/{id}")).json();

@@ -15,7 +15,7 @@ use fantoccini::actions::{InputSource, MouseActions, PointerAction, MOUSE_BUTTON
 use fantoccini::{Client, ClientBuilder, Locator};
 use nanompc::serve::{Config, Server};
 use serde_json::{json, Value};
-use serve_common::{assert_plan_reruns_to_same_tables, bools, floats, strings, table};
+use serve_common::{assert_plan_reruns_to_same_tables, floats, strings, table};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
@@ -348,9 +348,14 @@ async fn stop_mid_run_aborts_with_the_axes_stopped() {
     let id = dataset(&c, "runId").await.as_str().unwrap().to_string();
     c.close().await.unwrap();
     let dir = data.path().join(&id);
-    assert_eq!(strings(&table(&dir, "trials"), "outcome"), vec!["aborted"]);
+    let trials = table(&dir, "trials");
+    assert_eq!(strings(&trials, "outcome"), vec!["aborted"]);
+    let latency = floats(&trials, "stop_latency_s")[0];
+    assert!(
+        latency.is_finite() && latency >= 0.0,
+        "stop sent to the axes: {latency}"
+    );
     let steps = table(&dir, "steps");
-    assert!(*bools(&steps, "stopped").last().unwrap(), "axes stopped");
     let s = floats(&steps, "s_um");
     assert!(s[s.len() - 1] < 140.0, "stopped before the end of the path");
     server.shutdown();

@@ -216,17 +216,18 @@ impl Stage for PeriodicStage {
     }
 }
 
-fn sweep_rows_on(stage: &mut dyn Stage, seed: u64) -> Vec<SweepRow> {
+fn sweep_rows_on<S: Stage + Send + 'static>(stage: S, seed: u64) -> Vec<SweepRow> {
+    let (mut stage, truth) = nanompc::device::testing::sim_device(stage);
     let plan = SweepPlan {
         order: SweepOrder::Randomized { seed },
         ..SweepPlan::default()
     };
     // 0.5 µm position noise at 10 Hz with 10 % lost samples.
-    let mut probe = TruthProbe::new(10.0, 0.5, seed)
+    let mut probe = TruthProbe::new(truth, 10.0, 0.5, seed)
         .unwrap()
         .with_loss_probability(0.1)
         .unwrap();
-    let out = run_sweep(&plan, stage, &mut probe, &|_| false, &mut |_| {
+    let out = run_sweep(&plan, &mut stage, &mut probe, &|_| false, &mut |_| {
         ControlFlow::Continue(())
     })
     .unwrap();
@@ -235,7 +236,7 @@ fn sweep_rows_on(stage: &mut dyn Stage, seed: u64) -> Vec<SweepRow> {
 }
 
 fn sweep_rows(seed: u64) -> Vec<SweepRow> {
-    sweep_rows_on(&mut new_stage(), seed)
+    sweep_rows_on(new_stage(), seed)
 }
 
 /// Fits the rows and checks every map against the truth at held-out points.
@@ -289,8 +290,7 @@ fn sweep_fit_matches_truth_at_held_out_points() {
 
 #[test]
 fn staircase_stage_with_period_boundaries_meets_accuracy() {
-    let mut stage = PeriodicStage::new();
-    let rows = sweep_rows_on(&mut stage, 12);
+    let rows = sweep_rows_on(PeriodicStage::new(), 12);
     check_held_out(&rows);
 }
 

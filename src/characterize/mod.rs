@@ -7,8 +7,6 @@ mod estimate;
 mod plan;
 mod probe;
 mod runner;
-#[cfg(test)]
-pub(crate) mod test_stage;
 
 pub use crate::velocity_map::SweepRow;
 pub use estimate::{estimate_velocity, EstimateError, VelocityEstimate, MIN_SAMPLES};

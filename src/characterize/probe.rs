@@ -1,10 +1,13 @@
 //! Position probes: where the sweep runner gets measured positions from. A probe advances the
 //! stage through a measurement window and returns timestamped positions along one axis, with
-//! lost samples as `None`. [`TruthProbe`] samples the simulated stage's true position (simulation
-//! only, `source = "truth"`); the SEM-localizer probe implements the same trait.
+//! lost samples as `None`. [`TruthProbe`] samples a simulation's truth handle (simulation only,
+//! `source = "truth"`); the frame-source + localizer probe (`crate::feedback::SemProbe`)
+//! implements the same trait. Invariant: a probe gets the run's [`Positioner`] (no truth); only
+//! the truth probe holds truth, by construction.
 
 use crate::axis::Axis;
-use crate::plant::{PlantError, Stage};
+use crate::device::{DeviceError, Positioner, TruthHandle};
+use crate::plant::PlantError;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
@@ -22,10 +25,8 @@ pub struct ProbeSample {
 pub enum ProbeError {
     #[error(transparent)]
     Plant(#[from] PlantError),
-    #[error(
-        "the stage gives no true position (hardware?): the truth probe needs a simulated stage"
-    )]
-    NoTruePosition,
+    #[error(transparent)]
+    Device(#[from] DeviceError),
     #[error("invalid probe parameter `{field}` = {value}: allowed {allowed}")]
     InvalidParameter {
         field: &'static str,
@@ -51,14 +52,14 @@ pub trait PositionProbe {
     /// returns the samples in time order. `window_s = 0` asks for at least one sample now.
     fn measure(
         &mut self,
-        stage: &mut dyn Stage,
+        stage: &mut dyn Positioner,
         axis: Axis,
         window_s: f64,
     ) -> Result<Vec<ProbeSample>, ProbeError>;
 
     /// Current position along `axis` [µm]: by default the last valid sample of a zero-length
     /// measurement.
-    fn locate(&mut self, stage: &mut dyn Stage, axis: Axis) -> Result<f64, ProbeError> {
+    fn locate(&mut self, stage: &mut dyn Positioner, axis: Axis) -> Result<f64, ProbeError> {
         let samples = self.measure(stage, axis, 0.0)?;
         samples
             .iter()
@@ -75,10 +76,11 @@ pub trait PositionProbe {
     }
 }
 
-/// Samples the stage's true position at a fixed rate, with optional seeded Gaussian noise and
+/// Samples a simulation's true position at a fixed rate, with optional seeded Gaussian noise and
 /// random sample loss (to exercise the estimators). Simulation only.
-#[derive(Debug, Clone)]
+#[derive(Clone)]
 pub struct TruthProbe {
+    truth: TruthHandle,
     sample_rate_hz: f64,
     noise_sigma_um: f64,
     loss_probability: f64,
@@ -88,6 +90,7 @@ pub struct TruthProbe {
 impl TruthProbe {
     /// `sample_rate_hz` > 0, `noise_sigma_um` ≥ 0; draws come from ChaCha8 seeded by `seed`.
     pub fn new(
+        truth: TruthHandle,
         sample_rate_hz: f64,
         noise_sigma_um: f64,
         seed: u64,
@@ -107,6 +110,7 @@ impl TruthProbe {
             });
         }
         Ok(TruthProbe {
+            truth,
             sample_rate_hz,
             noise_sigma_um,
             loss_probability: 0.0,
@@ -127,13 +131,13 @@ impl TruthProbe {
         Ok(self)
     }
 
-    fn sample(&mut self, stage: &dyn Stage, axis: Axis) -> Result<ProbeSample, ProbeError> {
-        let pos = stage.true_position_um().ok_or(ProbeError::NoTruePosition)?[axis.index()];
+    fn sample(&mut self, stage: &dyn Positioner, axis: Axis) -> Result<ProbeSample, ProbeError> {
+        let pos = self.truth.true_position_um()[axis.index()];
         // Both draws are made for every sample so the stream does not depend on outcomes.
         let lost = self.rng.random::<f64>() < self.loss_probability;
         let z: f64 = StandardNormal.sample(&mut self.rng);
         Ok(ProbeSample {
-            t_s: stage.time_s(),
+            t_s: stage.now_s(),
             position_um: (!lost).then_some(pos + self.noise_sigma_um * z),
         })
     }
@@ -147,7 +151,7 @@ impl PositionProbe for TruthProbe {
     /// Samples at t0, t0 + dt, …, t0 + window with dt ≤ 1/rate (n = ⌈window·rate⌉ steps).
     fn measure(
         &mut self,
-        stage: &mut dyn Stage,
+        stage: &mut dyn Positioner,
         axis: Axis,
         window_s: f64,
     ) -> Result<Vec<ProbeSample>, ProbeError> {
@@ -172,9 +176,9 @@ impl PositionProbe for TruthProbe {
         Ok(out)
     }
 
-    fn locate(&mut self, stage: &mut dyn Stage, axis: Axis) -> Result<f64, ProbeError> {
+    fn locate(&mut self, _stage: &mut dyn Positioner, axis: Axis) -> Result<f64, ProbeError> {
         // A located position is never lost (a localizer retries until it has a frame).
-        let pos = stage.true_position_um().ok_or(ProbeError::NoTruePosition)?[axis.index()];
+        let pos = self.truth.true_position_um()[axis.index()];
         let z: f64 = StandardNormal.sample(&mut self.rng);
         Ok(pos + self.noise_sigma_um * z)
     }
@@ -184,26 +188,35 @@ impl PositionProbe for TruthProbe {
 mod tests {
     use super::*;
     use crate::axis::Direction;
-    use crate::characterize::test_stage::KinematicStage;
+    use crate::axis::VelocityModel;
+    use crate::device::testing::{sweep_stage, AnalyticVelocityModel};
+    use crate::device::{Actuator, SimStage};
     use crate::plant::Drive;
 
     #[test]
     fn truth_probe_samples_window_and_is_seeded() {
-        let mut stage = KinematicStage::paper_like();
+        let mut stage = sweep_stage();
         let d = Drive::new(60.0, 10.0, Direction::Forward, 1000.0).unwrap();
         stage.set_drive(Axis::X, d).unwrap();
-        let mut p = TruthProbe::new(5.0, 0.0, 1).unwrap();
+        let mut p = TruthProbe::new(stage.truth(), 5.0, 0.0, 1).unwrap();
         let s = p.measure(&mut stage, Axis::X, 2.0).unwrap();
         assert_eq!(s.len(), 11);
         assert!((s[10].t_s - 2.0).abs() < 1e-12);
         let v = (s[10].position_um.unwrap() - s[0].position_um.unwrap()) / 2.0;
         assert!(
-            (v - stage.true_velocity_um_s(Axis::X, Direction::Forward, 60.0, 10.0)).abs() < 1e-9
+            (v - AnalyticVelocityModel::sweep_like().velocity_um_s(
+                Axis::X,
+                Direction::Forward,
+                60.0,
+                10.0
+            ))
+            .abs()
+                < 1e-9
         );
 
         let run = |seed| {
-            let mut st = KinematicStage::paper_like();
-            let mut p = TruthProbe::new(10.0, 0.1, seed)
+            let mut st: SimStage = sweep_stage();
+            let mut p = TruthProbe::new(st.truth(), 10.0, 0.1, seed)
                 .unwrap()
                 .with_loss_probability(0.3)
                 .unwrap();
@@ -213,8 +226,9 @@ mod tests {
         assert_eq!(a, run(4));
         assert_ne!(a, run(5));
         assert!(a.iter().any(|s| s.position_um.is_none()));
-        assert!(TruthProbe::new(0.0, 0.0, 0).is_err());
-        assert!(TruthProbe::new(1.0, 0.0, 0)
+        let truth = sweep_stage().truth();
+        assert!(TruthProbe::new(truth.clone(), 0.0, 0.0, 0).is_err());
+        assert!(TruthProbe::new(truth, 1.0, 0.0, 0)
             .unwrap()
             .with_loss_probability(1.0)
             .is_err());

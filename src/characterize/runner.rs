@@ -1,4 +1,4 @@
-//! The sweep runner: executes a [`SweepPlan`] unit by unit on any [`Stage`] with any
+//! The sweep runner: executes a [`SweepPlan`] unit by unit on any [`Positioner`] (no truth) with any
 //! [`PositionProbe`], keeping the probe inside the field of view (re-centring with measured
 //! feedback when the next unit could leave it), skipping units already completed (resume) and
 //! reporting each completed `sweep` row through a callback.
@@ -10,7 +10,8 @@ use super::estimate::{estimate_velocity, EstimateError};
 use super::plan::{PlanError, SweepPlan, SweepUnit};
 use super::probe::{PositionProbe, ProbeError};
 use crate::axis::{Axis, Direction};
-use crate::plant::{Drive, PlantError, Stage};
+use crate::device::{DeviceError, Positioner};
+use crate::plant::{Drive, PlantError};
 use crate::velocity_map::SweepRow;
 use std::ops::ControlFlow;
 
@@ -52,6 +53,12 @@ pub enum SweepError {
         context: String,
         #[source]
         source: PlantError,
+    },
+    #[error("{context}: {source}")]
+    Device {
+        context: String,
+        #[source]
+        source: DeviceError,
     },
     #[error("{context}: position probe: {source}")]
     Probe {
@@ -105,7 +112,7 @@ fn dir_index(d: Direction) -> usize {
 /// axis is taken as the centre.
 pub fn run_sweep(
     plan: &SweepPlan,
-    stage: &mut dyn Stage,
+    stage: &mut dyn Positioner,
     probe: &mut dyn PositionProbe,
     skip: &dyn Fn(&str) -> bool,
     on_row: &mut dyn FnMut(&CompletedUnit) -> ControlFlow<()>,
@@ -134,6 +141,10 @@ pub fn run_sweep(
             context: format!("unit {key}"),
             source,
         };
+        let dev_err = |source| SweepError::Device {
+            context: format!("unit {key}"),
+            source,
+        };
         let axis = unit.axis;
         let state = &mut states[axis.index()];
         let centre = match state.centre_um {
@@ -156,14 +167,14 @@ pub fn run_sweep(
             stage.max_frequency_hz(),
         )
         .map_err(plant_err)?;
-        stage.set_drive(axis, drive).map_err(plant_err)?;
-        stage.advance(plan.settle_s).map_err(plant_err)?;
+        stage.set_drive(axis, drive).map_err(dev_err)?;
+        stage.advance(plan.settle_s).map_err(dev_err)?;
         let samples = probe
             .measure(stage, axis, plan.window_s)
             .map_err(probe_err)?;
-        stage.stop(axis).map_err(plant_err)?;
+        stage.stop(axis).map_err(dev_err)?;
         // The stop takes effect at the end of the current period.
-        stage.advance(1.0 / unit.frequency_hz).map_err(plant_err)?;
+        stage.advance(1.0 / unit.frequency_hz).map_err(dev_err)?;
 
         let half = plan.field_of_view.extent_um(axis) / 2.0;
         if let Some(off) = samples
@@ -214,7 +225,7 @@ pub fn run_sweep(
 }
 
 /// Axes and drive values the stage must accept, checked before anything moves.
-fn precheck(plan: &SweepPlan, stage: &dyn Stage) -> Result<(), SweepError> {
+fn precheck(plan: &SweepPlan, stage: &dyn Positioner) -> Result<(), SweepError> {
     for &axis in &plan.axes {
         if !stage.axes().contains(&axis) {
             return Err(SweepError::Plant {
@@ -253,7 +264,7 @@ fn precheck(plan: &SweepPlan, stage: &dyn Stage) -> Result<(), SweepError> {
 /// Returns the number of moves made.
 fn ensure_fits(
     plan: &SweepPlan,
-    stage: &mut dyn Stage,
+    stage: &mut dyn Positioner,
     probe: &mut dyn PositionProbe,
     unit: &SweepUnit,
     centre: f64,
@@ -262,6 +273,10 @@ fn ensure_fits(
     let axis = unit.axis;
     let key = &unit.key;
     let plant_err = |source| SweepError::Plant {
+        context: format!("unit {key}: re-centring"),
+        source,
+    };
+    let dev_err = |source| SweepError::Device {
         context: format!("unit {key}: re-centring"),
         source,
     };
@@ -294,10 +309,10 @@ fn ensure_fits(
         let duration = err.abs() / speed;
         let drive = Drive::new(rc.amplitude_v, rc.frequency_hz, d, stage.max_frequency_hz())
             .map_err(plant_err)?;
-        stage.set_drive(axis, drive).map_err(plant_err)?;
-        stage.advance(duration).map_err(plant_err)?;
-        stage.stop(axis).map_err(plant_err)?;
-        stage.advance(1.0 / rc.frequency_hz).map_err(plant_err)?;
+        stage.set_drive(axis, drive).map_err(dev_err)?;
+        stage.advance(duration).map_err(dev_err)?;
+        stage.stop(axis).map_err(dev_err)?;
+        stage.advance(1.0 / rc.frequency_hz).map_err(dev_err)?;
         let p_new = probe.locate(stage, axis).map_err(probe_err)? - centre;
         let moved = (p_new - p) * d.sign();
         // Less than 1 % of the intended move: the stage is not responding to this drive.
@@ -325,8 +340,9 @@ fn ensure_fits(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::axis::VelocityModel;
     use crate::characterize::probe::TruthProbe;
-    use crate::characterize::test_stage::KinematicStage;
+    use crate::device::testing::{sweep_stage, AnalyticVelocityModel};
     use std::collections::HashSet;
 
     /// The truth probe without noise measures the kinematic stage's constant velocity exactly,
@@ -345,17 +361,17 @@ mod tests {
     #[test]
     fn measures_true_velocities_and_stays_in_field() {
         let plan = SweepPlan::default();
-        let mut stage = KinematicStage::paper_like();
-        let mut probe = TruthProbe::new(10.0, 0.0, 0).unwrap();
+        let mut stage = sweep_stage();
+        let mut probe = TruthProbe::new(stage.truth(), 10.0, 0.0, 0).unwrap();
         let out = run_sweep(&plan, &mut stage, &mut probe, &|_| false, &mut |_| {
             ControlFlow::Continue(())
         })
         .unwrap();
         assert_eq!(out.completed.len(), 220);
-        let truth = KinematicStage::paper_like();
+        let truth = AnalyticVelocityModel::sweep_like();
         for c in &out.completed {
             let u = &c.unit;
-            let v = truth.true_velocity_um_s(u.axis, u.direction, u.amplitude_v, u.frequency_hz);
+            let v = truth.velocity_um_s(u.axis, u.direction, u.amplitude_v, u.frequency_hz);
             assert!(
                 (c.row.velocity_um_s - v).abs() < EXACT_VELOCITY_TOL_UM_S,
                 "{}: {} vs {v}",
@@ -368,15 +384,15 @@ mod tests {
         // The forward/backward asymmetry forces re-centring now and then.
         assert!(out.completed.iter().any(|c| c.recentre_moves > 0));
         // Every measured position stayed in the field around the start (0 µm).
-        let p = stage.true_position_um().unwrap();
+        let p = stage.truth().true_position_um();
         assert!(p[0].abs() <= 305.0 && p[1].abs() <= 230.0, "{p:?}");
     }
 
     #[test]
     fn skip_set_and_cancel_support_resume() {
         let plan = small_plan();
-        let mut stage = KinematicStage::paper_like();
-        let mut probe = TruthProbe::new(10.0, 0.05, 3).unwrap();
+        let mut stage = sweep_stage();
+        let mut probe = TruthProbe::new(stage.truth(), 10.0, 0.05, 3).unwrap();
         let mut seen = 0;
         let first = run_sweep(&plan, &mut stage, &mut probe, &|_| false, &mut |_| {
             seen += 1;
@@ -411,8 +427,8 @@ mod tests {
             window_s: 30.0,
             ..small_plan()
         };
-        let mut stage = KinematicStage::paper_like();
-        let mut probe = TruthProbe::new(10.0, 0.0, 0).unwrap();
+        let mut stage = sweep_stage();
+        let mut probe = TruthProbe::new(stage.truth(), 10.0, 0.0, 0).unwrap();
         let e = run_sweep(&plan, &mut stage, &mut probe, &|_| false, &mut |_| {
             ControlFlow::Continue(())
         })
@@ -430,8 +446,8 @@ mod tests {
             },
             ..small_plan()
         };
-        let mut stage = KinematicStage::paper_like();
-        let mut probe = TruthProbe::new(10.0, 0.0, 0).unwrap();
+        let mut stage = sweep_stage();
+        let mut probe = TruthProbe::new(stage.truth(), 10.0, 0.0, 0).unwrap();
         let e = run_sweep(&plan, &mut stage, &mut probe, &|_| false, &mut |_| {
             ControlFlow::Continue(())
         })
@@ -446,8 +462,8 @@ mod tests {
     #[test]
     fn lost_samples_are_dropped_and_counted() {
         let plan = small_plan();
-        let mut stage = KinematicStage::paper_like();
-        let mut probe = TruthProbe::new(10.0, 0.0, 9)
+        let mut stage = sweep_stage();
+        let mut probe = TruthProbe::new(stage.truth(), 10.0, 0.0, 9)
             .unwrap()
             .with_loss_probability(0.2)
             .unwrap();
@@ -455,11 +471,11 @@ mod tests {
             ControlFlow::Continue(())
         })
         .unwrap();
-        let truth = KinematicStage::paper_like();
+        let truth = AnalyticVelocityModel::sweep_like();
         for c in &out.completed {
             assert_eq!(c.row.n_samples as usize + c.n_dropped, 101);
             let u = &c.unit;
-            let v = truth.true_velocity_um_s(u.axis, u.direction, u.amplitude_v, u.frequency_hz);
+            let v = truth.velocity_um_s(u.axis, u.direction, u.amplitude_v, u.frequency_hz);
             assert!((c.row.velocity_um_s - v).abs() < EXACT_VELOCITY_TOL_UM_S);
         }
         assert!(out.completed.iter().any(|c| c.n_dropped > 0));

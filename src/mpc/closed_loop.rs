@@ -1,17 +1,19 @@
-//! Generic closed-loop core: a [`Stage`], a [`PositionSensor`] and the [`Controller`], run
+//! Generic closed-loop core: a [`Positioner`], a [`PositionSensor`] and the [`Controller`], run
 //! until the path end, a timeout, a collision or a stall, with per-step records (table `steps`),
 //! a finely sampled true trajectory (table `trace`) and a trial summary (table `trials`).
 //! The loop decides to stop from controller information only (projection and estimate at the
 //! end); the outcome is judged on the true tip: `completed` only within `end_radius_um` of the
 //! end point after a traversal in order ([`TrialOutcome`]).
 //!
-//! The controller only receives sensor readings; the true position is read here for evaluation
-//! (tracking error against the path as a set, clearance ρ sampled every `eval_dt_s`), never fed
-//! back. The trial module of the engine wires a physics stage and the simulated SEM + localizer
-//! through the same traits.
+//! The controller only receives sensor readings; the true position (an optional [`Truth`]
+//! handle, simulation only) is read here for evaluation (tracking error against the path as a
+//! set, clearance ρ sampled every `eval_dt_s`), never fed back: the controller gets no truth in
+//! its API, and the positioner has none. The trial module of the engine wires a simulated stage
+//! or a hardware driver and the SEM + localizer through the same traits.
 
 use std::collections::VecDeque;
 use std::path::PathBuf;
+use std::time::Instant;
 
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -20,27 +22,43 @@ use rand_distr::{Distribution, Normal};
 use super::controller::{ControlStep, Controller, SensorReading, StepStatus};
 use super::MpcError;
 use crate::axis::{Axis, Direction};
+use crate::device::{ClockKind, Positioner, Truth, TruthHandle};
 use crate::geometry::path::{norm, sub, Vec2};
-use crate::plant::{Drive, Stage};
+use crate::plant::Drive;
 
 /// Small time tolerance [s] for event alignment.
 const TIME_EPS_S: f64 = 1e-9;
 /// Tolerance when checking applied inputs against (15) [V or Hz].
 const LIMIT_TOL: f64 = 1e-6;
+/// Longest wait between two watchdog checks on a wall clock [s] (stop within one period of
+/// this, far below the 100 ms target).
+const WALL_POLL_S: f64 = 0.01;
+
+/// Errors of a position sensor: its frame source or device failed (a lost localization is a
+/// [`SensorReading::Lost`], not an error).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SensorError {
+    #[error("frame source: {0}")]
+    Source(String),
+    #[error(transparent)]
+    Device(#[from] crate::device::DeviceError),
+}
 
 /// A source of timestamped tip positions (an SEM + localizer, or an ideal sensor).
 pub trait PositionSensor {
-    /// The next stage time [s] at which the sensor needs to look at the stage (to capture a
-    /// frame, a scan line, or to publish a result). The loop advances the stage exactly there.
+    /// The next clock time [s] at which the sensor needs to look (to capture a frame, a scan
+    /// line, or to publish a result). The loop advances the clock exactly there.
     fn next_event_s(&self) -> f64;
-    /// Looks at the stage at its current time; returns a reading if one became available.
-    fn poll(&mut self, stage: &dyn Stage) -> Option<SensorReading>;
+    /// Looks at the world at clock time `now_s`; returns a reading if one became available.
+    fn poll(&mut self, now_s: f64) -> Result<Option<SensorReading>, SensorError>;
 }
 
-/// Ideal position sensor: samples the true position every `interval_s` at mid-frame
+/// Ideal position sensor (simulation only: it reads the truth handle): samples the true position
+/// every `interval_s` at mid-frame
 /// ((j + ½)·interval), publishes it `latency_s` later with Gaussian noise (σ = `noise_um` per
 /// axis) and an optional loss probability; every draw from a seeded ChaCha8 generator.
 pub struct IdealSensor {
+    truth: TruthHandle,
     interval_s: f64,
     latency_s: f64,
     noise: Normal<f64>,
@@ -53,7 +71,12 @@ pub struct IdealSensor {
 impl IdealSensor {
     /// `interval_s` > 0 (SEM scan mode 1: 1.3 s), `noise_um` ≥ 0; latency defaults to half an
     /// interval (a mid-frame position available at the end of the frame).
-    pub fn new(interval_s: f64, noise_um: f64, seed: u64) -> Result<IdealSensor, MpcError> {
+    pub fn new(
+        truth: TruthHandle,
+        interval_s: f64,
+        noise_um: f64,
+        seed: u64,
+    ) -> Result<IdealSensor, MpcError> {
         if !interval_s.is_finite() || interval_s <= 0.0 {
             return Err(MpcError::OutOfRange {
                 field: "interval_s",
@@ -69,6 +92,7 @@ impl IdealSensor {
             });
         }
         Ok(IdealSensor {
+            truth,
             interval_s,
             latency_s: 0.5 * interval_s,
             noise: Normal::new(0.0, noise_um).expect("σ validated"),
@@ -112,8 +136,7 @@ impl PositionSensor for IdealSensor {
         self.next_capture_s.min(publish)
     }
 
-    fn poll(&mut self, stage: &dyn Stage) -> Option<SensorReading> {
-        let t = stage.time_s();
+    fn poll(&mut self, t: f64) -> Result<Option<SensorReading>, SensorError> {
         while t >= self.next_capture_s - TIME_EPS_S {
             let tc = self.next_capture_s;
             let lost =
@@ -122,8 +145,9 @@ impl PositionSensor for IdealSensor {
                 self.noise.sample(&mut self.rng),
                 self.noise.sample(&mut self.rng),
             );
-            let reading = match stage.true_position_um() {
-                Some(p) if !lost => SensorReading::Measured {
+            let p = self.truth.true_position_um();
+            let reading = match p[0].is_finite() {
+                true if !lost => SensorReading::Measured {
                     position_um: [p[0] + nx, p[1] + ny],
                     timestamp_s: tc,
                 },
@@ -136,7 +160,7 @@ impl PositionSensor for IdealSensor {
         while self.pending.front().is_some_and(|p| p.0 <= t + TIME_EPS_S) {
             out = self.pending.pop_front().map(|p| p.1);
         }
-        out
+        Ok(out)
     }
 }
 
@@ -159,8 +183,8 @@ pub enum TrialOutcome {
     /// QP), or the loop stopped at the path end while the true tip was outside `end_radius_um`
     /// of the end point or had not traversed the path in order.
     Stalled,
-    /// Stopped from outside the controller (a watchdog or an operator): the axes were stopped
-    /// safely and the reason is recorded.
+    /// Stopped by the watchdog (lost frames, stale frames, device error, deadline overrun) or by
+    /// Ctrl-C / a stop request; the reason is in the summary.
     Aborted,
 }
 
@@ -174,6 +198,97 @@ impl TrialOutcome {
             TrialOutcome::Aborted => "aborted",
         }
     }
+}
+
+/// The safety watchdog of a closed loop: any trigger sends a stop to every axis within one
+/// control period and ends the trial `aborted` with the reason. `None` disables a check. (A
+/// stop request comes through [`crate::live::LiveHooks`], and so does the run's interrupt flag,
+/// which ends the trial as interrupted, axes stopped, rather than aborted.)
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Watchdog {
+    /// Abort after this many consecutive frames without a valid localization.
+    pub max_lost_frames: Option<u32>,
+    /// Abort when the newest frame is older than this [s].
+    pub max_frame_age_s: Option<f64>,
+    /// On a wall clock: abort when a control step is applied later than this after its
+    /// instant (lateness + compute time) [s].
+    pub deadline_s: Option<f64>,
+}
+
+/// Watchdog state during one trial.
+struct Guard<'a> {
+    wd: &'a Watchdog,
+    live: &'a crate::live::LiveHooks,
+    lost_in_row: u32,
+    newest_frame_s: f64,
+}
+
+impl Guard<'_> {
+    fn observe(&mut self, r: &SensorReading) {
+        match *r {
+            SensorReading::Measured { timestamp_s, .. } => {
+                self.lost_in_row = 0;
+                self.newest_frame_s = self.newest_frame_s.max(timestamp_s);
+            }
+            SensorReading::Lost { timestamp_s } => {
+                self.lost_in_row += 1;
+                self.newest_frame_s = self.newest_frame_s.max(timestamp_s);
+            }
+        }
+    }
+
+    /// The interrupt flag (Ctrl-C, SIGTERM): stop every axis, then end the trial with
+    /// `Interrupted` (the run ends `interrupted`; the trial is not committed).
+    fn interrupt(&self, stage: &mut dyn Positioner) -> Result<(), MpcError> {
+        if let Err(i) = self.live.check_interrupt() {
+            if let Err(e) = stage.stop_all() {
+                tracing::warn!("stopping the stage on an interrupt: {e}");
+            }
+            return Err(MpcError::Interrupted(i));
+        }
+        Ok(())
+    }
+
+    /// A stop request (checked before the first frame too, when frame checks do not apply).
+    fn wd_only_check(&self) -> Option<String> {
+        self.live
+            .stop_requested()
+            .then(|| "stop requested".to_string())
+    }
+
+    /// The reason to abort now, if any.
+    fn check(&self, now_s: f64) -> Option<String> {
+        if let Some(r) = self.wd_only_check() {
+            return Some(r);
+        }
+        if let Some(max) = self.wd.max_lost_frames {
+            if self.lost_in_row >= max {
+                return Some(format!(
+                    "lost frames: {} frames in a row without a valid localization \
+                     (max_lost_frames = {max})",
+                    self.lost_in_row
+                ));
+            }
+        }
+        if let Some(max) = self.wd.max_frame_age_s {
+            let age = now_s - self.newest_frame_s;
+            if age > max {
+                return Some(format!(
+                    "lost frames: the newest frame is {age:.3} s old (max_frame_age_s = {max} s)"
+                ));
+            }
+        }
+        None
+    }
+}
+
+/// Sends a stop to every axis; returns the time from `trigger` to the stop commands being sent
+/// [s].
+fn safe_stop(stage: &mut dyn Positioner, trigger: Instant) -> f64 {
+    if let Err(e) = stage.stop_all() {
+        tracing::warn!("safe stop: {e}");
+    }
+    trigger.elapsed().as_secs_f64()
 }
 
 /// Parameters of one closed-loop run.
@@ -204,6 +319,8 @@ pub struct ClosedLoopConfig {
     pub export_dir: Option<PathBuf>,
     /// Live sink, stop request, pacing (`crate::live`).
     pub live: crate::live::LiveHooks,
+    /// Safety watchdog (all checks off by default).
+    pub watchdog: Watchdog,
 }
 
 impl Default for ClosedLoopConfig {
@@ -221,6 +338,7 @@ impl Default for ClosedLoopConfig {
             export_qp_steps: Vec::new(),
             export_dir: None,
             live: Default::default(),
+            watchdog: Watchdog::default(),
         }
     }
 }
@@ -278,6 +396,15 @@ pub struct StepRecord {
     /// Online map-gain factors (dimensionless, 1 = map as fitted).
     pub map_gain_x: f64,
     pub map_gain_y: f64,
+    /// Wall time of the controller step and of sending its commands on a wall clock [s] (0 on a
+    /// simulated clock, which stands still while the controller computes: see `step_us`).
+    pub compute_s: f64,
+    /// Age of the newest frame at this control instant [s] (measured on the run's clock).
+    pub frame_age_s: f64,
+    /// How late the control instant was on a wall clock (0 on a simulated clock) [s].
+    pub late_s: f64,
+    /// Wall clock only: lateness + compute time exceeded the deadline.
+    pub deadline_miss: bool,
 }
 
 /// One row of table `trace`: the true trajectory every `eval_dt_s`.
@@ -326,6 +453,10 @@ pub struct TrialSummary {
     pub qp_fallbacks: u64,
     pub mean_solve_us: f64,
     pub max_solve_us: f64,
+    /// Time from the abort trigger to the stop commands to every axis [s] (NaN: not aborted).
+    pub stop_latency_s: f64,
+    /// Control steps that missed their deadline (wall clock only).
+    pub deadline_misses: u64,
 }
 
 /// Everything a closed-loop run produced.
@@ -370,8 +501,8 @@ struct Evaluator {
 impl Evaluator {
     /// Evaluates a true position: (err, nearest ρ, point). Accumulates statistics when
     /// `sample` (trace samples); control instants only update min ρ and collision.
-    fn eval(&mut self, p: Option<[f64; 3]>, sample: bool) -> (f64, f64, Vec2) {
-        let Some(p) = p else {
+    fn eval(&mut self, truth: Option<&dyn Truth>, sample: bool) -> (f64, f64, Vec2) {
+        let Some(p) = truth.map(|t| t.true_position_um()) else {
             return (f64::NAN, f64::NAN, [f64::NAN; 2]);
         };
         let q = [p[0], p[1]];
@@ -509,7 +640,7 @@ fn fmt_um(v: f64) -> String {
     format!("{v:.2}")
 }
 
-fn apply(stage: &mut dyn Stage, step: &ControlStep) -> Result<(), MpcError> {
+fn apply(stage: &mut dyn Positioner, step: &ControlStep) -> Result<(), MpcError> {
     for (h, axis) in [Axis::X, Axis::Y].into_iter().enumerate() {
         let c = step.command[h];
         if c.stopped {
@@ -528,20 +659,16 @@ fn apply(stage: &mut dyn Stage, step: &ControlStep) -> Result<(), MpcError> {
 }
 
 /// Runs one closed-loop trial from the stage's current state (its clock and position). The
-/// stage stays idle until the sensor delivers the first measurement.
-/// On a raised interrupt flag: stop both axes, then end the trial with `Interrupted`.
-fn stop_if_interrupted(stage: &mut dyn Stage, cfg: &ClosedLoopConfig) -> Result<(), MpcError> {
-    if let Err(i) = cfg.live.check_interrupt() {
-        for axis in [crate::axis::Axis::X, crate::axis::Axis::Y] {
-            stage.stop(axis)?;
-        }
-        return Err(MpcError::Interrupted(i));
-    }
-    Ok(())
-}
-
+/// stage stays idle until the sensor delivers the first measurement. `truth` (simulation only)
+/// is used for evaluation; without it the true-position columns are NaN.
+///
+/// On a wall clock (hardware, or a simulation paced to real time) the loop runs in real time,
+/// checks the watchdog at least every 10 ms and records lateness and deadline misses. Every exit
+/// path sends a stop to every axis; a watchdog trigger or a device/frame-source error ends the
+/// trial `aborted` (the tables so far are returned).
 pub fn run_closed_loop(
-    stage: &mut dyn Stage,
+    stage: &mut dyn Positioner,
+    truth: Option<&dyn Truth>,
     sensor: &mut dyn PositionSensor,
     controller: &mut Controller,
     cfg: &ClosedLoopConfig,
@@ -553,34 +680,104 @@ pub fn run_closed_loop(
             allowed: "greater than 0 s".into(),
         });
     }
+    let result = closed_loop(stage, truth, sensor, controller, cfg);
+    // Every exit path leaves the axes stopped (aborted runs were stopped already).
+    if !matches!(&result, Ok(r) if r.summary.outcome == TrialOutcome::Aborted) {
+        if let Err(e) = stage.stop_all() {
+            tracing::warn!("stopping the stage after the trial: {e}");
+        }
+    }
+    result
+}
+
+/// What ended a step of the loop early.
+enum Break {
+    /// Abort with this reason, triggered at this instant.
+    Abort(String, Instant),
+    /// A programming or configuration error (not a device fault).
+    Error(MpcError),
+}
+
+fn classify(e: MpcError) -> Break {
+    match e {
+        MpcError::Device(d) => Break::Abort(format!("device error: {d}"), Instant::now()),
+        MpcError::Sensor(s) => Break::Abort(s.to_string(), Instant::now()),
+        e => Break::Error(e),
+    }
+}
+
+fn closed_loop(
+    stage: &mut dyn Positioner,
+    truth: Option<&dyn Truth>,
+    sensor: &mut dyn PositionSensor,
+    controller: &mut Controller,
+    cfg: &ClosedLoopConfig,
+) -> Result<TrialRun, MpcError> {
     let path = controller.path().clone();
     let l = path.length_um();
     let vd = controller.config().desired_speed_um_s;
     let limits = controller.config().limits;
-    let t0 = stage.time_s();
+    let wall = stage.kind() == ClockKind::Wall;
+    // Longest single wait between watchdog checks [s].
+    let max_chunk_s = if wall { WALL_POLL_S } else { f64::INFINITY };
+    let mut guard = Guard {
+        wd: &cfg.watchdog,
+        live: &cfg.live,
+        lost_in_row: 0,
+        newest_frame_s: f64::NEG_INFINITY,
+    };
+    let mut steps: Vec<StepRecord> = Vec::new();
+    let mut trace: Vec<TracePoint> = Vec::new();
+    let t0 = stage.now_s();
     let pacer = cfg.live.pacer(t0);
     // Wait (stage idle) for the first measurement.
     let deadline = t0 + cfg.first_measurement_timeout_s;
     let mut got = false;
-    while stage.time_s() < deadline && !cfg.live.stop_requested() {
-        let now = stage.time_s();
-        let t_next = sensor.next_event_s().min(deadline).max(now + TIME_EPS_S);
-        stage.advance(t_next - now)?;
-        pacer.wait(stage.time_s(), &cfg.live);
-        stop_if_interrupted(stage, cfg)?;
-        if let Some(r) = sensor.poll(stage) {
-            let measured = matches!(r, SensorReading::Measured { .. });
-            controller.observe(r);
-            if measured {
-                got = true;
-                break;
+    let mut abort: Option<(String, Instant)> = None;
+    while stage.now_s() < deadline {
+        guard.interrupt(stage)?;
+        if let Some(r) = guard.wd_only_check() {
+            abort = Some((r, Instant::now()));
+            break;
+        }
+        let now = stage.now_s();
+        let t_next = sensor
+            .next_event_s()
+            .min(deadline)
+            .min(now + max_chunk_s)
+            .max(now + TIME_EPS_S);
+        let polled = stage
+            .advance(t_next - now)
+            .map_err(MpcError::from)
+            .and_then(|()| {
+                pacer.wait(stage.now_s(), &cfg.live);
+                sensor.poll(stage.now_s()).map_err(MpcError::from)
+            });
+        match polled {
+            Ok(Some(r)) => {
+                guard.observe(&r);
+                let measured = matches!(r, SensorReading::Measured { .. });
+                controller.observe(r);
+                if measured {
+                    got = true;
+                    break;
+                }
             }
+            Ok(None) => {}
+            Err(e) => match classify(e) {
+                Break::Abort(r, at) => {
+                    abort = Some((r, at));
+                    break;
+                }
+                Break::Error(e) => return Err(e),
+            },
         }
     }
-    if !got && !cfg.live.stop_requested() {
+    if !got && abort.is_none() {
         return Err(MpcError::NoMeasurement(cfg.first_measurement_timeout_s));
     }
-    let t_begin = stage.time_s();
+    let t_begin = stage.now_s();
+    let wall_begin = Instant::now();
     let max_t = t_begin + cfg.max_duration_s.unwrap_or(3.0 * l / vd + 60.0);
     let mut ev = Evaluator::new(
         path.clone(),
@@ -590,27 +787,41 @@ pub fn run_closed_loop(
     let mut reason = String::new();
     // Last failure reported by the controller (status, detail, case, ρ), for a stall reason.
     let mut last_failure: Option<(StepStatus, String, u8, f64)> = None;
-    let mut estimate: Vec2;
-    let mut steps: Vec<StepRecord> = Vec::new();
-    let mut trace: Vec<TracePoint> = Vec::new();
+    let mut estimate: Vec2 = [f64::NAN; 2];
+    let mut stop_latency_s = f64::NAN;
     let mut next_sample_s = t_begin;
-    let outcome;
+    let mut outcome = TrialOutcome::Aborted;
     // Previous driven (a, f) per axis; None after the axis was stopped (a restart from the
     // optimizer floor is not an increment, as after a safe stop).
     let mut prev_cmd: [Option<[f64; 2]>; 2] = [None; 2];
     let mut violations = 0u64;
     let mut safe_stops = 0u64;
     let mut fallbacks = 0u64;
+    let mut deadline_misses = 0u64;
     let mut stall_mark = (t_begin, f64::NEG_INFINITY);
     let mut true_len = 0.0;
     let mut last_true: Option<Vec2> = None;
     let mut model_speed_int = 0.0;
     let mut s_first = f64::NAN;
-    let mut s_last;
+    let mut s_last = f64::NAN;
     let mut solve_sum = 0.0;
     let mut solve_max = 0.0f64;
-    'outer: loop {
-        let now = stage.time_s();
+    // The instant the next control step is due [s].
+    let mut scheduled_s = t_begin;
+    'outer: while abort.is_none() {
+        let now = stage.now_s();
+        guard.interrupt(stage)?;
+        if let Some(r) = guard.check(now) {
+            abort = Some((r, Instant::now()));
+            break;
+        }
+        let late_s = if wall {
+            let behind = wall_begin.elapsed().as_secs_f64() - (now - t_begin);
+            (now - scheduled_s).max(behind).max(0.0)
+        } else {
+            0.0
+        };
+        let started = Instant::now();
         let mut step = controller.step(now);
         let s = step.projection.s_um;
         if s_first.is_nan() {
@@ -623,13 +834,35 @@ pub fn run_closed_loop(
         // estimate inside the end radius.
         let completed = s >= l - cfg.end_tolerance_um
             && norm(sub(step.estimate_um, end_pt)) <= cfg.end_radius_um;
-        let aborted = cfg.live.stop_requested();
-        if completed || aborted {
+        if completed {
             for c in &mut step.command {
                 c.stopped = true;
             }
         }
-        apply(stage, &step)?;
+        if let Err(e) = apply(stage, &step) {
+            match classify(e) {
+                Break::Abort(r, at) => {
+                    abort = Some((r, at));
+                    break;
+                }
+                Break::Error(e) => return Err(e),
+            }
+        }
+        // Simulated time stands still while the controller computes (its wall time is in
+        // `step_us`), so a simulated loop's tables do not depend on the machine.
+        let compute_s = if wall {
+            started.elapsed().as_secs_f64()
+        } else {
+            0.0
+        };
+        let deadline_miss = wall
+            && cfg
+                .watchdog
+                .deadline_s
+                .is_some_and(|d| late_s + compute_s > d);
+        if deadline_miss {
+            deadline_misses += 1;
+        }
         if cfg.export_qp_steps.contains(&step.k) {
             if let Some(dir) = &cfg.export_dir {
                 std::fs::create_dir_all(dir)
@@ -639,7 +872,7 @@ pub fn run_closed_loop(
             }
         }
         // Evaluation at the control instant.
-        let (err, rho_true, q) = ev.eval(stage.true_position_um(), false);
+        let (err, rho_true, q) = ev.eval(truth, false);
         if let Some(lp) = last_true {
             if q[0].is_finite() {
                 true_len += norm(sub(q, lp));
@@ -725,11 +958,23 @@ pub fn run_closed_loop(
             stopped_y: axis_stopped[1],
             map_gain_x: step.map_gain[0],
             map_gain_y: step.map_gain[1],
+            compute_s,
+            frame_age_s: now - guard.newest_frame_s,
+            late_s,
+            deadline_miss,
         });
         cfg.live.step(&steps[steps.len() - 1]);
-        if aborted {
-            outcome = TrialOutcome::Aborted;
-            reason = "stop requested: every axis stopped".into();
+        if deadline_miss {
+            abort = Some((
+                format!(
+                    "deadline overrun at step {}: applied {:.3} s after its instant \
+                     (deadline_s = {} s)",
+                    step.k,
+                    late_s + compute_s,
+                    cfg.watchdog.deadline_s.unwrap_or(f64::NAN)
+                ),
+                Instant::now(),
+            ));
             break;
         }
         if ev.collision.is_some() {
@@ -759,22 +1004,44 @@ pub fn run_closed_loop(
         }
         // Advance one sampling period, sampling the true trajectory finely.
         let t_target = now + th;
-        while stage.time_s() < t_target - TIME_EPS_S && !cfg.live.stop_requested() {
-            let t = stage.time_s();
+        scheduled_s = t_target;
+        while stage.now_s() < t_target - TIME_EPS_S {
+            let t = stage.now_s();
+            guard.interrupt(stage)?;
+            if let Some(r) = guard.check(t) {
+                abort = Some((r, Instant::now()));
+                break 'outer;
+            }
             let t_next = t_target
                 .min(next_sample_s)
                 .min(sensor.next_event_s())
+                .min(t + max_chunk_s)
                 .max(t + TIME_EPS_S);
-            stage.advance(t_next - t)?;
-            pacer.wait(stage.time_s(), &cfg.live);
-            stop_if_interrupted(stage, cfg)?;
-            if let Some(r) = sensor.poll(stage) {
-                controller.observe(r);
+            let polled = stage
+                .advance(t_next - t)
+                .map_err(MpcError::from)
+                .and_then(|()| {
+                    pacer.wait(stage.now_s(), &cfg.live);
+                    sensor.poll(stage.now_s()).map_err(MpcError::from)
+                });
+            match polled {
+                Ok(Some(r)) => {
+                    guard.observe(&r);
+                    controller.observe(r);
+                }
+                Ok(None) => {}
+                Err(e) => match classify(e) {
+                    Break::Abort(r, at) => {
+                        abort = Some((r, at));
+                        break 'outer;
+                    }
+                    Break::Error(e) => return Err(e),
+                },
             }
-            let t = stage.time_s();
+            let t = stage.now_s();
             if t >= next_sample_s - TIME_EPS_S {
                 next_sample_s += cfg.eval_dt_s;
-                let (err, rho, q) = ev.eval(stage.true_position_um(), true);
+                let (err, rho, q) = ev.eval(truth, true);
                 trace.push(TracePoint {
                     trial: cfg.trial,
                     t_s: t,
@@ -789,17 +1056,32 @@ pub fn run_closed_loop(
                 }
             }
         }
-        model_speed_int += speed * (stage.time_s() - now);
+        model_speed_int += speed * (stage.now_s() - now);
     }
-    let duration = (stage.time_s() - t_begin).max(TIME_EPS_S);
-    let tip = match stage.true_position_um() {
-        Some(p) => [p[0], p[1]],
+    let mut reason = match abort {
+        Some((why, trigger)) => {
+            outcome = TrialOutcome::Aborted;
+            stop_latency_s = safe_stop(stage, trigger);
+            tracing::warn!(
+                trial = cfg.trial,
+                stop_latency_s,
+                "trial aborted: {why}; stop sent to every axis"
+            );
+            why
+        }
+        None => reason,
+    };
+    let duration = (stage.now_s() - t_begin).max(TIME_EPS_S);
+    let tip = match truth {
+        Some(t) => {
+            let p = t.true_position_um();
+            [p[0], p[1]]
+        }
         None => estimate,
     };
     let end_distance_um = norm(sub(tip, end_pt));
-    let mut outcome = outcome;
     if outcome == TrialOutcome::Completed {
-        if stage.true_position_um().is_none() {
+        if truth.is_none() {
             // Without truth the continued projection follows the estimate.
             ev.track(estimate);
         }
@@ -830,9 +1112,12 @@ pub fn run_closed_loop(
         max_error_um: if ev.err_n > 0 { ev.err_max } else { f64::NAN },
         mean_speed_um_s: true_len / duration,
         mean_model_speed_um_s: model_speed_int / duration,
-        progress_speed_um_s: (s_last - s_first) / duration,
+        progress_speed_um_s: if s_first.is_nan() {
+            0.0
+        } else {
+            (s_last - s_first) / duration
+        },
         end_distance_um,
-        reason,
         min_rho_um: ev.min_rho,
         duration_s: duration,
         steps: n_steps,
@@ -846,6 +1131,9 @@ pub fn run_closed_loop(
             0.0
         },
         max_solve_us: solve_max,
+        reason,
+        stop_latency_s,
+        deadline_misses,
     };
     Ok(TrialRun {
         steps,
@@ -881,36 +1169,4 @@ fn stall_reason(
         }
     }
     r
-}
-
-/// Everything one trial needs, built per seed by the caller's factory.
-pub struct TrialSetup {
-    pub stage: Box<dyn Stage + Send>,
-    pub sensor: Box<dyn PositionSensor + Send>,
-    pub controller: Controller,
-    pub config: ClosedLoopConfig,
-}
-
-/// Runs one trial per seed, in parallel (rayon) when `parallel`, returning results in seed
-/// order. Each trial is built by `make(seed)` inside its worker, so results are identical to a
-/// sequential run.
-pub fn run_trials<F>(seeds: &[u64], parallel: bool, make: F) -> Vec<Result<TrialRun, MpcError>>
-where
-    F: Fn(u64) -> Result<TrialSetup, MpcError> + Sync,
-{
-    use rayon::prelude::*;
-    let one = |&seed: &u64| -> Result<TrialRun, MpcError> {
-        let mut t = make(seed)?;
-        run_closed_loop(
-            t.stage.as_mut(),
-            t.sensor.as_mut(),
-            &mut t.controller,
-            &t.config,
-        )
-    };
-    if parallel {
-        seeds.par_iter().map(one).collect()
-    } else {
-        seeds.iter().map(one).collect()
-    }
 }

@@ -8,12 +8,13 @@ pub mod closed_loop;
 pub mod config;
 pub mod controller;
 pub mod qp;
-pub mod testing;
+/// The crate's test doubles (moved to [`crate::device::testing`]).
+pub use crate::device::testing;
 pub mod upper;
 
 pub use closed_loop::{
-    run_closed_loop, run_trials, ClosedLoopConfig, IdealSensor, PositionSensor, StepRecord,
-    TracePoint, TrialOutcome, TrialRun, TrialSetup, TrialSummary,
+    run_closed_loop, ClosedLoopConfig, IdealSensor, PositionSensor, SensorError, StepRecord,
+    TracePoint, TrialOutcome, TrialRun, TrialSummary, Watchdog,
 };
 pub use config::{AvoidanceDirection, AvoidanceSide, InputLimits, MpcConfig};
 pub use controller::{AxisCommand, ControlStep, Controller, SensorReading, StepStatus};
@@ -42,4 +43,8 @@ pub enum MpcError {
     NoMeasurement(f64),
     #[error(transparent)]
     Plant(#[from] crate::plant::PlantError),
+    #[error(transparent)]
+    Device(#[from] crate::device::DeviceError),
+    #[error(transparent)]
+    Sensor(#[from] SensorError),
 }

@@ -43,6 +43,10 @@ pub enum PlantError {
     /// A hardware stage failed (timeout, lost link, controller error code with its text).
     #[error(transparent)]
     Device(#[from] crate::instrument::DeviceError),
+    /// A device call failed while a simulation-side consumer (a frame source) used the run's
+    /// device through [`crate::device::World`].
+    #[error("{0}")]
+    DeviceCall(String),
 }
 
 /// A sawtooth drive of one axis: amplitude a [V], frequency f [Hz], direction (slope sign).
@@ -97,8 +101,10 @@ impl Drive {
     }
 }
 
-/// A multi-axis positioning stage, simulated or real. Time is the stage's own clock [s]: a
-/// simulation advances it, a hardware driver waits in real time.
+/// A simulated multi-axis positioning stage: actuation, its own clock [s] and the true position
+/// in one model. Runs never drive this trait directly: [`crate::device::SimStage`] splits it
+/// into the device roles (a positioner without truth, and a truth handle), and frame sources
+/// scan it through [`crate::device::World`].
 ///
 /// A new drive takes effect at the next sawtooth period boundary of that axis, as a driver board
 /// applies it (the current period is completed first); an idle axis starts at once.

@@ -14,12 +14,11 @@ use super::args::{self, fail, lib_err, RhaiResult};
 use super::core::ScriptRng;
 use super::session::SessionRef;
 use super::stage::{derived_seed, StageSpec};
-use super::trial::{self, Experiment, SensorSpec, TrialOutput};
+use super::trial::{self, Experiment, SensorSpec, StageChoice, TrialOutput};
 use super::ScriptModule;
 use crate::axis::{Axis, Direction};
 use crate::geometry::path::{dot, norm, sub, Vec2};
-use crate::mpc::{MpcError, PositionSensor, SensorReading, TrialRun};
-use crate::plant::Stage;
+use crate::mpc::{MpcError, PositionSensor, SensorError, SensorReading, TrialRun};
 use crate::store::Value;
 use crate::velocity_map::{MapSet, VelocityMap};
 use rand::{RngExt, SeedableRng};
@@ -105,10 +104,9 @@ impl PositionSensor for Degraded<'_> {
         self.inner.next_event_s().min(publish)
     }
 
-    fn poll(&mut self, stage: &dyn Stage) -> Option<SensorReading> {
+    fn poll(&mut self, t: f64) -> Result<Option<SensorReading>, SensorError> {
         const EPS_S: f64 = 1e-9;
-        let t = stage.time_s();
-        if let Some(r) = self.inner.poll(stage) {
+        if let Some(r) = self.inner.poll(t)? {
             let r = match r {
                 SensorReading::Measured {
                     position_um,
@@ -128,7 +126,7 @@ impl PositionSensor for Degraded<'_> {
         while self.pending.front().is_some_and(|p| p.0 <= t + EPS_S) {
             out = self.pending.pop_front().map(|p| p.1);
         }
-        out
+        Ok(out)
     }
 }
 
@@ -272,6 +270,13 @@ fn draw(session: &SessionRef, name: &str, opts: Map) -> RhaiResult<Drawn> {
     }
     trial_opts.insert("experiment".into(), name.into());
     let mut exp = trial::experiment(session, &trial_opts, "campaign")?;
+    if matches!(exp.stage, StageChoice::Run) {
+        return fail(
+            "campaign(): randomized trials need a simulated stage (each trial builds its own \
+             copy); the platform's stage is physical: pass `stage: stage(...)` or run without \
+             --platform",
+        );
+    }
     let gain_scale = scale4(opts.get("plant_gain_scale"), "plant_gain_scale")?;
     let map_scale = scale4(opts.get("map_scale"), "map_scale")?;
     let num = |k: &str, hi: f64, unit: &str| {
@@ -283,7 +288,7 @@ fn draw(session: &SessionRef, name: &str, opts: Map) -> RhaiResult<Drawn> {
     let drift = num("drift_rate_sigma_nm_s", 1e4, "nm/s")?;
     let changes_plant = gain_scale != [1.0; 4] || step_variation.is_some() || drift.is_some();
     if changes_plant {
-        let StageSpec::Physics(p) = &exp.stage else {
+        let StageChoice::Sim(StageSpec::Physics(p)) = &exp.stage else {
             return fail(
                 "campaign(): plant_gain_scale, step_variation_rel and drift_rate_sigma_nm_s need \
                  the physics stage",
@@ -301,7 +306,7 @@ fn draw(session: &SessionRef, name: &str, opts: Map) -> RhaiResult<Drawn> {
             p.realism.drift_rate_sigma_nm_s = v;
         }
         p.validate().map_err(lib_err("campaign"))?;
-        exp.stage = StageSpec::Physics(Arc::new(p));
+        exp.stage = StageChoice::Sim(StageSpec::Physics(Arc::new(p)));
     }
     if map_scale != [1.0; 4] {
         exp.maps = Arc::new(scaled_maps(&exp.maps, map_scale).map_err(lib_err("campaign"))?);
@@ -427,8 +432,8 @@ fn scenario_row(d: &Drawn, trial: u64, seed: u64) -> RhaiResult<Vec<(String, Val
         .any(|(i, a)| ob[i + 1..].iter().any(|b| a.safety_overlaps(b)));
     put("overlapping", Value::Bool(overlapping));
     let realism = match &e.stage {
-        StageSpec::Physics(p) => Some(p.realism),
-        StageSpec::Ideal { .. } => None,
+        StageChoice::Sim(StageSpec::Physics(p)) => Some(p.realism),
+        _ => None,
     };
     for (k, (_, _, label)) in PLANE_DIRS.iter().enumerate() {
         put(&format!("gain_{label}"), Value::F64(d.gain_scale[k]));
@@ -685,15 +690,15 @@ mod tests {
         fn next_event_s(&self) -> f64 {
             self.0
         }
-        fn poll(&mut self, stage: &dyn Stage) -> Option<SensorReading> {
-            (stage.time_s() >= self.0 - 1e-12).then(|| {
+        fn poll(&mut self, t: f64) -> Result<Option<SensorReading>, SensorError> {
+            Ok((t >= self.0 - 1e-12).then(|| {
                 let t = self.0;
                 self.0 += self.1;
                 SensorReading::Measured {
                     position_um: [1.0, 2.0],
                     timestamp_s: t,
                 }
-            })
+            }))
         }
     }
 
@@ -705,12 +710,12 @@ mod tests {
             latency_s: 0.4,
         };
         let mut s = extra.wrap(&mut inner, 1).unwrap();
-        let mut stage = crate::plant::IdealStage::new(trial::default_maps(), 100.0).unwrap();
-        stage.advance(1.0).unwrap();
-        assert!(s.poll(&stage).is_none(), "held back by the extra latency");
+        assert!(
+            s.poll(1.0).unwrap().is_none(),
+            "held back by the extra latency"
+        );
         assert!((s.next_event_s() - 1.4).abs() < 1e-12);
-        stage.advance(0.4).unwrap();
-        match s.poll(&stage) {
+        match s.poll(1.4).unwrap() {
             Some(SensorReading::Measured {
                 position_um,
                 timestamp_s,

@@ -8,14 +8,12 @@ use super::stage::{derived_seed, parse_axis, parse_direction, StageHandle, Stage
 use super::ScriptModule;
 use crate::axis::{Axis, Direction, VelocityModel};
 use crate::characterize::{run_sweep, PositionProbe, SweepPlan, TruthProbe};
-use crate::plant::PlatformParams;
 use crate::store::parquet;
 use crate::velocity_map::{
     coefficient_frame, fit_sweep, residual_frame, rows_from_frame, sweep_frame, DegreeSelection,
     FitSettings, MapFile, MapSet, Provenance, SweepRow,
 };
 use polars::prelude::DataFrame;
-use rayon::prelude::*;
 use rhai::{Array, Dynamic, Engine, Map};
 use std::ops::ControlFlow;
 use std::path::Path;
@@ -41,7 +39,11 @@ pub enum ProbeSpec {
 }
 
 impl ProbeSpec {
-    fn build(&self, seed: u64) -> Result<Box<dyn PositionProbe>, String> {
+    fn build(
+        &self,
+        seed: u64,
+        truth: crate::device::TruthHandle,
+    ) -> Result<Box<dyn PositionProbe>, String> {
         match *self {
             ProbeSpec::Sem { scan_mode } => {
                 let cfg = crate::vision::SemConfig {
@@ -57,7 +59,8 @@ impl ProbeSpec {
                     ..Default::default()
                 };
                 Ok(Box::new(
-                    crate::feedback::SemProbe::new(cfg, scene).map_err(|e| e.to_string())?,
+                    crate::feedback::SemProbe::simulated(cfg, scene, truth)
+                        .map_err(|e| e.to_string())?,
                 ))
             }
             ProbeSpec::Truth {
@@ -65,7 +68,7 @@ impl ProbeSpec {
                 noise_um,
                 loss_probability,
             } => Ok(Box::new(
-                TruthProbe::new(rate_hz, noise_um, seed)
+                TruthProbe::new(truth, rate_hz, noise_um, seed)
                     .and_then(|p| p.with_loss_probability(loss_probability))
                     .map_err(|e| e.to_string())?,
             )),
@@ -82,18 +85,60 @@ fn measure_unit(
     probe: &ProbeSpec,
     run_seed: u64,
     key: &str,
+    flags: &StopFlags,
 ) -> Result<SweepRow, String> {
     let mut st = stage
-        .build(derived_seed(run_seed, &format!("{key}/stage")))
+        .device(derived_seed(run_seed, &format!("{key}/stage")))
         .map_err(|e| e.to_string())?;
-    let mut pr = probe.build(derived_seed(run_seed, &format!("{key}/probe")))?;
+    let mut pr = probe.build(derived_seed(run_seed, &format!("{key}/probe")), st.truth())?;
+    measure_on(plan, &mut st, pr.as_mut(), key, flags)
+}
+
+/// The run's interrupt flag and stop request.
+type StopFlags = (
+    std::sync::Arc<std::sync::atomic::AtomicBool>,
+    std::sync::Arc<std::sync::atomic::AtomicBool>,
+);
+
+/// Measures unit `key` of `plan` on `stage` (from where it is) with `probe`; Ctrl-C or a stop
+/// request stops it at the next clock advance.
+fn measure_on(
+    plan: &SweepPlan,
+    stage: &mut dyn crate::device::Positioner,
+    probe: &mut dyn PositionProbe,
+    key: &str,
+    flags: &StopFlags,
+) -> Result<SweepRow, String> {
+    let mut st = crate::device::Interruptible::new(stage, flags.0.clone(), flags.1.clone());
     let mut row = None;
-    run_sweep(plan, st.as_mut(), pr.as_mut(), &|k| k != key, &mut |done| {
+    run_sweep(plan, &mut st, probe, &|k| k != key, &mut |done| {
         row = Some(done.row.clone());
         ControlFlow::Break(())
     })
     .map_err(|e| e.to_string())?;
     row.ok_or_else(|| format!("unit {key} produced no row"))
+}
+
+/// A probe on the platform's (non-simulated) microscope, for a sweep on its physical stage.
+fn live_probe(
+    platform: &crate::device::Platform,
+    source: &str,
+) -> RhaiResult<Box<dyn PositionProbe>> {
+    if source != "sem" {
+        return fail(format!(
+            "sweep(): source `{source}` reads the true position, which {} with stage driver `{}` \
+             does not have: use source: \"sem\" (the platform's microscope)",
+            platform.describe(),
+            platform.stage_driver()
+        ));
+    }
+    let (src, localizer, _) =
+        crate::feedback::live_source(&platform.microscope).map_err(|e| format!("sweep(): {e}"))?;
+    // The field of view is known only from the frames (their origin and scale).
+    let field = None;
+    Ok(Box::new(crate::feedback::SemProbe::new(
+        src, localizer, field, None,
+    )))
 }
 
 const SWEEP_OPTIONS: &[&str] = &[
@@ -129,50 +174,57 @@ fn run_sweep_script(session: &SessionRef, plan: Map, opts: Map) -> RhaiResult<i6
             ))
         }
     };
-    let stage = match o.raw("stage") {
+    let platform = session.borrow().devices.platform();
+    // None: the platform's physical stage (opened once, units one after another).
+    let stage: Option<StageSpec> = match o.raw("stage") {
         Some(v) => match v.clone().try_cast::<StageHandle>() {
-            Some(h) => h.spec,
+            Some(h) => Some(h.spec),
             None => return fail("sweep(): option `stage` must be a Stage (from stage())"),
         },
-        None => StageSpec::Physics(Arc::new(PlatformParams::default_platform())),
+        None => platform.sim_stage().cloned(),
+    };
+    let mut live = match stage {
+        Some(_) => None,
+        None => Some(live_probe(&platform, &source)?),
+    };
+    let flags: StopFlags = {
+        let s = session.borrow();
+        (s.interrupt.clone(), s.stop_request.clone())
     };
     let table = o.text_or("table", "sweep")?;
     let units = plan.units().map_err(lib_err("sweep"))?;
-    let (run_seed, threads) = (session.borrow().seed, rayon::current_num_threads().max(1));
+    let run_seed = session.borrow().seed;
     session.borrow_mut().set_expected_units(units.len() as u64);
-    // Reuse completed units (resume), then measure the rest in parallel batches, committing each
-    // batch's units in plan order.
-    let mut pending = Vec::new();
-    for u in &units {
-        let reused = session
-            .borrow_mut()
-            .reuse_unit(&u.key)
-            .map_err(lib_err("sweep"))?;
-        if reused.is_none() {
-            pending.push(u.key.clone());
-        }
-    }
-    session.borrow_mut().progress_batch();
-    for batch in pending.chunks(2 * threads) {
-        if session.borrow().interrupted() {
-            return args::interrupted();
-        }
-        let rows: Vec<Result<SweepRow, String>> = batch
-            .par_iter()
-            .map(|key| measure_unit(&plan, &stage, &probe, run_seed, key))
-            .collect();
-        for (key, row) in batch.iter().zip(rows) {
-            let row = row.map_err(|e| format!("sweep(): {e}"))?;
+    let keys: Vec<String> = units.iter().map(|u| u.key.clone()).collect();
+    let run = |i: usize| match &stage {
+        Some(spec) => measure_unit(&plan, spec, &probe, run_seed, &keys[i], &flags),
+        None => Err("no simulated stage".into()),
+    };
+    let mut on_device = |i: usize| -> Result<SweepRow, String> {
+        let probe = live.as_mut().expect("a live probe for the physical stage");
+        let mut s = session.borrow_mut();
+        let st = s.devices.stage().map_err(|e| e.to_string())?;
+        measure_on(&plan, st, probe.as_mut(), &keys[i], &flags)
+    };
+    let work = match stage {
+        Some(_) => super::units::Work::PerUnitCopies(&run),
+        None => super::units::Work::OnRunDevices(&mut on_device),
+    };
+    super::units::run_units(
+        session,
+        "sweep",
+        &keys,
+        work,
+        &mut |_, _| {},
+        &mut |_, row: SweepRow| {
             let df = sweep_frame(std::slice::from_ref(&row)).map_err(lib_err("sweep"))?;
-            let mut s = session.borrow_mut();
-            s.begin_unit(key).map_err(lib_err("sweep"))?;
-            s.append_frame(&table, SWEEP, df)
+            session
+                .borrow_mut()
+                .append_frame(&table, SWEEP, df)
                 .map_err(lib_err("sweep"))?;
-            s.commit_unit(serde_json::Value::Null)
-                .map_err(lib_err("sweep"))?;
-        }
-        session.borrow_mut().progress_batch();
-    }
+            Ok((serde_json::Value::Null, None))
+        },
+    )?;
     Ok(units.len() as i64)
 }
 

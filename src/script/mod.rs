@@ -22,11 +22,13 @@ pub mod characterize;
 mod core;
 pub mod error;
 mod modules;
+pub mod platform;
 pub mod progress;
 mod resolver;
 pub mod session;
 pub mod stage;
 pub mod trial;
+pub mod units;
 pub mod vision;
 
 pub use self::core::{
@@ -101,6 +103,8 @@ pub struct RunOptions {
     pub live: Option<Arc<dyn crate::live::LiveSink + Send + Sync>>,
     /// Simulated seconds per wall-clock second for simulated trials; None: as fast as possible.
     pub pace: Option<f64>,
+    /// The platform selected with `--platform` (None: the embedded simulated platform).
+    pub platform: Option<crate::device::Platform>,
 }
 
 impl Default for RunOptions {
@@ -115,6 +119,7 @@ impl Default for RunOptions {
             stop_request: Arc::new(AtomicBool::new(false)),
             live: None,
             pace: None,
+            platform: None,
         }
     }
 }
@@ -316,15 +321,19 @@ pub fn execute(
         options.interrupt.clone(),
         options.progress,
     )));
-    session
-        .borrow_mut()
-        .set_progress_lines(options.progress_lines);
-    session.borrow_mut().live = crate::live::LiveHooks {
-        sink: options.live.clone(),
-        stop_request: Some(options.stop_request.clone()),
-        pace: options.pace,
-        interrupt: Some(options.interrupt.clone()),
-    };
+    {
+        let mut s = session.borrow_mut();
+        s.set_progress_lines(options.progress_lines);
+        s.live = crate::live::LiveHooks {
+            sink: options.live.clone(),
+            stop_request: Some(options.stop_request.clone()),
+            pace: options.pace,
+            interrupt: Some(options.interrupt.clone()),
+        };
+        if let Some(p) = &options.platform {
+            s.devices.select(p.clone());
+        }
+    }
     let engine = build_engine(&session, options, sources.clone());
     let registry = calls::Registry::from_engine(&engine);
 

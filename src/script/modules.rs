@@ -12,5 +12,6 @@ pub fn modules() -> Vec<Box<dyn ScriptModule>> {
         Box::new(super::trial::TrialModule),
         Box::new(super::campaign::CampaignModule),
         Box::new(super::vision::VisionModule),
+        Box::new(super::platform::PlatformModule),
     ]
 }

@@ -65,6 +65,10 @@ pub struct Session {
     /// Folder of the main script: relative paths in scripts resolve against it.
     pub script_dir: PathBuf,
     pub interrupt: Arc<AtomicBool>,
+    /// Set by a stop request (the workspace's Stop button): the running trial is aborted.
+    pub stop_request: Arc<AtomicBool>,
+    /// The run's devices: its platform and the physical stage once opened.
+    pub devices: crate::device::Devices,
     active: Option<ActiveUnit>,
     used_keys: HashSet<String>,
     /// Unit key → slot; slots in the order units were first asked for.
@@ -101,6 +105,8 @@ impl Session {
             params,
             script_dir,
             interrupt,
+            stop_request: Arc::new(AtomicBool::new(false)),
+            devices: crate::device::Devices::default(),
             active: None,
             used_keys: HashSet::new(),
             slot_of: HashMap::new(),

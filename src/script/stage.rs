@@ -6,9 +6,7 @@ use super::args::{self, fail, lib_err, Options, RhaiResult};
 use super::session::SessionRef;
 use super::{stream_seed, ScriptModule};
 use crate::axis::{Axis, Direction};
-use crate::plant::{
-    self, Drive, IdealStage, PhysicsStage, PlatformParams, Stage, TrajectorySample,
-};
+use crate::plant::{self, Drive, PlatformParams, Stage, TrajectorySample};
 use polars::prelude::*;
 use rhai::{Dynamic, Engine, Map};
 use std::cell::RefCell;
@@ -19,32 +17,7 @@ use std::sync::Arc;
 pub const TRAJECTORY: &str = "trajectory";
 
 /// How to build a stage: trials and sweep points build their own from this, seeded per unit.
-#[derive(Clone)]
-pub enum StageSpec {
-    Physics(Arc<PlatformParams>),
-    Ideal {
-        model: Arc<dyn crate::axis::VelocityModel>,
-        max_frequency_hz: f64,
-    },
-}
-
-impl StageSpec {
-    /// A new stage at the origin, time 0, with its own seed.
-    pub fn build(&self, seed: u64) -> Result<Box<dyn Stage>, plant::PlantError> {
-        Ok(self.build_send(seed)?)
-    }
-
-    /// [`StageSpec::build`] for use on another thread (parallel trials and sweep points).
-    pub fn build_send(&self, seed: u64) -> Result<Box<dyn Stage + Send>, plant::PlantError> {
-        Ok(match self {
-            StageSpec::Physics(p) => Box::new(PhysicsStage::new((**p).clone(), seed)?),
-            StageSpec::Ideal {
-                model,
-                max_frequency_hz,
-            } => Box::new(IdealStage::new(model.clone(), *max_frequency_hz)?),
-        })
-    }
-}
+pub use crate::device::SimSpec as StageSpec;
 
 /// A stage as a script value: the live stage and the spec it was built from.
 #[derive(Clone)]
@@ -116,8 +89,23 @@ fn make_stage(session: &SessionRef, opts: &Map) -> RhaiResult<StageHandle> {
         Some(v) => args::count(v, "stage", "seed", i64::MAX)? as u64,
         None => derived_seed(sess.seed, &o.text_or("stream", "stage")?),
     };
-    let kind = o.text_or("kind", "physics")?;
-    let spec = match kind.as_str() {
+    let kind = o.text_opt("kind")?;
+    let platform = sess.devices.platform();
+    let spec = match kind.as_deref().unwrap_or("physics") {
+        // No options naming the stage: the platform's (simulated) stage.
+        "physics" if kind.is_none() && o.text_opt("platform")?.is_none() => {
+            match platform.sim_stage() {
+                Some(spec) => spec.clone(),
+                None => {
+                    return fail(format!(
+                        "stage(): {} has a physical `{}` stage, which trial() and sweep() drive; \
+                         stage() gives a simulated stage (kind: \"physics\" or \"ideal\")",
+                        platform.describe(),
+                        platform.stage_driver()
+                    ))
+                }
+            }
+        }
         "physics" => {
             let params = match o.text_opt("platform")? {
                 Some(p) => {
@@ -144,7 +132,7 @@ fn make_stage(session: &SessionRef, opts: &Map) -> RhaiResult<StageHandle> {
             ))
         }
     };
-    let stage = spec.build(seed).map_err(lib_err("stage"))?;
+    let stage: Box<dyn Stage> = spec.build(seed).map_err(lib_err("stage"))?;
     Ok(StageHandle {
         stage: Rc::new(RefCell::new(stage)),
         spec,

@@ -11,12 +11,10 @@ use super::{characterize::MapHandle, ScriptModule};
 use crate::geometry::{Obstacle, Path, PathSpec};
 use crate::mpc::{
     run_closed_loop, ClosedLoopConfig, Controller, IdealSensor, MpcConfig, MpcError,
-    PositionSensor, StepRecord, TracePoint, TrialOutcome, TrialRun, TrialSummary,
+    PositionSensor, StepRecord, TracePoint, TrialOutcome, TrialRun, TrialSummary, Watchdog,
 };
-use crate::plant::PlatformParams;
 use crate::velocity_map::{MapFile, MapSet};
 use polars::prelude::*;
-use rayon::prelude::*;
 use rhai::{Array, Dynamic, Engine, Map};
 use std::rc::Rc;
 use std::sync::{Arc, OnceLock};
@@ -112,7 +110,12 @@ impl Sensor {
 }
 
 impl SensorSpec {
-    fn build(&self, seed: u64, obstacles: &[Obstacle]) -> Result<Sensor, MpcError> {
+    fn build(
+        &self,
+        seed: u64,
+        obstacles: &[Obstacle],
+        truth: crate::device::TruthHandle,
+    ) -> Result<Sensor, MpcError> {
         match *self {
             SensorSpec::Sem {
                 scan_mode,
@@ -136,8 +139,9 @@ impl SensorSpec {
                         .collect(),
                     ..Default::default()
                 };
-                let sensor = crate::feedback::SemSensor::new(cfg, scene, sample_every_lines)
-                    .map_err(|e| MpcError::Solver(format!("SEM sensor: {e}")))?;
+                let sensor =
+                    crate::feedback::SemSensor::simulated(cfg, scene, sample_every_lines, truth)
+                        .map_err(|e| MpcError::Solver(format!("SEM sensor: {e}")))?;
                 Ok(Sensor::Sem(Box::new(sensor)))
             }
             SensorSpec::Ideal {
@@ -146,12 +150,21 @@ impl SensorSpec {
                 latency_s,
                 loss_probability,
             } => Ok(Sensor::Ideal(
-                IdealSensor::new(interval_s, noise_um, seed)?
+                IdealSensor::new(truth, interval_s, noise_um, seed)?
                     .with_latency(latency_s)?
                     .with_loss_probability(loss_probability)?,
             )),
         }
     }
+}
+
+/// Where an experiment's trials run.
+#[derive(Clone)]
+pub(crate) enum StageChoice {
+    /// A simulation: every trial builds its own copy (parallel, seeded per trial).
+    Sim(StageSpec),
+    /// The platform's physical stage, opened once for the run; trials run one after another.
+    Run,
 }
 
 /// Everything one experiment's trials share.
@@ -161,7 +174,11 @@ pub(crate) struct Experiment {
     pub(crate) path: Arc<Path>,
     pub(crate) obstacles: Vec<Obstacle>,
     pub(crate) maps: Arc<MapSet>,
-    pub(crate) stage: StageSpec,
+    pub(crate) stage: StageChoice,
+    /// Pace a simulated stage to the wall clock.
+    pub(crate) realtime: bool,
+    /// The platform's microscope (used on a physical stage).
+    pub(crate) microscope: crate::device::MicroscopeConfig,
     pub(crate) sensor: SensorSpec,
     pub(crate) mpc: MpcConfig,
     pub(crate) closed_loop: ClosedLoopConfig,
@@ -179,13 +196,62 @@ pub(crate) fn run_one(
     seed: u64,
     extra: Option<&super::campaign::SensorExtra>,
 ) -> Result<TrialOutput, MpcError> {
-    let mut stage = exp.stage.build_send(derived_seed(seed, "stage"))?;
-    let mut sensor = exp
-        .sensor
-        .build(derived_seed(seed, "sensor"), &exp.obstacles)?;
-    if let (Sensor::Sem(s), Some(sink)) = (&mut sensor, &exp.closed_loop.live.sink) {
-        s.set_live(sink.clone());
+    let StageChoice::Sim(spec) = &exp.stage else {
+        unreachable!("trials on the run's stage go through run_on_device")
+    };
+    let mut stage = spec.device(derived_seed(seed, "stage"))?;
+    if exp.realtime {
+        stage = stage.paced_to_wall_clock();
     }
+    let truth = stage.truth();
+    let mut sensor =
+        exp.sensor
+            .build(derived_seed(seed, "sensor"), &exp.obstacles, truth.clone())?;
+    let run = run_built(
+        exp,
+        trial,
+        seed,
+        &mut stage,
+        Some(truth.as_ref()),
+        &mut sensor,
+        extra,
+    )?;
+    Ok((run, sensor.localizations().to_vec()))
+}
+
+/// Runs trial `trial` on the run's physical stage, from where the stage is, with the platform's
+/// microscope (no ground truth: the true-position columns are NaN).
+fn run_on_device(
+    exp: &Experiment,
+    trial: u64,
+    seed: u64,
+    stage: &mut dyn crate::device::Positioner,
+) -> Result<TrialOutput, MpcError> {
+    let mut sensor = Sensor::Sem(Box::new(
+        live_sensor(&exp.microscope).map_err(MpcError::Solver)?,
+    ));
+    let run = run_built(exp, trial, seed, stage, None, &mut sensor, None)?;
+    Ok((run, sensor.localizations().to_vec()))
+}
+
+/// A sensor on the platform's (non-simulated) microscope.
+fn live_sensor(m: &crate::device::MicroscopeConfig) -> Result<crate::feedback::SemSensor, String> {
+    let (source, localizer, timing) = crate::feedback::live_source(m)?;
+    Ok(crate::feedback::SemSensor::new(
+        source, localizer, timing, 1, None,
+    ))
+}
+
+/// Runs one closed-loop trial on built devices.
+fn run_built(
+    exp: &Experiment,
+    trial: u64,
+    seed: u64,
+    stage: &mut dyn crate::device::Positioner,
+    truth: Option<&dyn crate::device::Truth>,
+    sensor: &mut Sensor,
+    extra: Option<&super::campaign::SensorExtra>,
+) -> Result<TrialRun, MpcError> {
     let mut controller = Controller::new(
         exp.mpc.clone(),
         exp.path.clone(),
@@ -195,14 +261,16 @@ pub(crate) fn run_one(
     let mut config = exp.closed_loop.clone();
     config.trial = trial;
     config.seed = seed;
-    let run = match extra {
+    if let (Sensor::Sem(s), Some(sink)) = (&mut *sensor, &exp.closed_loop.live.sink) {
+        s.set_live(sink.clone());
+    }
+    match extra {
         Some(x) => {
             let mut degraded = x.wrap(sensor.as_dyn(), derived_seed(seed, "sensor-extra"))?;
-            run_closed_loop(stage.as_mut(), &mut degraded, &mut controller, &config)?
+            run_closed_loop(stage, truth, &mut degraded, &mut controller, &config)
         }
-        None => run_closed_loop(stage.as_mut(), sensor.as_dyn(), &mut controller, &config)?,
-    };
-    Ok((run, sensor.localizations().to_vec()))
+        None => run_closed_loop(stage, truth, sensor.as_dyn(), &mut controller, &config),
+    }
 }
 
 fn step_frame(exp: &str, rows: &[StepRecord]) -> PolarsResult<DataFrame> {
@@ -248,6 +316,10 @@ fn step_frame(exp: &str, rows: &[StepRecord]) -> PolarsResult<DataFrame> {
         "stopped_y" => col!(stopped_y),
         "map_gain_x" => col!(map_gain_x),
         "map_gain_y" => col!(map_gain_y),
+        "compute_s" => col!(compute_s),
+        "frame_age_s" => col!(frame_age_s),
+        "late_s" => col!(late_s),
+        "deadline_miss" => col!(deadline_miss),
     )
 }
 
@@ -286,6 +358,8 @@ fn summary_frame(exp: &str, s: &TrialSummary) -> PolarsResult<DataFrame> {
         "qp_fallbacks" => [s.qp_fallbacks as i64],
         "mean_solve_us" => [s.mean_solve_us],
         "max_solve_us" => [s.max_solve_us],
+        "stop_latency_s" => [s.stop_latency_s],
+        "deadline_misses" => [s.deadline_misses as i64],
     )
 }
 
@@ -346,6 +420,10 @@ const TRIAL_OPTIONS: &[&str] = &[
     "controller",
     "max_duration_s",
     "export_qp_steps",
+    "realtime",
+    "max_lost_frames",
+    "max_frame_age_s",
+    "deadline_s",
 ];
 
 pub(crate) fn experiment(session: &SessionRef, opts: &Map, func: &str) -> RhaiResult<Experiment> {
@@ -387,13 +465,19 @@ pub(crate) fn experiment(session: &SessionRef, opts: &Map, func: &str) -> RhaiRe
         },
         None => default_maps(),
     };
+    let platform = session.borrow().devices.platform();
     let stage = match o.raw("stage") {
         Some(v) => match v.clone().try_cast::<StageHandle>() {
-            Some(h) => h.spec,
+            Some(h) => StageChoice::Sim(h.spec),
             None => return fail(format!("{func}(): option `stage` must be a Stage")),
         },
-        None => StageSpec::Physics(Arc::new(PlatformParams::default_platform())),
+        None => match platform.sim_stage() {
+            Some(spec) => StageChoice::Sim(spec.clone()),
+            None => StageChoice::Run,
+        },
     };
+    let realtime = o.bool_or("realtime", platform.realtime)?;
+    let on_device = matches!(stage, StageChoice::Run);
     let sensor = match o.text_or("sensor", "ideal")?.as_str() {
         "ideal" => {
             let interval_s = o.num_or("interval_s", 1.3, 1e-3, 1e3, "s")?;
@@ -425,8 +509,42 @@ pub(crate) fn experiment(session: &SessionRef, opts: &Map, func: &str) -> RhaiRe
     };
     mpc.validate().map_err(lib_err(func))?;
     fit_controller_to_maps(&mut mpc, &maps, &name, func)?;
+    if on_device && o.text_or("sensor", "ideal")? == "ideal" {
+        return fail(format!(
+            "{func}(): sensor `ideal` reads the true position, which {} with stage driver `{}` \
+             does not have: use sensor: \"sem\" (the platform's microscope)",
+            platform.describe(),
+            platform.stage_driver()
+        ));
+    }
+    // On a wall clock the watchdog defaults to: 5 lost frames, frames older than 5 frame periods,
+    // steps applied more than 0.5 s late (hardware only). Off in simulated time.
+    let wall = on_device || realtime;
+    let frame_s = match sensor {
+        SensorSpec::Ideal { interval_s, .. } => interval_s,
+        SensorSpec::Sem { scan_mode, .. } => crate::vision::SemConfig {
+            scan_mode,
+            ..Default::default()
+        }
+        .effective_frame_time_s(),
+    };
+    let watchdog = Watchdog {
+        max_lost_frames: match o.raw("max_lost_frames") {
+            Some(_) => Some(o.count_or("max_lost_frames", 5, 1_000_000)?.max(1) as u32),
+            None => wall.then_some(5),
+        },
+        max_frame_age_s: match o.num_opt("max_frame_age_s", 1e-3, 1e6, "s")? {
+            Some(a) => Some(a),
+            None => wall.then_some(5.0 * frame_s),
+        },
+        deadline_s: match o.num_opt("deadline_s", 1e-3, 1e6, "s")? {
+            Some(d) => Some(d),
+            None => on_device.then_some(0.5),
+        },
+    };
     let mut closed_loop = ClosedLoopConfig {
         max_duration_s: o.num_opt("max_duration_s", 1.0, 1e6, "s")?,
+        watchdog,
         live: session.borrow().live.clone(),
         ..ClosedLoopConfig::default()
     };
@@ -440,6 +558,8 @@ pub(crate) fn experiment(session: &SessionRef, opts: &Map, func: &str) -> RhaiRe
         obstacles,
         maps,
         stage,
+        realtime,
+        microscope: platform.microscope.clone(),
         sensor,
         mpc,
         closed_loop,
@@ -616,71 +736,65 @@ pub(crate) fn partition_trial_tables(session: &SessionRef) -> RhaiResult<()> {
 }
 
 /// Runs trials `0..n` of an experiment: each a unit of work `trial/<experiment>/<i>` seeded by
-/// (run seed, key); pending trials run in parallel batches and are committed in order.
+/// (run seed, key), run by the session's unit runner ([`super::units::run_units`]).
 fn run_experiment(session: &SessionRef, n: usize, opts: &Map, func: &str) -> RhaiResult<Array> {
     let exp = experiment(session, opts, func)?;
     record_geometry(session, &exp)?;
     let run_seed = session.borrow().seed;
     let keys: Vec<String> = (0..n).map(|i| format!("trial/{}/{i}", exp.name)).collect();
     let mut results: Vec<Option<Dynamic>> = vec![None; n];
-    let mut pending = Vec::new();
-    for (i, key) in keys.iter().enumerate() {
-        match session
-            .borrow_mut()
-            .reuse_unit(key)
-            .map_err(lib_err(func))?
-        {
-            Some(json) => results[i] = Some(super::from_json_exact(&json)),
-            None => pending.push(i),
-        }
-    }
-    session.borrow_mut().progress_batch();
-    let threads = rayon::current_num_threads().max(1);
-    for batch in pending.chunks(threads) {
-        if session.borrow().interrupted() {
-            return args::interrupted();
-        }
-        let seeds: Vec<u64> = batch
-            .iter()
-            .map(|&i| derived_seed(run_seed, &keys[i]))
-            .collect();
-        let runs: Vec<Result<TrialOutput, MpcError>> = batch
-            .par_iter()
-            .zip(&seeds)
-            .map(|(&i, &seed)| run_one(&exp, i as u64, seed, None))
-            .collect();
-        for (&i, out) in batch.iter().zip(runs) {
-            let (run, localizations) = out.map_err(lib_err(func))?;
-            if run.summary.outcome != TrialOutcome::Completed {
+    let seed_of = |i: usize| derived_seed(run_seed, &keys[i]);
+    // Ctrl-C ends a trial as an interrupt (not committed: resume re-runs it, so a resumed run
+    // equals an uninterrupted one). An aborted trial is committed (what the stage did is kept);
+    // an abort by the watchdog or a device fault then ends the run's work with the reason,
+    // while a stop request only ends the trial it stopped.
+    let run = |i: usize| -> Result<TrialOutput, String> {
+        run_one(&exp, i as u64, seed_of(i), None).map_err(|e| e.to_string())
+    };
+    let mut on_device = |i: usize| -> Result<TrialOutput, String> {
+        let mut s = session.borrow_mut();
+        let stage = s.devices.stage().map_err(|e| e.to_string())?;
+        run_on_device(&exp, i as u64, seed_of(i), stage).map_err(|e| e.to_string())
+    };
+    let work = match exp.stage {
+        StageChoice::Sim(_) => super::units::Work::PerUnitCopies(&run),
+        StageChoice::Run => super::units::Work::OnRunDevices(&mut on_device),
+    };
+    let mut values: Vec<Option<Dynamic>> = vec![None; n];
+    super::units::run_units(
+        session,
+        func,
+        &keys,
+        work,
+        &mut |i, json| results[i] = Some(super::from_json_exact(&json)),
+        &mut |i, (run, localizations): TrialOutput| {
+            let s = &run.summary;
+            if s.outcome != TrialOutcome::Completed {
                 tracing::warn!(
                     target: "trial",
                     "{func}(): experiment {} trial {i}: {}: {}",
                     exp.name,
-                    run.summary.outcome.as_str(),
-                    run.summary.reason
+                    s.outcome.as_str(),
+                    s.reason
                 );
             }
-            session
-                .borrow_mut()
-                .begin_unit(&keys[i])
-                .map_err(lib_err(func))?;
             append_run(session, &exp.name, &run, i as u64, &localizations)?;
-            let value = Dynamic::from_map(summary_map(&exp.name, &run.summary));
+            let value = Dynamic::from_map(summary_map(&exp.name, s));
             let json = super::to_json_exact(&value).expect("plain summary");
-            session
-                .borrow_mut()
-                .commit_unit(json)
-                .map_err(lib_err(func))?;
-            results[i] = Some(value);
-        }
-        session.borrow_mut().progress_batch();
-    }
+            values[i] = Some(value);
+            let abort = (s.outcome == TrialOutcome::Aborted
+                && !exp.closed_loop.live.stop_requested())
+            .then(|| format!("trial {i} aborted: {}", s.reason));
+            Ok((json, abort))
+        },
+    )?;
     // After every unit: declaring the layout reads the tables, which adds held rows (the
     // order of reused units' rows is kept only while units are still pending).
     partition_trial_tables(session)?;
     let results: Array = results
         .into_iter()
-        .map(|r| r.expect("every trial ran"))
+        .zip(values)
+        .map(|(r, v)| r.or(v).expect("every trial ran"))
         .collect();
     let maps: Vec<Map> = results
         .iter()

@@ -1,15 +1,22 @@
-//! Test doubles for the controller: an analytic velocity model and an ideal kinematic stage.
-//! They exist so that the controller, its tests and its benchmarks do not depend on the fitted
+//! The one set of test doubles of the crate (used by unit tests, integration tests and
+//! benchmarks; always compiled so that `tests/` and `benches/` can use them): an analytic
+//! velocity model, an ideal kinematic stage, and helpers that turn a test stage into devices.
+//! They exist so that the controller, the sweeps and their tests do not depend on the fitted
 //! maps or on the physics stage; they are not models of the real platform.
 //!
 //! The analytic model is the feasibility study's idealized plant (DESIGN §8): v = sign·f·g·(a − a₀)
 //! above a dead zone a₀ = 10 V, zero below, with one gain g per axis and direction chosen so that
-//! the maxima at (90 V, 20 Hz) match the paper's Y axis (+17.23 µm/s, −22.96 µm/s).
+//! the maxima at (90 V, 20 Hz) match the paper's Y axis (+17.23 µm/s, −22.96 µm/s); optionally
+//! with a frequency roll-off factor (1 − c·f).
 
 use crate::axis::{Axis, Direction, VelocityModel, VelocitySample};
+use crate::device::{Actuator, AxisStatus, Clock, ClockKind, DeviceError, SimStage, TruthHandle};
+use crate::mpc::{PositionSensor, SensorError, SensorReading};
 use crate::plant::{Drive, PlantError, Stage};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
 
 /// v = sign·f·g·(a − a₀) for a > a₀, else 0 (bilinear map with a dead zone).
 #[derive(Debug, Clone, PartialEq)]
@@ -18,6 +25,8 @@ pub struct AnalyticVelocityModel {
     pub gain_um_per_v: [[f64; 2]; 3],
     /// Dead-zone threshold a₀ [V].
     pub dead_zone_v: f64,
+    /// Frequency roll-off c [1/Hz]: v is multiplied by (1 − c·f) (0: bilinear).
+    pub curvature_per_hz: f64,
 }
 
 impl AnalyticVelocityModel {
@@ -32,6 +41,23 @@ impl AnalyticVelocityModel {
                 [15.0 / span, 15.0 / span],
             ],
             dead_zone_v: 10.0,
+            curvature_per_hz: 0.0,
+        }
+    }
+
+    /// The sweeps' test plant: v = sign·f·g·(a − 10 V)·(1 − 0.01·f), y maxima at (90 V, 20 Hz)
+    /// as in the paper, x somewhat slower, z slow; curved in f so that fits have work to do.
+    pub fn sweep_like() -> Self {
+        let c = 0.01;
+        let norm = 20.0 * 80.0 * (1.0 - c * 20.0);
+        AnalyticVelocityModel {
+            gain_um_per_v: [
+                [15.0 / norm, 19.0 / norm],
+                [17.23 / norm, 22.96 / norm],
+                [1.0 / norm; 2],
+            ],
+            dead_zone_v: 10.0,
+            curvature_per_hz: c,
         }
     }
 
@@ -56,10 +82,16 @@ impl VelocityModel for AnalyticVelocityModel {
         if amplitude_v <= self.dead_zone_v {
             return VelocitySample::default();
         }
+        // v = g·f·(a − a₀)·(1 − c·f)
+        let (da, c, f) = (
+            amplitude_v - self.dead_zone_v,
+            self.curvature_per_hz,
+            frequency_hz,
+        );
         VelocitySample {
-            velocity_um_s: g * frequency_hz * (amplitude_v - self.dead_zone_v),
-            d_da_um_s_per_v: g * frequency_hz,
-            d_df_um_s_per_hz: g * (amplitude_v - self.dead_zone_v),
+            velocity_um_s: g * f * da * (1.0 - c * f),
+            d_da_um_s_per_v: g * f * (1.0 - c * f),
+            d_df_um_s_per_hz: g * da * (1.0 - 2.0 * c * f),
         }
     }
 }
@@ -234,6 +266,129 @@ impl<M: VelocityModel> Stage for KinematicStage<M> {
 
     fn max_frequency_hz(&self) -> f64 {
         self.max_frequency_hz
+    }
+}
+
+/// The sweeps' test stage: a [`KinematicStage`] on [`AnalyticVelocityModel::sweep_like`] at the
+/// origin, as a device (positioner + truth handle through [`SimStage::truth`]).
+pub fn sweep_stage() -> SimStage {
+    SimStage::new(Box::new(KinematicStage::new(
+        AnalyticVelocityModel::sweep_like(),
+        [0.0, 0.0],
+    )))
+}
+
+/// A test stage as a device and its truth handle.
+pub fn sim_device<S: Stage + Send + 'static>(stage: S) -> (SimStage, TruthHandle) {
+    let sim = SimStage::new(Box::new(stage));
+    let truth = sim.truth();
+    (sim, truth)
+}
+
+/// A device that fails: wraps a [`SimStage`] and, from clock time `fail_after_s` on, answers
+/// every call except `stop` with [`DeviceError::Disconnected`] (an emulator killed mid-trial).
+/// Every stop command sent is recorded (also after the failure: a driver still tries).
+pub struct FailingStage {
+    pub inner: SimStage,
+    pub fail_after_s: f64,
+    /// Axes a stop was sent to, in order.
+    pub stops: Arc<Mutex<Vec<Axis>>>,
+}
+
+impl FailingStage {
+    pub fn new(inner: SimStage, fail_after_s: f64) -> FailingStage {
+        FailingStage {
+            inner,
+            fail_after_s,
+            stops: Arc::new(Mutex::new(Vec::new())),
+        }
+    }
+
+    fn check(&self) -> Result<(), DeviceError> {
+        if self.inner.now_s() >= self.fail_after_s {
+            return Err(DeviceError::Disconnected {
+                device: "failing test stage".into(),
+                reason: "connection reset".into(),
+            });
+        }
+        Ok(())
+    }
+}
+
+impl Actuator for FailingStage {
+    fn axes(&self) -> &[Axis] {
+        self.inner.axes()
+    }
+    fn set_drive(&mut self, axis: Axis, drive: Drive) -> Result<(), DeviceError> {
+        self.check()?;
+        self.inner.set_drive(axis, drive)
+    }
+    fn stop(&mut self, axis: Axis) -> Result<(), DeviceError> {
+        self.stops.lock().expect("stops").push(axis);
+        self.inner.stop(axis)
+    }
+    fn status(&self, axis: Axis) -> Result<AxisStatus, DeviceError> {
+        self.check()?;
+        self.inner.status(axis)
+    }
+    fn max_frequency_hz(&self) -> f64 {
+        self.inner.max_frequency_hz()
+    }
+}
+
+impl Clock for FailingStage {
+    fn now_s(&self) -> f64 {
+        self.inner.now_s()
+    }
+    fn advance(&mut self, dt_s: f64) -> Result<(), DeviceError> {
+        self.check()?;
+        self.inner.advance(dt_s)
+    }
+    fn kind(&self) -> ClockKind {
+        self.inner.kind()
+    }
+}
+
+/// What [`FaultySensor`] does from `after_s` on.
+#[derive(Debug, Clone)]
+pub enum SensorFault {
+    /// Every reading is lost (frames without a valid localization).
+    LoseFrames,
+    /// No readings at all (frames stop arriving).
+    Silence,
+    /// Sets this flag (Ctrl-C or a stop request at a known time).
+    Raise(Arc<AtomicBool>),
+}
+
+/// Wraps a sensor and injects a fault from clock time `after_s` on.
+pub struct FaultySensor<S> {
+    pub inner: S,
+    pub after_s: f64,
+    pub fault: SensorFault,
+}
+
+impl<S: PositionSensor> PositionSensor for FaultySensor<S> {
+    fn next_event_s(&self) -> f64 {
+        self.inner.next_event_s()
+    }
+    fn poll(&mut self, now_s: f64) -> Result<Option<SensorReading>, SensorError> {
+        let r = self.inner.poll(now_s)?;
+        if now_s < self.after_s {
+            return Ok(r);
+        }
+        Ok(match &self.fault {
+            SensorFault::LoseFrames => r.map(|r| SensorReading::Lost {
+                timestamp_s: match r {
+                    SensorReading::Measured { timestamp_s, .. } => timestamp_s,
+                    SensorReading::Lost { timestamp_s } => timestamp_s,
+                },
+            }),
+            SensorFault::Silence => None,
+            SensorFault::Raise(flag) => {
+                flag.store(true, Ordering::SeqCst);
+                r
+            }
+        })
     }
 }
 

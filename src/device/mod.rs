@@ -1,0 +1,205 @@
+//! The device layer: the small roles an instrument plays in a run, in the style of
+//! Bluesky/ophyd device protocols, instead of one fat stage trait.
+//!
+//! - [`Actuator`] — set a sawtooth drive, stop, read the status, per axis.
+//! - [`Clock`] — the run's time base: simulated (advancing integrates the physics) or the wall
+//!   clock (advancing waits).
+//! - [`Truth`] — the true tip position, which only a simulation has: for rendering the
+//!   simulated SEM and for evaluation.
+//!
+//! [`Positioner`] = [`Actuator`] + [`Clock`] is what controllers, closed loops and sweep runners
+//! drive. *Invariant (in the types):* a [`Positioner`] has no truth method; truth is a separate
+//! handle ([`TruthHandle`]) given only to simulated sensors/probes and to the evaluator, never to
+//! the controller or the sweep runner. Every device call returns `Result<_, DeviceError>`.
+//!
+//! Simulations are adapted by [`sim::SimStage`] (one simulated stage shared by a positioner and
+//! its truth handle). The single set of test doubles lives in [`testing`].
+
+use crate::axis::Axis;
+use crate::plant::{Drive, PlantError};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+pub mod hw;
+pub mod platform;
+pub mod sim;
+pub mod testing;
+pub mod world;
+
+pub use platform::{Devices, MicroscopeConfig, Platform, PlatformError, SimSpec, StageConfig};
+
+pub use hw::WallStage;
+pub use sim::{SimStage, SimTruth};
+pub use world::World;
+
+/// Errors of device calls (instrument drivers and simulations alike).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DeviceError {
+    /// The device did not answer `operation` within `after_s` seconds.
+    #[error("{device}: no answer to {operation} within {after_s} s")]
+    Timeout {
+        device: String,
+        operation: String,
+        after_s: f64,
+    },
+    /// The connection to the device is gone.
+    #[error("{device}: disconnected: {reason}")]
+    Disconnected { device: String, reason: String },
+    /// The controller answered with an error code.
+    #[error("{device}: controller error {code}: {text}")]
+    Controller {
+        device: String,
+        code: i64,
+        text: String,
+    },
+    /// The device refused a value (drive out of range, unknown axis, …).
+    #[error("{device}: {reason}")]
+    Rejected { device: String, reason: String },
+    /// A hardware driver's error (its own text: timeout, lost link, controller code).
+    #[error("{device}: {reason}")]
+    Driver { device: String, reason: String },
+    /// The run was interrupted or asked to stop while the device was in use.
+    #[error("stopped: {reason}")]
+    Stopped { reason: String },
+    /// A driver that this build does not contain.
+    #[error("stage driver `{driver}` is not built in this branch ({hint})")]
+    NotBuilt { driver: String, hint: String },
+}
+
+impl DeviceError {
+    /// A simulation's plant error as a rejected device call.
+    pub fn from_plant(device: &str, e: PlantError) -> DeviceError {
+        DeviceError::Rejected {
+            device: device.to_string(),
+            reason: e.to_string(),
+        }
+    }
+}
+
+/// What an axis is doing.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct AxisStatus {
+    /// The drive requested last (`None`: stop requested).
+    pub requested: Option<Drive>,
+    /// The drive of the sawtooth period being executed (`None`: at rest).
+    pub active: Option<Drive>,
+}
+
+/// Actuation role: sawtooth drives per axis. A new drive takes effect at the next period
+/// boundary of that axis (an idle axis starts at once), as a driver board applies it.
+pub trait Actuator: Send {
+    /// Axes this device actuates.
+    fn axes(&self) -> &[Axis];
+    /// Applies a sawtooth drive to `axis`.
+    fn set_drive(&mut self, axis: Axis, drive: Drive) -> Result<(), DeviceError>;
+    /// Stops driving `axis` (the voltage returns to zero at the end of the current period).
+    fn stop(&mut self, axis: Axis) -> Result<(), DeviceError>;
+    /// Requested and active drive of `axis`.
+    fn status(&self, axis: Axis) -> Result<AxisStatus, DeviceError>;
+    /// Largest drive frequency the device resolves [Hz].
+    fn max_frequency_hz(&self) -> f64;
+    /// Sends a stop to every axis, even when one fails; returns the first error.
+    fn stop_all(&mut self) -> Result<(), DeviceError> {
+        let axes = self.axes().to_vec();
+        let mut first = None;
+        for a in axes {
+            if let Err(e) = self.stop(a) {
+                first.get_or_insert(e);
+            }
+        }
+        first.map_or(Ok(()), Err)
+    }
+}
+
+/// Kind of time base.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ClockKind {
+    /// Simulated time: advancing integrates the simulation, as fast as it computes.
+    Simulated,
+    /// Wall-clock time (hardware, or a simulation paced to real time): advancing waits.
+    Wall,
+}
+
+/// Clock role: the run's time [s] and the way to let it pass.
+pub trait Clock: Send {
+    /// Current time [s].
+    fn now_s(&self) -> f64;
+    /// Lets `dt_s` ≥ 0 seconds pass (simulation: integrate; wall clock: wait).
+    fn advance(&mut self, dt_s: f64) -> Result<(), DeviceError>;
+    fn kind(&self) -> ClockKind {
+        ClockKind::Simulated
+    }
+}
+
+/// What controllers, closed loops and sweep runners drive: actuation and a clock, no truth.
+pub trait Positioner: Actuator + Clock {}
+impl<T: Actuator + Clock + ?Sized> Positioner for T {}
+
+/// A positioner that refuses to let time pass once the run's interrupt flag (Ctrl-C) or stop
+/// request is set (`advance` fails with [`DeviceError::Stopped`] and stops every axis), so that
+/// long native loops (sweeps) stop within one `advance` call.
+pub struct Interruptible<'a> {
+    inner: &'a mut dyn Positioner,
+    flags: Vec<(Arc<AtomicBool>, &'static str)>,
+}
+
+impl<'a> Interruptible<'a> {
+    pub fn new(
+        inner: &'a mut dyn Positioner,
+        interrupt: Arc<AtomicBool>,
+        stop_request: Arc<AtomicBool>,
+    ) -> Interruptible<'a> {
+        Interruptible {
+            inner,
+            flags: vec![
+                (interrupt, "interrupted (Ctrl-C)"),
+                (stop_request, "stop requested"),
+            ],
+        }
+    }
+}
+
+impl Actuator for Interruptible<'_> {
+    fn axes(&self) -> &[Axis] {
+        self.inner.axes()
+    }
+    fn set_drive(&mut self, axis: Axis, drive: Drive) -> Result<(), DeviceError> {
+        self.inner.set_drive(axis, drive)
+    }
+    fn stop(&mut self, axis: Axis) -> Result<(), DeviceError> {
+        self.inner.stop(axis)
+    }
+    fn status(&self, axis: Axis) -> Result<AxisStatus, DeviceError> {
+        self.inner.status(axis)
+    }
+    fn max_frequency_hz(&self) -> f64 {
+        self.inner.max_frequency_hz()
+    }
+}
+
+impl Clock for Interruptible<'_> {
+    fn now_s(&self) -> f64 {
+        self.inner.now_s()
+    }
+    fn advance(&mut self, dt_s: f64) -> Result<(), DeviceError> {
+        if let Some((_, reason)) = self.flags.iter().find(|(f, _)| f.load(Ordering::Relaxed)) {
+            let reason = reason.to_string();
+            if let Err(e) = self.inner.stop_all() {
+                tracing::warn!("stopping after `{reason}`: {e}");
+            }
+            return Err(DeviceError::Stopped { reason });
+        }
+        self.inner.advance(dt_s)
+    }
+    fn kind(&self) -> ClockKind {
+        self.inner.kind()
+    }
+}
+
+/// Ground-truth role (simulation only): the true tip position [µm] per axis (x, y, z).
+pub trait Truth: Send + Sync {
+    fn true_position_um(&self) -> [f64; 3];
+}
+
+/// A shared handle to a simulation's truth.
+pub type TruthHandle = Arc<dyn Truth>;

@@ -1,0 +1,355 @@
+//! The device layer: platform files, the watchdog and safe stop, the wall-clock loop, and the
+//! truth invariant, through the library API (closed loop on test doubles) and the CLI.
+
+use nanompc::axis::Axis;
+use nanompc::device::testing::{
+    sim_device, AnalyticVelocityModel, FailingStage, FaultySensor, KinematicStage, SensorFault,
+};
+use nanompc::device::{Actuator, Clock, ClockKind, Interruptible, Positioner, SimStage};
+use nanompc::geometry::Path;
+use nanompc::live::LiveHooks;
+use nanompc::mpc::{
+    run_closed_loop, ClosedLoopConfig, Controller, IdealSensor, MpcConfig, TrialOutcome, TrialRun,
+    Watchdog,
+};
+use std::path::PathBuf;
+use std::process::Command;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+fn controller(len_um: f64) -> Controller {
+    let model = AnalyticVelocityModel::paper_like();
+    let path = Arc::new(Path::line([0.0, 0.0], [len_um, 0.0]).unwrap());
+    Controller::new(MpcConfig::default(), path, &[], Arc::new(model)).unwrap()
+}
+
+fn stage() -> (SimStage, nanompc::device::TruthHandle) {
+    sim_device(KinematicStage::new(
+        AnalyticVelocityModel::paper_like(),
+        [0.0, 0.0],
+    ))
+}
+
+/// Both axes have a stop requested and no active drive after the trial.
+fn all_stopped(st: &dyn Positioner) -> bool {
+    [Axis::X, Axis::Y]
+        .iter()
+        .all(|&a| st.status(a).unwrap().requested.is_none())
+}
+
+fn run(
+    st: &mut dyn Positioner,
+    truth: Option<&dyn nanompc::device::Truth>,
+    sensor: &mut dyn nanompc::mpc::PositionSensor,
+    wd: Watchdog,
+) -> TrialRun {
+    run_with(st, truth, sensor, wd, LiveHooks::default()).unwrap()
+}
+
+fn run_with(
+    st: &mut dyn Positioner,
+    truth: Option<&dyn nanompc::device::Truth>,
+    sensor: &mut dyn nanompc::mpc::PositionSensor,
+    watchdog: Watchdog,
+    live: LiveHooks,
+) -> Result<TrialRun, nanompc::mpc::MpcError> {
+    let mut ctl = controller(200.0);
+    let cfg = ClosedLoopConfig {
+        watchdog,
+        live,
+        ..ClosedLoopConfig::default()
+    };
+    run_closed_loop(st, truth, sensor, &mut ctl, &cfg)
+}
+
+#[test]
+fn stop_request_aborts_with_stop_to_every_axis_and_keeps_steps() {
+    let (mut st, truth) = stage();
+    let flag = Arc::new(AtomicBool::new(false));
+    let mut sensor = FaultySensor {
+        inner: IdealSensor::new(truth.clone(), 1.3, 0.1, 1).unwrap(),
+        after_s: 6.0,
+        fault: SensorFault::Raise(flag.clone()),
+    };
+    let live = LiveHooks {
+        stop_request: Some(flag),
+        ..LiveHooks::default()
+    };
+    let r = run_with(
+        &mut st,
+        Some(truth.as_ref()),
+        &mut sensor,
+        Watchdog::default(),
+        live,
+    )
+    .unwrap();
+    assert_eq!(r.summary.outcome, TrialOutcome::Aborted);
+    assert_eq!(r.summary.outcome.as_str(), "aborted");
+    assert_eq!(r.summary.reason, "stop requested");
+    assert!(r.summary.stop_latency_s.is_finite() && r.summary.stop_latency_s >= 0.0);
+    assert!(!r.steps.is_empty() && !r.trace.is_empty());
+    // Stopped within one control period of the trigger (t ≥ 6 s at the SEM rate of 1.3 s).
+    assert!(r.steps.last().unwrap().t_s < 6.0 + 1.3 + 1e-9);
+    assert!(all_stopped(&st));
+}
+
+#[test]
+fn interrupt_flag_stops_every_axis_and_ends_the_trial_as_an_interrupt() {
+    let (mut st, truth) = stage();
+    let flag = Arc::new(AtomicBool::new(false));
+    let mut sensor = FaultySensor {
+        inner: IdealSensor::new(truth.clone(), 1.3, 0.1, 2).unwrap(),
+        after_s: 4.0,
+        fault: SensorFault::Raise(flag.clone()),
+    };
+    let live = LiveHooks {
+        interrupt: Some(flag),
+        ..LiveHooks::default()
+    };
+    let e = run_with(
+        &mut st,
+        Some(truth.as_ref()),
+        &mut sensor,
+        Watchdog::default(),
+        live,
+    )
+    .unwrap_err();
+    assert!(nanompc::interrupt::is_interrupt(&e), "{e}");
+    assert!(all_stopped(&st));
+}
+
+#[test]
+fn lost_frames_and_silence_abort() {
+    for (fault, wd, expect) in [
+        (
+            SensorFault::LoseFrames,
+            Watchdog {
+                max_lost_frames: Some(3),
+                ..Watchdog::default()
+            },
+            "lost frames: 3 frames in a row",
+        ),
+        (
+            SensorFault::Silence,
+            Watchdog {
+                max_frame_age_s: Some(4.0),
+                ..Watchdog::default()
+            },
+            "lost frames: the newest frame is",
+        ),
+    ] {
+        let (mut st, truth) = stage();
+        let mut sensor = FaultySensor {
+            inner: IdealSensor::new(truth.clone(), 1.3, 0.1, 3).unwrap(),
+            after_s: 8.0,
+            fault,
+        };
+        let r = run(&mut st, Some(truth.as_ref()), &mut sensor, wd);
+        assert_eq!(r.summary.outcome, TrialOutcome::Aborted);
+        assert!(r.summary.reason.starts_with(expect), "{}", r.summary.reason);
+        assert!(all_stopped(&st));
+    }
+}
+
+#[test]
+fn device_error_aborts_and_stop_goes_to_every_axis() {
+    let (sim, truth) = stage();
+    let mut st = FailingStage::new(sim, 7.0);
+    let stops = st.stops.clone();
+    let mut sensor = IdealSensor::new(truth.clone(), 1.3, 0.1, 4).unwrap();
+    let r = run(
+        &mut st,
+        Some(truth.as_ref()),
+        &mut sensor,
+        Watchdog::default(),
+    );
+    assert_eq!(r.summary.outcome, TrialOutcome::Aborted);
+    assert!(
+        r.summary
+            .reason
+            .starts_with("device error: failing test stage: disconnected"),
+        "{}",
+        r.summary.reason
+    );
+    let stops = stops.lock().unwrap();
+    for a in [Axis::X, Axis::Y] {
+        assert!(stops.contains(&a), "no stop sent to {a}: {stops:?}");
+    }
+    assert!(!r.steps.is_empty());
+}
+
+#[test]
+fn paced_simulation_runs_the_wall_clock_loop_with_the_same_trajectory() {
+    let run_paced = |paced: bool| {
+        let (mut st, truth) = stage();
+        if paced {
+            st = st.paced_to_wall_clock();
+        }
+        let mut sensor = IdealSensor::new(truth.clone(), 0.2, 0.0, 5).unwrap();
+        let mut ctl = controller(4.0);
+        let cfg = ClosedLoopConfig {
+            max_duration_s: Some(3.0),
+            watchdog: Watchdog {
+                deadline_s: Some(10.0),
+                ..Watchdog::default()
+            },
+            ..ClosedLoopConfig::default()
+        };
+        let kind = st.kind();
+        (
+            kind,
+            run_closed_loop(&mut st, Some(truth.as_ref()), &mut sensor, &mut ctl, &cfg).unwrap(),
+        )
+    };
+    let (k_fast, fast) = run_paced(false);
+    let (k_wall, wall) = run_paced(true);
+    assert_eq!((k_fast, k_wall), (ClockKind::Simulated, ClockKind::Wall));
+    // The same trajectory; the wall-clock loop waits in chunks of at most 10 ms, so positions
+    // agree to rounding.
+    assert_eq!(fast.trace.len(), wall.trace.len());
+    for (a, b) in fast.trace.iter().zip(&wall.trace) {
+        assert!((a.t_s - b.t_s).abs() < 1e-9 && (a.x_true_um - b.x_true_um).abs() < 1e-9);
+    }
+    assert_eq!(fast.steps.len(), wall.steps.len());
+    for s in &wall.steps {
+        assert!(
+            s.compute_s > 0.0 && s.late_s >= 0.0 && s.frame_age_s >= 0.0,
+            "{s:?}"
+        );
+        assert!(!s.deadline_miss);
+    }
+    assert!(fast
+        .steps
+        .iter()
+        .all(|s| s.late_s == 0.0 && !s.deadline_miss));
+}
+
+#[test]
+fn interruptible_positioner_stops_native_loops() {
+    let (mut st, _) = stage();
+    let d = nanompc::plant::Drive::new(60.0, 10.0, nanompc::axis::Direction::Forward, 1e3).unwrap();
+    st.set_drive(Axis::X, d).unwrap();
+    let (int, stop) = (
+        Arc::new(AtomicBool::new(false)),
+        Arc::new(AtomicBool::new(false)),
+    );
+    let mut g = Interruptible::new(&mut st, int.clone(), stop);
+    g.advance(0.5).unwrap();
+    int.store(true, Ordering::SeqCst);
+    let e = g.advance(0.5).unwrap_err().to_string();
+    assert_eq!(e, "stopped: interrupted (Ctrl-C)");
+    assert!((st.now_s() - 0.5).abs() < 1e-12);
+    assert!(all_stopped(&st));
+}
+
+// ---- CLI: platform files -------------------------------------------------------------------
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// Runs `script` (text) with extra arguments; returns (exit code, stderr, run folder).
+fn run_script(text: &str, extra: &[&str]) -> (Option<i32>, String, tempfile::TempDir, PathBuf) {
+    let d = tempfile::tempdir().unwrap();
+    let script = d.path().join("s.rhai");
+    std::fs::write(&script, text).unwrap();
+    let out = d.path().join("runs");
+    let o = Command::new(env!("CARGO_BIN_EXE_nanompc"))
+        .current_dir(root())
+        .arg("run")
+        .arg(&script)
+        .arg("--out")
+        .arg(&out)
+        .arg("--quiet")
+        .args(extra)
+        .output()
+        .unwrap();
+    let run = std::fs::read_dir(&out)
+        .ok()
+        .and_then(|mut r| r.next())
+        .map(|e| e.unwrap().path())
+        .unwrap_or_default();
+    (
+        o.status.code(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+        d,
+        run,
+    )
+}
+
+const SHORT_TRIAL: &str = r#"
+let p = path(#{ kind: "line", start_um: [0.0, 0.0], end_um: [15.0, 0.0] });
+let r = trial(#{ path: p, max_duration_s: 30.0 });
+print(r.outcome);
+"#;
+
+fn table(run: &std::path::Path, name: &str) -> polars::prelude::DataFrame {
+    let dir = run.join(name);
+    let p = if dir.is_dir() {
+        dir
+    } else {
+        run.join(format!("{name}.parquet"))
+    };
+    nanompc::store::parquet::read_table(&p).unwrap()
+}
+
+#[test]
+fn sim_platform_file_gives_the_embedded_platform_tables() {
+    let (c0, e0, _d0, run0) = run_script(SHORT_TRIAL, &[]);
+    assert_eq!(c0, Some(0), "{e0}");
+    let plat = root().join("characterization/platforms/sim.toml");
+    let (c1, e1, _d1, run1) = run_script(SHORT_TRIAL, &["--platform", plat.to_str().unwrap()]);
+    assert_eq!(c1, Some(0), "{e1}");
+    let (a, b) = (table(&run0, "trials"), table(&run1, "trials"));
+    // Every simulated quantity is equal (solver timings are wall-clock measurements).
+    for c in [
+        "outcome",
+        "mean_err_um",
+        "max_err_um",
+        "duration_s",
+        "steps",
+        "reason",
+    ] {
+        let (x, y) = (a.column(c).unwrap(), b.column(c).unwrap());
+        assert_eq!(format!("{x:?}"), format!("{y:?}"), "{c}");
+    }
+    assert!(a.column("reason").is_ok() && a.column("stop_latency_s").is_ok());
+    let steps = table(&run0, "steps");
+    for c in ["compute_s", "frame_age_s", "late_s", "deadline_miss"] {
+        assert!(steps.column(c).is_ok(), "steps has no {c}");
+    }
+}
+
+#[test]
+fn physical_platform_refuses_truth_and_names_the_missing_driver() {
+    let d = tempfile::tempdir().unwrap();
+    let plat = d.path().join("lab.toml");
+    std::fs::write(
+        &plat,
+        "name = \"lab\"\n[stage]\ndriver = \"smaract-mcs\"\naddress = \"127.0.0.1\"\n\
+         [microscope]\nsource = \"replay\"\nfolder = \"frames\"\n",
+    )
+    .unwrap();
+    let p = plat.to_str().unwrap();
+    // An ideal sensor needs ground truth.
+    let (c, e, _d1, _) = run_script(SHORT_TRIAL, &["--platform", p]);
+    assert_ne!(c, Some(0));
+    assert!(e.contains("sensor `ideal` reads the true position"), "{e}");
+    assert!(e.contains("stage driver `smaract-mcs`"), "{e}");
+    // A truth sweep too.
+    let sweep = "sweep(#{ axes: [\"x\"], frequencies_hz: [10.0], amplitudes_v: [60.0] }, #{});";
+    let (c, e, _d2, _) = run_script(sweep, &["--platform", p]);
+    assert_ne!(c, Some(0));
+    assert!(e.contains("source `truth` reads the true position"), "{e}");
+    // platform() in a script selects the same; the driver is not in this branch.
+    let script = format!(
+        "let p = platform({p:?});\nprint(p.stage);\nlet q = path(#{{ kind: \"line\", start_um: \
+         [0.0, 0.0], end_um: [15.0, 0.0] }});\ntrial(#{{ path: q, sensor: \"sem\" }});\n"
+    );
+    let (c, e, _d3, _) = run_script(&script, &[]);
+    assert_ne!(c, Some(0));
+    assert!(
+        e.contains("not built in this branch") || e.contains("frames"),
+        "{e}"
+    );
+}
