@@ -126,6 +126,13 @@ pub struct SemSensor {
     pending: Option<(f64, SensorReading)>,
     measurements: Vec<Measurement>,
     live: Option<std::sync::Arc<dyn crate::live::LiveSink + Send + Sync>>,
+    /// A live source (folder, capture): frames arrive on their own; their clock is mapped to
+    /// the loop's by `clock_offset_s`.
+    source_is_live: bool,
+    /// Loop clock − frame clock [s]: the smallest (arrival time − frame end) seen so far, so a
+    /// frame's tip line maps to at most its true age plus the fastest delivery (unsynchronized
+    /// clocks: the SEM's and the controller's).
+    clock_offset_s: Option<f64>,
 }
 
 impl SemSensor {
@@ -171,6 +178,48 @@ impl SemSensor {
             pending: None,
             measurements: Vec::new(),
             live: None,
+            source_is_live: false,
+            clock_offset_s: None,
+        }
+        .with_live_source()
+    }
+
+    fn with_live_source(mut self) -> SemSensor {
+        self.source_is_live = self.truth.is_none() && self.source.is_live();
+        self
+    }
+
+    /// A frame from a live source that arrived at loop time `now_s`: its measurement with the
+    /// timestamp in the loop's clock (§ latency compensation uses it).
+    fn live_frame(&mut self, frame: crate::vision::Frame, now_s: f64) -> SensorReading {
+        let frame_end_s = frame.t_start_s() + frame.duration_s();
+        let offset = now_s - frame_end_s;
+        let offset = *self
+            .clock_offset_s
+            .insert(self.clock_offset_s.map_or(offset, |o| o.min(offset)));
+        let m = self.localizer.localize(&frame, None);
+        if let Some(sink) = &self.live {
+            sink.on_frame(&frame, m.as_ref().ok());
+        }
+        match m {
+            Ok(mut m) => {
+                m.t_s += offset;
+                self.measurements.push(m);
+                if m.status.is_valid() {
+                    SensorReading::Measured {
+                        position_um: [m.x_um, m.y_um],
+                        timestamp_s: m.t_s,
+                    }
+                } else {
+                    SensorReading::Lost { timestamp_s: m.t_s }
+                }
+            }
+            Err(e) => {
+                tracing::warn!("frame at {:.2} s not localized: {e}", frame.t_start_s());
+                SensorReading::Lost {
+                    timestamp_s: frame_end_s + offset,
+                }
+            }
         }
     }
 
@@ -234,12 +283,28 @@ impl SemSensor {
 
 impl PositionSensor for SemSensor {
     fn next_event_s(&self) -> f64 {
+        if self.source_is_live {
+            // Frames arrive on their own; the loop polls at least every 10 ms on a wall clock.
+            return f64::INFINITY;
+        }
         let publish = self.pending.map_or(f64::INFINITY, |p| p.0);
         self.next_sample_s().min(publish)
     }
 
     fn poll(&mut self, t: f64) -> Result<Option<SensorReading>, SensorError> {
         const EPS_S: f64 = 1e-9;
+        if self.source_is_live {
+            // The newest frame that arrived since the last poll (older ones are stale).
+            let mut newest = None;
+            while let Some(frame) = self
+                .source
+                .poll_frame()
+                .map_err(|e| SensorError::Source(e.to_string()))?
+            {
+                newest = Some(frame);
+            }
+            return Ok(newest.map(|f| self.live_frame(f, t)));
+        }
         while t >= self.next_sample_s() - EPS_S {
             if self.next_line >= self.height {
                 let reading = self.finish_frame();
@@ -344,6 +409,44 @@ impl PositionProbe for SemProbe {
     ) -> Result<Vec<ProbeSample>, ProbeError> {
         let end = stage.now_s() + window_s;
         let mut out = Vec::new();
+        let sample = |m: &Measurement| ProbeSample {
+            t_s: m.t_s,
+            position_um: m.status.is_valid().then_some(match axis {
+                Axis::X => m.x_um,
+                _ => m.y_um,
+            }),
+        };
+        if self.truth.is_none() && self.source.is_live() {
+            // Frames arrive on their own: keep the clock (and a hardware drive's bursts) going
+            // in steps of 10 ms and localize every frame that arrives within the window. The
+            // samples keep the frames' clock: a velocity is a slope, the offset cancels.
+            // A zero window (`locate`) waits for the next frame; no frame within
+            // `LIVE_FRAME_WAIT_S` past the window is an error naming the wait.
+            const POLL_S: f64 = 0.01;
+            const LIVE_FRAME_WAIT_S: f64 = 10.0;
+            loop {
+                while let Some(frame) = self.source.poll_frame().map_err(probe_err)? {
+                    let m = self.localizer.localize(&frame, None).map_err(probe_err)?;
+                    out.push(sample(&m));
+                }
+                let now = stage.now_s();
+                if now >= end - 1e-9 && !out.is_empty() {
+                    return Ok(out);
+                }
+                if now >= end + LIVE_FRAME_WAIT_S {
+                    return Err(ProbeError::NoPosition(format!(
+                        "no frame from the microscope within {:.1} s",
+                        window_s + LIVE_FRAME_WAIT_S
+                    )));
+                }
+                let dt = if now < end {
+                    (end - now).min(POLL_S)
+                } else {
+                    POLL_S
+                };
+                stage.advance(dt)?;
+            }
+        }
         loop {
             let truth: Option<&dyn Truth> = self.truth.as_deref();
             let mut world = World::new(stage, truth);
@@ -353,14 +456,7 @@ impl PositionProbe for SemProbe {
             }
             let frame = acquired.map_err(probe_err)?;
             let m = self.localizer.localize(&frame, None).map_err(probe_err)?;
-            let value = match axis {
-                Axis::X => m.x_um,
-                _ => m.y_um,
-            };
-            out.push(ProbeSample {
-                t_s: m.t_s,
-                position_um: m.status.is_valid().then_some(value),
-            });
+            out.push(sample(&m));
             if stage.now_s() >= end - 1e-9 {
                 break;
             }
@@ -410,9 +506,6 @@ pub fn live_source(
                     .into(),
             )
         }
-        M::Replay { dir, config } => Box::new(
-            crate::vision::ReplayFolder::open(dir, config.clone()).map_err(|e| e.to_string())?,
-        ),
         M::Live {
             table, base_dir, ..
         } => crate::vision::frame_source_from_toml(table, base_dir)

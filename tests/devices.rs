@@ -321,13 +321,14 @@ fn sim_platform_file_gives_the_embedded_platform_tables() {
 }
 
 #[test]
-fn physical_platform_refuses_truth_and_names_the_missing_driver() {
+fn physical_platform_refuses_truth_and_names_an_unreachable_controller() {
     let d = tempfile::tempdir().unwrap();
     let plat = d.path().join("lab.toml");
     std::fs::write(
         &plat,
-        "name = \"lab\"\n[stage]\ndriver = \"smaract-mcs\"\naddress = \"127.0.0.1\"\n\
-         [microscope]\nsource = \"replay\"\nfolder = \"frames\"\n",
+        "name = \"lab\"\n[stage]\ndriver = \"smaract-mcs\"\naddress = \"127.0.0.1:9\"\n\
+         timeout_ms = 200\nreconnect_attempts = 0\n[stage.axes.x]\nchannel = 0\n\
+         [stage.axes.y]\nchannel = 1\n[microscope]\nsource = \"replay\"\npath = \"frames\"\n",
     )
     .unwrap();
     let p = plat.to_str().unwrap();
@@ -341,15 +342,13 @@ fn physical_platform_refuses_truth_and_names_the_missing_driver() {
     let (c, e, _d2, _) = run_script(sweep, &["--platform", p]);
     assert_ne!(c, Some(0));
     assert!(e.contains("source `truth` reads the true position"), "{e}");
-    // platform() in a script selects the same; the driver is not in this branch.
+    // platform() in a script selects the same; nothing listens at the address: the stage
+    // cannot be opened, and the error names the device.
     let script = format!(
         "let p = platform({p:?});\nprint(p.stage);\nlet q = path(#{{ kind: \"line\", start_um: \
          [0.0, 0.0], end_um: [15.0, 0.0] }});\ntrial(#{{ path: q, sensor: \"sem\" }});\n"
     );
     let (c, e, _d3, _) = run_script(&script, &[]);
     assert_ne!(c, Some(0));
-    assert!(
-        e.contains("not built in this branch") || e.contains("frames"),
-        "{e}"
-    );
+    assert!(e.contains("127.0.0.1:9"), "{e}");
 }

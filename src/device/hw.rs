@@ -24,9 +24,12 @@ impl<S: plant::Stage + Send> WallStage<S> {
     }
 
     fn err(&self, e: plant::PlantError) -> DeviceError {
-        DeviceError::Driver {
-            device: self.name.clone(),
-            reason: e.to_string(),
+        match e {
+            plant::PlantError::Device(d) => d.into(),
+            e => DeviceError::Driver {
+                device: self.name.clone(),
+                reason: e.to_string(),
+            },
         }
     }
 }

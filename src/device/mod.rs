@@ -66,6 +66,45 @@ pub enum DeviceError {
     NotBuilt { driver: String, hint: String },
 }
 
+/// A hardware driver's error in the device layer's terms: timeouts, lost links and controller
+/// codes keep their kind (the watchdog's reasons name them), the rest are rejected calls.
+impl From<crate::instrument::DeviceError> for DeviceError {
+    fn from(e: crate::instrument::DeviceError) -> Self {
+        use crate::instrument::DeviceError as I;
+        match e {
+            I::Timeout {
+                device,
+                command,
+                timeout_ms,
+            } => DeviceError::Timeout {
+                device,
+                operation: format!("`{command}`"),
+                after_s: timeout_ms as f64 / 1000.0,
+            },
+            I::Disconnected { device, reason } => DeviceError::Disconnected { device, reason },
+            I::Controller {
+                device,
+                command,
+                channel,
+                code,
+                text,
+            } => DeviceError::Controller {
+                device,
+                code,
+                text: format!("{text} (channel {channel}, `{command}`)"),
+            },
+            other => {
+                let text = other.to_string();
+                let (device, reason) = match text.split_once(": ") {
+                    Some((d, r)) => (d.to_string(), r.to_string()),
+                    None => (String::new(), text),
+                };
+                DeviceError::Rejected { device, reason }
+            }
+        }
+    }
+}
+
 impl DeviceError {
     /// A simulation's plant error as a rejected device call.
     pub fn from_plant(device: &str, e: PlantError) -> DeviceError {

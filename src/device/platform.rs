@@ -78,12 +78,8 @@ pub enum StageConfig {
 pub enum MicroscopeConfig {
     /// The simulated SEM drawing the probe at the true position (needs a simulated stage).
     Sim { scan_mode: u8 },
-    /// Recorded frames in a folder (`dir`, relative to the platform file).
-    Replay {
-        dir: PathBuf,
-        config: crate::vision::ReplayConfig,
-    },
-    /// A live source (`folder`, `capture`), built by the frame-source driver from the table.
+    /// Recorded (`replay`) or live (`folder`, `capture`) frames, built by the frame-source
+    /// driver from the table.
     Live {
         source: String,
         table: toml::Table,
@@ -95,7 +91,6 @@ impl MicroscopeConfig {
     pub fn source(&self) -> &str {
         match self {
             MicroscopeConfig::Sim { .. } => "sim",
-            MicroscopeConfig::Replay { .. } => "replay",
             MicroscopeConfig::Live { source, .. } => source,
         }
     }
@@ -238,13 +233,19 @@ impl Platform {
                 path: self.describe(),
                 reason: "a simulated stage is built per unit, not opened".into(),
             }),
-            StageConfig::SmaractMcs(_table) => Err(DeviceError::NotBuilt {
-                driver: "smaract-mcs".into(),
-                hint: "the SmarAct MCS driver (src/instrument/) is wired in when the `smaract` \
-                       branch is merged"
-                    .into(),
+            StageConfig::SmaractMcs(table) => {
+                let cfg =
+                    crate::instrument::SmaractConfig::from_toml_table(table).map_err(|e| {
+                        PlatformError::File {
+                            path: self.describe(),
+                            reason: e.to_string(),
+                        }
+                    })?;
+                let name = format!("smaract-mcs {}", cfg.address);
+                let stage =
+                    crate::instrument::SmaractStage::connect(cfg).map_err(DeviceError::from)?;
+                Ok(Box::new(super::WallStage::new(&name, stage)))
             }
-            .into()),
         }
     }
 }
@@ -366,7 +367,16 @@ fn parse_stage(t: &toml::Table, path: &str, base: &Path) -> Result<StageConfig, 
             };
             Ok(StageConfig::Sim(spec))
         }
-        "smaract-mcs" => Ok(StageConfig::SmaractMcs(t.clone())),
+        "smaract-mcs" => {
+            // Checked now, so a bad table fails before the script runs, naming the key.
+            crate::instrument::SmaractConfig::from_toml_table(t).map_err(|e| {
+                PlatformError::File {
+                    path: path.to_string(),
+                    reason: e.to_string(),
+                }
+            })?;
+            Ok(StageConfig::SmaractMcs(t.clone()))
+        }
         other => Err(setting(
             path,
             S,
@@ -399,41 +409,9 @@ fn parse_microscope(
                 scan_mode: mode as u8,
             })
         }
-        "replay" => {
-            check_keys(
-                t,
-                &[
-                    "source",
-                    "folder",
-                    "scale_um_per_px",
-                    "origin_um",
-                    "line_period_s",
-                ],
-                path,
-                S,
-            )?;
-            let dir = text(t, "folder", path, S)?
-                .ok_or_else(|| setting(path, S, "folder", "required for a replay".into()))?;
-            let mut config = crate::vision::ReplayConfig::default();
-            if let Some(s) = number(t, "scale_um_per_px", path, S)? {
-                config.scale_um_per_px = s;
-            }
-            if let Some(lp) = number(t, "line_period_s", path, S)? {
-                config.line_period_s = lp;
-            }
-            if let Some(v) = t.get("origin_um") {
-                let o: [f64; 2] = v
-                    .clone()
-                    .try_into()
-                    .map_err(|e| setting(path, S, "origin_um", format!("[x_um, y_um]: {e}")))?;
-                config.origin_um = o;
-            }
-            Ok(MicroscopeConfig::Replay {
-                dir: base.join(dir),
-                config,
-            })
-        }
-        "folder" | "capture" => Ok(MicroscopeConfig::Live {
+        // The frame-source driver reads and checks the rest of the table when the run opens it
+        // (`vision::frame_source_from_toml`: `path`, calibration, timing, template).
+        "replay" | "folder" | "capture" => Ok(MicroscopeConfig::Live {
             source: source.to_string(),
             table: t.clone(),
             base_dir: base.to_path_buf(),
