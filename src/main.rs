@@ -138,7 +138,8 @@ enum Command {
     /// page; docs/workspace.md.
     #[command(after_help = "Example:\n  nanompc serve --listen 127.0.0.1:8080 --data data/runs")]
     Serve {
-        /// Simulated platform parameter file for the stage (default: the embedded platform).
+        /// Platform file with a `[stage]` table (the devices plans run on, docs/hardware.md), or a
+        /// simulated stage's physics parameter file (default: the embedded simulated platform).
         #[arg(long, value_name = "FILE")]
         platform: Option<PathBuf>,
         /// Address to listen on; anything but loopback requires the printed token.

@@ -610,3 +610,34 @@ async fn a_served_run_completes_and_its_plan_reruns_to_the_same_tables() {
     let out = tempfile::tempdir().unwrap();
     assert_plan_reruns_to_same_tables(&dir, out.path());
 }
+
+/// `--platform` with a platform file (a `[stage]` table): the plans select its devices with
+/// `platform(…)`, so `plan.rhai` reruns on the same devices; the status names the file.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_platform_file_selects_the_devices_of_every_plan() {
+    let data = tempfile::tempdir().unwrap();
+    let plat = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("characterization/platforms/sim.toml");
+    let mut cfg = Config::local(0, data.path());
+    cfg.platform = Some(plat.clone());
+    let s = Server::start(cfg).unwrap();
+    let a = s.addr();
+    let status = get(a, "/api/status").json();
+    assert_eq!(
+        status["platform"],
+        plat.canonicalize().unwrap().display().to_string()
+    );
+    let good = plan("ideal", "x1").to_string();
+    let r = http(a, "POST", "/api/plan", &[], good.as_bytes());
+    assert_eq!(r.status, 200, "{}", r.text());
+    let script = r.json()["script"].as_str().unwrap().to_string();
+    assert!(script.contains("platform(\""), "{script}");
+    assert!(script.contains("sim.toml\");"), "{script}");
+    // A file that is neither a platform nor physics parameters is refused at start.
+    let bad = data.path().join("bad.toml");
+    std::fs::write(&bad, "[stage]\ndriver = \"warp\"\n").unwrap();
+    let mut cfg = Config::local(0, data.path());
+    cfg.platform = Some(bad);
+    let e = Server::start(cfg).err().expect("refused").to_string();
+    assert!(e.contains("warp"), "{e}");
+}

@@ -190,7 +190,7 @@ struct Control {
 /// Shared state of the server.
 pub struct App {
     pub data_dir: PathBuf,
-    pub platform: Option<PathBuf>,
+    pub platform: Option<super::plan::ServePlatform>,
     pub token: Option<String>,
     pub frames: watch::Sender<Option<Arc<LiveFrame>>>,
     pub events: broadcast::Sender<Arc<str>>,
@@ -230,11 +230,23 @@ impl App {
                     path: p.display().to_string(),
                     reason: e.to_string(),
                 })?;
-                PlatformParams::from_file(&abs).map_err(|e| ServeError::Platform {
+                let bad = |reason: String| ServeError::Platform {
                     path: p.display().to_string(),
-                    reason: e.to_string(),
-                })?;
-                Some(abs)
+                    reason,
+                };
+                // A file with a `[stage]` table names devices; otherwise it is a simulated
+                // stage's physics parameters.
+                let is_devices = std::fs::read_to_string(&abs)
+                    .ok()
+                    .and_then(|t| t.parse::<toml::Table>().ok())
+                    .is_some_and(|t| t.contains_key("stage"));
+                if is_devices {
+                    crate::device::Platform::from_file(&abs).map_err(|e| bad(e.to_string()))?;
+                    Some(super::plan::ServePlatform::Devices(abs))
+                } else {
+                    PlatformParams::from_file(&abs).map_err(|e| bad(e.to_string()))?;
+                    Some(super::plan::ServePlatform::Params(abs))
+                }
             }
             None => None,
         };
@@ -411,7 +423,7 @@ impl App {
             "last_run": self.last_run.lock().unwrap().clone(),
             "token_required": self.token.is_some(),
             "idle_scan_mode": self.idle_scan_mode,
-            "platform": self.platform.as_ref().map(|p| p.display().to_string()),
+            "platform": self.platform.as_ref().map(|p| p.path().display().to_string()),
             "data_dir": self.data_dir.display().to_string(),
             "defaults": plan_defaults(),
             "limits": limits_json(&limits),
@@ -449,7 +461,7 @@ impl App {
         if self.shutting_down() {
             return Err("the server is shutting down".into());
         }
-        let script = plan.to_rhai(self.platform.as_deref());
+        let script = plan.to_rhai(self.platform.as_ref());
         let run = Run::create(
             &self.data_dir,
             RunSpec {

@@ -203,7 +203,7 @@ async fn plan_preview(
         .map_err(|e| ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, e))?;
     Ok(Json(json!({
         "plan": plan,
-        "script": plan.to_rhai(app.platform.as_deref()),
+        "script": plan.to_rhai(app.platform.as_ref()),
     })))
 }
 

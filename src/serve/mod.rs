@@ -56,7 +56,8 @@ pub struct Config {
     pub listen: SocketAddr,
     /// Folder of the run folders (created if missing).
     pub data_dir: PathBuf,
-    /// Simulated platform parameter file for the stage of every run (default: embedded).
+    /// `--platform`: a platform file with a `[stage]` table (the devices every plan runs on,
+    /// docs/hardware.md) or a simulated stage's physics parameter file (default: embedded).
     pub platform: Option<PathBuf>,
     /// Token required on every request; must be set for a non-loopback `listen`.
     pub token: Option<String>,

@@ -27,6 +27,22 @@ pub struct Zone {
     pub r_s_um: f64,
 }
 
+/// What `nanompc serve --platform FILE` names: a simulated stage's physics parameter file, or a
+/// platform file with a `[stage]` table (docs/hardware.md) whose devices the plans run on.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ServePlatform {
+    Params(std::path::PathBuf),
+    Devices(std::path::PathBuf),
+}
+
+impl ServePlatform {
+    pub fn path(&self) -> &std::path::Path {
+        match self {
+            ServePlatform::Params(p) | ServePlatform::Devices(p) => p,
+        }
+    }
+}
+
 /// Position sensor of the trial.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -230,9 +246,9 @@ impl Plan {
         m
     }
 
-    /// The plan as a Rhai script: one `trial()` of experiment `plan`. `platform`: a simulated
-    /// platform parameter file for the stage (absolute path), else the embedded default.
-    pub fn to_rhai(&self, platform: Option<&std::path::Path>) -> String {
+    /// The plan as a Rhai script: one `trial()` of experiment `plan`. `platform`: the
+    /// server's `--platform` file (absolute path), else the embedded simulated platform.
+    pub fn to_rhai(&self, platform: Option<&ServePlatform>) -> String {
         let pt = |p: &[f64; 2]| format!("[{}, {}]", lit(p[0]), lit(p[1]));
         let points: Vec<String> = self.points_um.iter().map(pt).collect();
         let zones: Vec<String> = self
@@ -272,12 +288,21 @@ impl Plan {
             "path: route".into(),
             "obstacles: zones".into(),
         ];
-        if let Some(p) = platform {
-            // {:?} quotes and escapes the path as a Rhai string literal.
-            options.push(format!(
+        // {:?} quotes and escapes a path as a Rhai string literal.
+        let mut select = String::new();
+        match platform {
+            Some(ServePlatform::Params(p)) => options.push(format!(
                 "stage: stage(#{{ platform: {:?} }})",
                 p.display().to_string()
-            ));
+            )),
+            Some(ServePlatform::Devices(p)) => {
+                select = format!(
+                    "// The devices of the workspace's platform file (docs/hardware.md).\n\
+                     platform({:?});\n",
+                    p.display().to_string()
+                );
+            }
+            None => {}
         }
         match self.sensor {
             SensorKind::Sem => {
@@ -293,7 +318,7 @@ impl Plan {
         format!(
             "// Plan drawn in the nanompc workspace (`nanompc serve`).\n\
              // Re-run from the command line: nanompc run <this run folder>/plan.rhai\n\
-             let route = path_points([{}], {});\n\
+             {select}let route = path_points([{}], {});\n\
              let zones = [{}];\n\
              let result = trial(#{{\n    {},\n}});\n\
              print(`plan: ${{result.outcome}}, mean error ${{result.mean_err_um}} µm, \
@@ -348,6 +373,27 @@ mod tests {
         assert!(s.contains("path_points([[0.0, 0.0], [50.0, 0.0], [100.0, 10.0]], false)"));
         assert!(s.contains("obstacle([60.0, 2.0], 10.0, 12.0)"));
         assert!(s.contains("desired_speed_um_s: 3.0"));
+        let engine = crate::script::bare_engine(&Default::default());
+        engine.compile(&s).expect("plan script compiles");
+    }
+
+    #[test]
+    fn a_device_platform_is_selected_by_the_script_and_a_params_file_by_the_stage() {
+        let p = plan().validate().unwrap();
+        let dev = ServePlatform::Devices("/lab/platforms/sem-1.toml".into());
+        let s = p.to_rhai(Some(&dev));
+        assert!(
+            s.contains("platform(\"/lab/platforms/sem-1.toml\");"),
+            "{s}"
+        );
+        assert!(!s.contains("stage:"), "{s}");
+        let params = ServePlatform::Params("/lab/sim.toml".into());
+        let s = p.to_rhai(Some(&params));
+        assert!(
+            s.contains("stage: stage(#{ platform: \"/lab/sim.toml\" })"),
+            "{s}"
+        );
+        assert!(!s.contains("platform(\""), "{s}");
         let engine = crate::script::bare_engine(&Default::default());
         engine.compile(&s).expect("plan script compiles");
     }
