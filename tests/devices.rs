@@ -1,6 +1,9 @@
 //! The device layer: platform files, the watchdog and safe stop, the wall-clock loop, and the
 //! truth invariant, through the library API (closed loop on test doubles) and the CLI.
 
+mod common;
+
+use common::table;
 use nanompc::axis::Axis;
 use nanompc::device::testing::{
     sim_device, AnalyticVelocityModel, FailingStage, FaultySensor, KinematicStage, SensorFault,
@@ -282,16 +285,6 @@ let p = path(#{ kind: "line", start_um: [0.0, 0.0], end_um: [15.0, 0.0] });
 let r = trial(#{ path: p, max_duration_s: 30.0 });
 print(r.outcome);
 "#;
-
-fn table(run: &std::path::Path, name: &str) -> polars::prelude::DataFrame {
-    let dir = run.join(name);
-    let p = if dir.is_dir() {
-        dir
-    } else {
-        run.join(format!("{name}.parquet"))
-    };
-    nanompc::store::parquet::read_table(&p).unwrap()
-}
 
 #[test]
 fn sim_platform_file_gives_the_embedded_platform_tables() {

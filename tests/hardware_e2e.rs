@@ -7,10 +7,12 @@
 //!
 //! These tests run in real time (a trial of ≈ 10 s, a sweep of ≈ 20 s).
 
+mod common;
+
+use common::{floats, strings, table};
 use nanompc::instrument::emulator::{EmulatorConfig, FramesConfig};
 use nanompc::instrument::Emulator;
 use nanompc::vision::{SceneConfig, SemConfig};
-use polars::prelude::*;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -90,38 +92,6 @@ fn run_dir(dir: &Path) -> PathBuf {
         .path()
 }
 
-fn table(run: &Path, name: &str) -> DataFrame {
-    let dir = run.join(name);
-    let p = if dir.is_dir() {
-        dir
-    } else {
-        run.join(format!("{name}.parquet"))
-    };
-    nanompc::store::parquet::read_table(&p).unwrap()
-}
-
-fn strs(df: &DataFrame, c: &str) -> Vec<String> {
-    df.column(c)
-        .unwrap()
-        .str()
-        .unwrap()
-        .iter()
-        .map(|v| v.unwrap_or_default().to_string())
-        .collect()
-}
-
-fn f64s(df: &DataFrame, c: &str) -> Vec<f64> {
-    df.column(c)
-        .unwrap()
-        .cast(&DataType::Float64)
-        .unwrap()
-        .f64()
-        .unwrap()
-        .iter()
-        .map(|v| v.unwrap_or(f64::NAN))
-        .collect()
-}
-
 /// Stop commands (`:S<ch>`) the emulator received on channels 0 and 1.
 fn stops(emu: &Emulator) -> u64 {
     emu.stop_count(0) + emu.stop_count(1)
@@ -131,6 +101,24 @@ fn wait_for_frames(emu: &Emulator, n: u64) {
     let t0 = Instant::now();
     while emu.frames_written() < n {
         assert!(t0.elapsed() < Duration::from_secs(20), "no SEM frames");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Waits until the controller received a few step bursts (the trial is moving).
+fn wait_until_moving(emu: &Emulator) {
+    let t0 = Instant::now();
+    while emu
+        .commands()
+        .iter()
+        .filter(|c| c.line.starts_with(":MST"))
+        .count()
+        < 3
+    {
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "the trial never moved"
+        );
         std::thread::sleep(Duration::from_millis(20));
     }
 }
@@ -160,22 +148,22 @@ fn a_trial_and_a_sweep_run_through_the_driver_the_emulator_and_a_folder_source()
     assert_eq!(code, Some(0), "{err}");
     let run = run_dir(d.path());
     let trials = table(&run, "trials");
-    assert_eq!(strs(&trials, "outcome"), ["completed"], "{trials}");
+    assert_eq!(strings(&trials, "outcome"), ["completed"], "{trials}");
     // No truth on hardware: the true columns are NaN; the emulator knows where the tip is.
     let steps = table(&run, "steps");
-    assert!(f64s(&steps, "x_true_um").iter().all(|v| v.is_nan()));
+    assert!(floats(&steps, "x_true_um").iter().all(|v| v.is_nan()));
     // (T_h up to ≈ 7 s: a 20 µm line at 3 µm/s takes two or three control steps.)
     assert!(steps.height() >= 2, "{steps}");
     // The loop ran on the wall clock: lateness is measured and no deadline was missed.
-    assert!(f64s(&steps, "late_s")
+    assert!(floats(&steps, "late_s")
         .iter()
         .all(|v| v.is_finite() && *v >= 0.0));
-    assert_eq!(f64s(&trials, "deadline_misses"), [0.0]);
+    assert_eq!(floats(&trials, "deadline_misses"), [0.0]);
     let loc = table(&run, "trial_localization");
     assert!(loc.height() >= 3, "{loc}");
     // The trial's end point is where the emulator's physics put the tip (the sweep moved it on
     // afterwards, so the last step's estimate is compared with the localizations instead).
-    let x_est = f64s(&steps, "x_um");
+    let x_est = floats(&steps, "x_um");
     assert!(
         (x_est[x_est.len() - 1] - 20.0).abs() <= 5.0,
         "the estimate ended at x = {} µm",
@@ -184,8 +172,8 @@ fn a_trial_and_a_sweep_run_through_the_driver_the_emulator_and_a_folder_source()
     // Sweep: 2 directions × 2 frequencies, each with a velocity of the right sign.
     let sweep = table(&run, "sweep");
     assert_eq!(sweep.height(), 4, "{sweep}");
-    let v = f64s(&sweep, "velocity_um_s");
-    let dirs = strs(&sweep, "direction");
+    let v = floats(&sweep, "velocity_um_s");
+    let dirs = strings(&sweep, "direction");
     for (v, d) in v.iter().zip(&dirs) {
         assert!(v.is_finite(), "{sweep}");
         let sign = if d == "forward" { 1.0 } else { -1.0 };
@@ -209,30 +197,17 @@ fn the_controller_vanishing_mid_trial_aborts_with_the_device_error() {
     let long = TRIAL.replace("end_um: [20.0, 0.0]", "end_um: [200.0, 0.0]");
     let child = spawn_run(d.path(), &long, &plat);
     // Kill the controller once the trial has started moving.
-    let t0 = Instant::now();
-    while emu
-        .commands()
-        .iter()
-        .filter(|c| c.line.starts_with(":MST"))
-        .count()
-        < 3
-    {
-        assert!(
-            t0.elapsed() < Duration::from_secs(30),
-            "the trial never moved"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    wait_until_moving(&emu);
     emu.shutdown();
     let (code, err) = finish(child);
     assert_eq!(code, Some(1), "{err}");
     assert!(err.contains("aborted"), "{err}");
     let run = run_dir(d.path());
     let trials = table(&run, "trials");
-    assert_eq!(strs(&trials, "outcome"), ["aborted"]);
-    let reason = &strs(&trials, "reason")[0];
+    assert_eq!(strings(&trials, "outcome"), ["aborted"]);
+    let reason = &strings(&trials, "reason")[0];
     assert!(reason.starts_with("device error:"), "{reason}");
-    assert!(f64s(&trials, "stop_latency_s")[0].is_finite());
+    assert!(floats(&trials, "stop_latency_s")[0].is_finite());
 }
 
 #[test]
@@ -280,8 +255,8 @@ fn frames_that_stop_arriving_abort_the_trial_with_every_axis_stopped() {
     assert_eq!(code, Some(1), "{err}");
     let run = run_dir(d.path());
     let trials = table(&run, "trials");
-    assert_eq!(strs(&trials, "outcome"), ["aborted"]);
-    let reason = &strs(&trials, "reason")[0];
+    assert_eq!(strings(&trials, "outcome"), ["aborted"]);
+    let reason = &strings(&trials, "reason")[0];
     assert!(reason.starts_with("lost frames:"), "{reason}");
     assert!(stops(&emu) > stops_before, "stops sent to the controller");
     emu.shutdown();
@@ -297,20 +272,7 @@ fn ctrl_c_mid_trial_stops_every_axis_and_exits_130() {
     let plat = platform_file(d.path(), &emu, &frames);
     let long = TRIAL.replace("end_um: [20.0, 0.0]", "end_um: [200.0, 0.0]");
     let child = spawn_run(d.path(), &long, &plat);
-    let t0 = Instant::now();
-    while emu
-        .commands()
-        .iter()
-        .filter(|c| c.line.starts_with(":MST"))
-        .count()
-        < 3
-    {
-        assert!(
-            t0.elapsed() < Duration::from_secs(30),
-            "the trial never moved"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    wait_until_moving(&emu);
     let n_before = emu.commands().len();
     let sent_at_s = emu.time_s();
     // SIGINT, as Ctrl-C in a terminal.

@@ -3,13 +3,13 @@
 //! messages, control by one client, stop and loss of the controlling connection, and the
 //! reproducibility of a served run from its plan script.
 
-mod serve_common;
+mod common;
 
+use common::{assert_plan_reruns_to_same_tables, floats, strings, table};
 use futures_util::{SinkExt, StreamExt};
 use nanompc::serve::{Config, Server};
 use nanompc::store::{Run, RunSpec, RunStatus};
 use serde_json::{json, Value};
-use serve_common::{assert_plan_reruns_to_same_tables, floats, strings, table};
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream};
 use std::path::{Path, PathBuf};

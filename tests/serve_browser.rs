@@ -9,13 +9,13 @@
 //! Screenshots go to `<target>/tmp/serve_browser/`; with NANOMPC_UPDATE_SCREENSHOTS=1 the
 //! completed obstacle trial is also saved as `docs/figures/workspace.png` (README).
 
-mod serve_common;
+mod common;
 
+use common::{assert_plan_reruns_to_same_tables, floats, strings, table};
 use fantoccini::actions::{InputSource, MouseActions, PointerAction, MOUSE_BUTTON_LEFT};
 use fantoccini::{Client, ClientBuilder, Locator};
 use nanompc::serve::{Config, Server};
 use serde_json::{json, Value};
-use serve_common::{assert_plan_reruns_to_same_tables, floats, strings, table};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;

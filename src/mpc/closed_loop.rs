@@ -698,6 +698,20 @@ enum Break {
     Error(MpcError),
 }
 
+/// Lets `dt_s` pass on the run's clock (paced, on a simulation shown live), then polls the
+/// sensor at the new time.
+fn advance_and_poll(
+    stage: &mut dyn Positioner,
+    sensor: &mut dyn PositionSensor,
+    pacer: &crate::live::Pacer,
+    cfg: &ClosedLoopConfig,
+    dt_s: f64,
+) -> Result<Option<SensorReading>, MpcError> {
+    stage.advance(dt_s)?;
+    pacer.wait(stage.now_s(), &cfg.live);
+    Ok(sensor.poll(stage.now_s())?)
+}
+
 fn classify(e: MpcError) -> Break {
     match e {
         MpcError::Device(d) => Break::Abort(format!("device error: {d}"), Instant::now()),
@@ -746,14 +760,7 @@ fn closed_loop(
             .min(deadline)
             .min(now + max_chunk_s)
             .max(now + TIME_EPS_S);
-        let polled = stage
-            .advance(t_next - now)
-            .map_err(MpcError::from)
-            .and_then(|()| {
-                pacer.wait(stage.now_s(), &cfg.live);
-                sensor.poll(stage.now_s()).map_err(MpcError::from)
-            });
-        match polled {
+        match advance_and_poll(stage, sensor, &pacer, cfg, t_next - now) {
             Ok(Some(r)) => {
                 guard.observe(&r);
                 let measured = matches!(r, SensorReading::Measured { .. });
@@ -1017,14 +1024,7 @@ fn closed_loop(
                 .min(sensor.next_event_s())
                 .min(t + max_chunk_s)
                 .max(t + TIME_EPS_S);
-            let polled = stage
-                .advance(t_next - t)
-                .map_err(MpcError::from)
-                .and_then(|()| {
-                    pacer.wait(stage.now_s(), &cfg.live);
-                    sensor.poll(stage.now_s()).map_err(MpcError::from)
-                });
-            match polled {
+            match advance_and_poll(stage, sensor, &pacer, cfg, t_next - t) {
                 Ok(Some(r)) => {
                     guard.observe(&r);
                     controller.observe(r);

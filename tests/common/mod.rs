@@ -1,5 +1,5 @@
-//! Helpers shared by the workspace tests (`serve_api`, `serve_browser`): run-folder tables and
-//! the re-run of a served plan from the command line.
+//! Helpers shared by the integration tests: run-folder tables and their columns, and the re-run
+//! of a served plan from the command line (`serve_api`, `serve_browser`).
 #![allow(dead_code)]
 
 use polars::prelude::DataFrame;
@@ -19,8 +19,11 @@ pub fn strings(df: &DataFrame, col: &str) -> Vec<String> {
         .collect()
 }
 
+/// A numeric column as f64 (integers cast; nulls as NaN).
 pub fn floats(df: &DataFrame, col: &str) -> Vec<f64> {
     df.column(col)
+        .unwrap()
+        .cast(&polars::prelude::DataType::Float64)
         .unwrap()
         .f64()
         .unwrap()
