@@ -345,3 +345,47 @@ fn physical_platform_refuses_truth_and_names_an_unreachable_controller() {
     assert_ne!(c, Some(0));
     assert!(e.contains("127.0.0.1:9"), "{e}");
 }
+
+/// Issue 10 item 20 for sweeps: Ctrl-C stops a sweep inside a unit (at the next clock advance),
+/// not only between units. One unit measures for 10⁶ simulated seconds — many minutes of CPU —
+/// so the run can only end promptly with exit 130 if the unit itself sees the interrupt.
+#[test]
+fn ctrl_c_stops_a_sweep_inside_its_unit() {
+    let d = tempfile::tempdir().unwrap();
+    let script = d.path().join("s.rhai");
+    std::fs::write(
+        &script,
+        "sweep(#{ axes: [\"x\"], directions: [\"forward\"], frequencies_hz: [20.0], \
+         amplitudes_v: [90.0], window_s: 1000000.0, max_speed_um_s: 0.0001 }, #{});\n",
+    )
+    .unwrap();
+    let out = d.path().join("runs");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_nanompc"))
+        .current_dir(root())
+        .arg("run")
+        .arg(&script)
+        .arg("--out")
+        .arg(&out)
+        .arg("--quiet")
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Wait until the run folder exists (the unit is running), then send SIGINT.
+    let t0 = std::time::Instant::now();
+    while std::fs::read_dir(&out).map_or(true, |mut r| r.next().is_none()) {
+        assert!(t0.elapsed().as_secs() < 60, "the run never started");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    let ok = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(ok.success());
+    let status = child.wait().unwrap();
+    let mut err = String::new();
+    std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut err).unwrap();
+    assert_eq!(status.code(), Some(130), "{err}");
+    let runs = nanompc::store::list_runs(&out).unwrap();
+    assert_eq!(runs[0].status.as_str(), "interrupted");
+}
