@@ -24,7 +24,6 @@ use crate::velocity_map::{MapSet, VelocityMap};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
-use rayon::prelude::*;
 use rhai::{Array, Dynamic, Engine, FnPtr, Map, NativeCallContext};
 use std::collections::VecDeque;
 use std::rc::Rc;
@@ -540,25 +539,17 @@ fn run_campaign(
     let run_seed = session.borrow().seed;
     let keys: Vec<String> = idx.iter().map(|&i| unit_key(name, i)).collect();
     let mut results: Vec<Option<Dynamic>> = vec![None; idx.len()];
-    let mut pending = Vec::new();
-    for (k, key) in keys.iter().enumerate() {
-        let reused = session
-            .borrow_mut()
-            .reuse_unit(key)
-            .map_err(lib_err("campaign"))?;
-        match reused {
-            Some(json) => results[k] = Some(super::from_json_exact(&json)),
-            None => pending.push(k),
-        }
-    }
-    session.borrow_mut().progress_batch();
-    let threads = rayon::current_num_threads().max(1);
-    for batch in pending.chunks(threads) {
-        if session.borrow().interrupted() {
-            return super::args::interrupted();
-        }
-        let mut drawn = Vec::with_capacity(batch.len());
-        for &k in batch {
+    // Scenarios are drawn on the script thread (the closure is a script value), each pending
+    // trial's from its own stream, before the trials run; reused trials are not drawn again.
+    let drawn: std::cell::RefCell<Vec<Option<Drawn>>> =
+        std::cell::RefCell::new((0..keys.len()).map(|_| None).collect());
+    // What the workers need of each draw (the `scenario` maps are script values, not Sync).
+    let jobs: std::sync::OnceLock<Vec<Option<(Experiment, Option<SensorExtra>)>>> =
+        std::sync::OnceLock::new();
+    let seed_of = |k: usize| derived_seed(run_seed, &keys[k]);
+    let mut prepare = |pending: &[usize]| -> RhaiResult<()> {
+        let mut d = drawn.borrow_mut();
+        for &k in pending {
             let rng = ScriptRng::stream(run_seed, &keys[k]);
             let opts: Dynamic = f.call_within_context(ctx, (idx[k] as i64, rng))?;
             let Some(opts) = opts.try_cast::<Map>() else {
@@ -567,57 +558,51 @@ fn run_campaign(
                     idx[k]
                 ));
             };
-            drawn.push(draw(session, name, opts)?);
+            d[k] = Some(draw(session, name, opts)?);
         }
-        let seeds: Vec<u64> = batch
-            .iter()
-            .map(|&k| derived_seed(run_seed, &keys[k]))
-            .collect();
-        // The experiments only: the drawn `scenario` maps are script values, not Sync.
-        let jobs: Vec<(u64, &Experiment, Option<SensorExtra>, u64)> = batch
-            .iter()
-            .zip(&drawn)
-            .zip(&seeds)
-            .map(|((&k, d), &seed)| (idx[k] as u64, &d.exp, d.extra, seed))
-            .collect();
-        let runs: Vec<Result<TrialOutput, MpcError>> = jobs
-            .par_iter()
-            .map(|(i, exp, extra, seed)| trial::run_one(exp, *i, *seed, extra.as_ref()))
-            .collect();
-        for (((&k, d), &seed), out) in batch.iter().zip(&drawn).zip(&seeds).zip(runs) {
-            let (run, localizations) = out.map_err(lib_err("campaign"))?;
+        let _ = jobs.set(
+            d.iter()
+                .map(|x| x.as_ref().map(|x| (x.exp.clone(), x.extra)))
+                .collect(),
+        );
+        Ok(())
+    };
+    let run = |k: usize| -> Result<TrialOutput, String> {
+        let (exp, extra) = jobs
+            .get()
+            .and_then(|j| j[k].as_ref())
+            .expect("drawn before running");
+        trial::run_one(exp, idx[k] as u64, seed_of(k), extra.as_ref()).map_err(|e| e.to_string())
+    };
+    let mut values: Vec<Option<Dynamic>> = vec![None; keys.len()];
+    super::units::run_units_prepared(
+        session,
+        "campaign",
+        &keys,
+        &mut prepare,
+        super::units::Work::PerUnitCopies(&run),
+        &mut |k, json| results[k] = Some(super::from_json_exact(&json)),
+        &mut |k, (run, localizations): TrialOutput| {
+            let d = drawn.borrow();
+            let d = d[k].as_ref().expect("drawn");
             let i = idx[k] as u64;
             let clearance = exact_clearance(&true_trajectory(&run), &d.exp.obstacles);
-            session
-                .borrow_mut()
-                .begin_unit(&keys[k])
-                .map_err(lib_err("campaign"))?;
-            let appended = trial::append_run(session, name, &run, i, &localizations)
-                .and_then(|_| append_campaign_rows(session, d, i, seed, &clearance));
-            if let Err(e) = appended {
-                session
-                    .borrow_mut()
-                    .rollback_unit()
-                    .map_err(lib_err("campaign"))?;
-                return Err(e);
-            }
+            trial::append_run(session, name, &run, i, &localizations)?;
+            append_campaign_rows(session, d, i, seed_of(k), &clearance)?;
             let mut summary = trial::summary_map(name, &run.summary);
             summary.insert("min_margin_um".into(), clearance.min_margin_um.into());
             let value = Dynamic::from_map(summary);
             let json = super::to_json_exact(&value).expect("plain summary");
-            session
-                .borrow_mut()
-                .commit_unit(json)
-                .map_err(lib_err("campaign"))?;
-            results[k] = Some(value);
-        }
-        session.borrow_mut().progress_batch();
-    }
+            values[k] = Some(value);
+            Ok((json, None))
+        },
+    )?;
     // After every unit, so the held rows of reused units keep their order.
     trial::partition_trial_tables(session)?;
     Ok(results
         .into_iter()
-        .map(|r| r.expect("every trial ran"))
+        .zip(values)
+        .map(|(r, v)| r.or(v).expect("every trial ran"))
         .collect())
 }
 

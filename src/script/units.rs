@@ -9,7 +9,8 @@
 //! - [`Work::OnRunDevices`] — a physical device opened once for the run: units run one after
 //!   another on it, each starting where the device is (re-centring is the script's business).
 //!
-//! Invariants: units are committed in the order of `keys`; an interrupt (Ctrl-C, stop request)
+//! Invariants: units are committed in the order of `keys`; a unit whose commit fails is rolled
+//! back (none of its rows stay); an interrupt (Ctrl-C, stop request)
 //! is seen before every unit (sequential) or batch (parallel), and long native work inside a
 //! unit polls the same flag; an error leaves the units before it committed.
 
@@ -39,6 +40,21 @@ pub fn run_units<O: Send>(
     reused: &mut dyn FnMut(usize, serde_json::Value),
     commit: &mut dyn FnMut(usize, O) -> RhaiResult<(serde_json::Value, Option<String>)>,
 ) -> RhaiResult<()> {
+    run_units_prepared(session, func, keys, &mut |_| Ok(()), work, reused, commit)
+}
+
+/// [`run_units`] with `prepare(pending)` called once on the calling (script) thread after the
+/// reuse pass, with the indices of the units that will run — e.g. to draw their options from
+/// script closures, which cannot run on worker threads.
+pub fn run_units_prepared<O: Send>(
+    session: &SessionRef,
+    func: &str,
+    keys: &[String],
+    prepare: &mut dyn FnMut(&[usize]) -> RhaiResult<()>,
+    work: Work<'_, O>,
+    reused: &mut dyn FnMut(usize, serde_json::Value),
+    commit: &mut dyn FnMut(usize, O) -> RhaiResult<(serde_json::Value, Option<String>)>,
+) -> RhaiResult<()> {
     let mut pending = Vec::new();
     for (i, key) in keys.iter().enumerate() {
         match session
@@ -61,7 +77,17 @@ pub fn run_units<O: Send>(
             .borrow_mut()
             .begin_unit(&keys[i])
             .map_err(lib_err(func))?;
-        let (result, then_fail) = commit(i, out)?;
+        // A unit whose rows cannot be appended leaves nothing behind.
+        let (result, then_fail) = match commit(i, out) {
+            Ok(r) => r,
+            Err(e) => {
+                session
+                    .borrow_mut()
+                    .rollback_unit()
+                    .map_err(lib_err(func))?;
+                return Err(e);
+            }
+        };
         session
             .borrow_mut()
             .commit_unit(result)
@@ -71,6 +97,7 @@ pub fn run_units<O: Send>(
             None => Ok(()),
         }
     };
+    prepare(&pending)?;
     session.borrow_mut().progress_batch();
     let interrupted = || session.borrow().interrupted();
     match work {
