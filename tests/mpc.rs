@@ -297,7 +297,7 @@ fn same_seed_same_records() {
 
 #[test]
 fn qp_of_a_step_exports_as_clarabel_json() {
-    use clarabel::solver::{DefaultSolver, IPSolver, SolverJSONReadWrite, SolverStatus};
+    use nanompc::mpc::qp::{clarabel::solve_exported, QpStatus};
     let dir = tempfile::tempdir().unwrap();
     let path = Path::line([0.0, 0.0], [60.0, 0.0]).unwrap();
     let obs = [Obstacle::new([40.0, 3.0], 5.0, 6.0).unwrap()];
@@ -313,12 +313,11 @@ fn qp_of_a_step_exports_as_clarabel_json() {
     };
     run_closed_loop(&mut stage, &mut sensor, &mut ctl, &lc).unwrap();
     let f = dir.path().join("qp_trial0_k3.json");
-    let mut file = std::fs::File::open(&f).unwrap();
-    let mut s = DefaultSolver::<f64>::load_from_file(&mut file, None).unwrap();
-    s.solve();
-    assert_eq!(s.solution.status, SolverStatus::Solved);
+    // Clarabel's own JSON reader loads it and solves it.
+    let (status, x) = solve_exported(&f).unwrap();
+    assert_eq!(status, QpStatus::Solved);
     // Sparse form: 12 variables per predicted interval, N = 10.
-    assert_eq!(s.solution.x.len(), 120);
+    assert_eq!(x.len(), 120);
 }
 
 #[test]

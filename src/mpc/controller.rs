@@ -14,7 +14,7 @@ use std::collections::VecDeque;
 use std::sync::Arc;
 
 use super::config::MpcConfig;
-use super::qp::{LtvQp, QpData, SolveInfo};
+use super::qp::{LtvQp, QpData, QpStatus, SolveInfo};
 use super::upper::{self, AvoidanceMemory, AxisSwitchMemory, BypassMemory, UpperDecision};
 use super::MpcError;
 use crate::axis::{Axis, Direction, VelocityModel};
@@ -670,7 +670,7 @@ impl Controller {
         let (status, detail) = match (solved, failure) {
             (Some(info), None) => {
                 self.last_solver_soft = false;
-                let st = if matches!(info.status, clarabel::solver::SolverStatus::Solved) {
+                let st = if matches!(info.status, QpStatus::Solved) {
                     StepStatus::Solved
                 } else {
                     StepStatus::AlmostSolved
@@ -684,7 +684,7 @@ impl Controller {
                 self.last_solver_soft = false;
                 self.plan.copy_from_slice(&self.nominal);
                 self.plan_age = 0;
-                let st = if matches!(info.status, clarabel::solver::SolverStatus::Solved) {
+                let st = if matches!(info.status, QpStatus::Solved) {
                     StepStatus::Solved
                 } else {
                     StepStatus::AlmostSolved

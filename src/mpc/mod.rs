@@ -1,6 +1,6 @@
 //! Model predictive path following with obstacle avoidance (paper §IV–VI): configuration
 //! ([`config`]), the upper layer choosing direction and sampling period ([`upper`]), the
-//! condensed LTV QP on Clarabel ([`qp`]), the controller with state estimation and failure
+//! sparse LTV QP behind a solver backend trait, Clarabel implementation ([`qp`]), the controller with state estimation and failure
 //! handling ([`controller`]), a generic closed-loop core with metrics ([`closed_loop`]) and test
 //! doubles ([`testing`]).
 

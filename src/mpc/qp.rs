@@ -21,14 +21,15 @@
 //! inner approximation of ρ ≥ r).
 //!
 //! The sparsity pattern depends only on (N, obstacle count, points per interval, soft or not),
-//! so the Clarabel solver is built once and then updated in place with `update_P/q/A/b`
-//! (presolve disabled, structural zeros kept).
+//! so the solver is set up once and then updated in place with new values.
+//!
+//! The solver sits behind [`QpBackend`] (set up, update, solve, export) with its own
+//! [`QpStatus`]; implementations live in `qp/` — [`clarabel::ClarabelBackend`] is the one used.
+//! *Invariants:* nothing outside `qp/clarabel.rs` names a Clarabel type; a backend receives the
+//! same CSC pattern at every update (structural zeros kept), and a solution with a non-finite
+//! entry is reported as [`QpStatus::NumericalError`] whatever the backend said.
 
-use clarabel::algebra::CscMatrix;
-use clarabel::solver::{
-    DefaultSettings, DefaultSolver, IPSolver, NonnegativeConeT, SolverJSONReadWrite, SolverStatus,
-    ZeroConeT,
-};
+pub mod clarabel;
 
 use super::MpcError;
 use crate::geometry::path::Vec2;
@@ -41,6 +42,93 @@ const OFF_U: usize = 0;
 const OFF_X: usize = 4;
 const OFF_V: usize = 8;
 const OFF_P: usize = 10;
+
+/// Outcome of a backend's solve (names as Clarabel's `SolverStatus`, so logged details read
+/// the same whatever the backend).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum QpStatus {
+    /// The solver has not run to an outcome.
+    Unsolved,
+    Solved,
+    /// Solved to reduced accuracy.
+    AlmostSolved,
+    PrimalInfeasible,
+    DualInfeasible,
+    AlmostPrimalInfeasible,
+    AlmostDualInfeasible,
+    MaxIterations,
+    MaxTime,
+    NumericalError,
+    InsufficientProgress,
+    /// Stopped by a solver callback (none is installed by nanompc).
+    CallbackTerminated,
+}
+
+impl QpStatus {
+    /// Solved, to full or reduced accuracy.
+    pub fn is_solved(self) -> bool {
+        matches!(self, QpStatus::Solved | QpStatus::AlmostSolved)
+    }
+}
+
+/// Solver settings common to every backend.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct QpSettings {
+    pub max_iter: u32,
+    /// Absolute and relative gap and feasibility tolerance.
+    pub tol: f64,
+    pub iterative_refinement: bool,
+}
+
+/// A compressed-sparse-column matrix borrowed from the workspace.
+#[derive(Debug, Clone, Copy)]
+pub struct Csc<'a> {
+    pub colptr: &'a [usize],
+    pub rowval: &'a [usize],
+    pub nzval: &'a [f64],
+}
+
+/// minimize ½ zᵀPz + qᵀz subject to A z + s = b, s ∈ {0}^n_eq × ℝ₊^(m − n_eq); P is the upper
+/// triangle, n variables, m rows (the equality rows first).
+#[derive(Debug, Clone, Copy)]
+pub struct SparseQp<'a> {
+    pub n: usize,
+    pub m: usize,
+    pub n_eq: usize,
+    pub p: Csc<'a>,
+    pub q: &'a [f64],
+    pub a: Csc<'a>,
+    pub b: &'a [f64],
+}
+
+/// What a backend reports after a solve; the primal solution is in [`QpBackend::solution`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BackendSolve {
+    pub status: QpStatus,
+    pub iterations: u32,
+}
+
+/// A sparse convex QP solver that is set up once per sparsity pattern and then updated.
+pub trait QpBackend: Send {
+    /// Short name for logs and benchmarks.
+    fn name(&self) -> &'static str;
+    /// Builds the solver for this pattern and these values.
+    fn setup(&mut self, qp: &SparseQp<'_>) -> Result<(), MpcError>;
+    /// Replaces every value, same pattern as at `setup` (P, A: their `nzval`).
+    fn update(&mut self, p_nz: &[f64], q: &[f64], a_nz: &[f64], b: &[f64]) -> Result<(), MpcError>;
+    /// Solves the current data.
+    fn solve(&mut self) -> Result<BackendSolve, MpcError>;
+    /// Primal solution z of the last solve (n values; empty before the first).
+    fn solution(&self) -> &[f64];
+    /// Writes the current problem in the backend's own file format.
+    fn export(&self, path: &std::path::Path) -> Result<(), MpcError> {
+        Err(MpcError::Export(format!(
+            "the {} backend cannot export {}",
+            self.name(),
+            path.display()
+        )))
+    }
+}
 
 /// Kind of each inequality row.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -118,10 +206,10 @@ impl QpData {
     }
 }
 
-/// Outcome of one Clarabel solve.
+/// Outcome of one solve.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SolveInfo {
-    pub status: SolverStatus,
+    pub status: QpStatus,
     pub iterations: u32,
     /// Wall time of the data update + solve [µs].
     pub solve_us: f64,
@@ -129,14 +217,11 @@ pub struct SolveInfo {
 
 impl SolveInfo {
     pub fn is_solved(&self) -> bool {
-        matches!(
-            self.status,
-            SolverStatus::Solved | SolverStatus::AlmostSolved
-        )
+        self.status.is_solved()
     }
 }
 
-/// The LTV-MPC QP with a reusable Clarabel solver.
+/// The LTV-MPC QP with a reusable solver backend.
 pub struct LtvQp {
     n_steps: usize,
     n_obs: usize,
@@ -166,8 +251,9 @@ pub struct LtvQp {
     r_buf: Vec<f64>,
     /// Copy of the dynamics data of the last assembly (to expand candidate inputs).
     last: Dyn,
-    settings: DefaultSettings<f64>,
-    solver: Option<DefaultSolver<f64>>,
+    backend: Box<dyn QpBackend>,
+    /// The backend has been set up with the pattern (then only updated).
+    set_up: bool,
 }
 
 #[derive(Debug, Clone, Default)]
@@ -378,7 +464,8 @@ fn csc_pattern(ncols: usize, coords: &[(usize, usize)]) -> (Vec<usize>, Vec<usiz
 }
 
 impl LtvQp {
-    /// Allocates the workspace. `soft` adds one L1 slack per (13)/(14) row of steps ≥ 1.
+    /// Allocates the workspace with the Clarabel backend. `soft` adds one L1 slack per
+    /// (13)/(14) row of steps ≥ 1.
     pub fn new(
         n_steps: usize,
         n_obs: usize,
@@ -387,6 +474,23 @@ impl LtvQp {
         max_iter: u32,
         tol: f64,
         iterative_refinement: bool,
+    ) -> LtvQp {
+        let settings = QpSettings {
+            max_iter,
+            tol,
+            iterative_refinement,
+        };
+        let backend = Box::new(clarabel::ClarabelBackend::new(&settings));
+        LtvQp::with_backend(n_steps, n_obs, m_pts, soft, backend)
+    }
+
+    /// Allocates the workspace on the given (not yet set up) backend.
+    pub fn with_backend(
+        n_steps: usize,
+        n_obs: usize,
+        m_pts: usize,
+        soft: bool,
+        backend: Box<dyn QpBackend>,
     ) -> LtvQp {
         let nu = BLOCK * n_steps;
         let mut coords: Vec<(usize, usize)> = Vec::new();
@@ -419,15 +523,6 @@ impl LtvQp {
             &mut |_, _| {},
         );
         let (p_colptr, p_rowval, p_slot) = csc_pattern(nz, &pcoords);
-        let mut settings = DefaultSettings::<f64>::default();
-        settings.verbose = false;
-        settings.presolve_enable = false;
-        settings.input_sparse_dropzeros = false;
-        settings.max_iter = max_iter;
-        settings.tol_gap_abs = tol;
-        settings.tol_gap_rel = tol;
-        settings.tol_feas = tol;
-        settings.iterative_refinement_enable = iterative_refinement;
         let a_nnz = a_rowval.len();
         let p_nnz = p_rowval.len();
         LtvQp {
@@ -460,8 +555,8 @@ impl LtvQp {
                 b: vec![[0.0; 4]; n_steps],
                 ..Dyn::default()
             },
-            settings,
-            solver: None,
+            backend,
+            set_up: false,
         }
     }
 
@@ -526,60 +621,58 @@ impl LtvQp {
         self.last.b.copy_from_slice(&d.b);
     }
 
-    /// Solves the assembled problem, building the solver on first use and updating it in place
-    /// afterwards. On success the increments are in [`LtvQp::inputs`].
+    /// Solves the assembled problem, setting the backend up on first use and updating it in
+    /// place afterwards. On success the increments are in [`LtvQp::inputs`].
     pub fn solve(&mut self) -> Result<SolveInfo, MpcError> {
         let t0 = std::time::Instant::now();
-        match self.solver.as_mut() {
-            Some(s) => {
-                s.update_P(&self.p_nz)
-                    .map_err(|e| MpcError::Solver(e.to_string()))?;
-                s.update_q(&self.q)
-                    .map_err(|e| MpcError::Solver(e.to_string()))?;
-                s.update_A(&self.a_nz)
-                    .map_err(|e| MpcError::Solver(e.to_string()))?;
-                s.update_b(&self.b)
-                    .map_err(|e| MpcError::Solver(e.to_string()))?;
-            }
-            None => {
-                let p = CscMatrix::new(
-                    self.nz,
-                    self.nz,
-                    self.p_colptr.clone(),
-                    self.p_rowval.clone(),
-                    self.p_nz.clone(),
-                );
-                let a = CscMatrix::new(
-                    self.m,
-                    self.nz,
-                    self.a_colptr.clone(),
-                    self.a_rowval.clone(),
-                    self.a_nz.clone(),
-                );
-                let cones = [ZeroConeT(self.n_eq), NonnegativeConeT(self.m - self.n_eq)];
-                let s = DefaultSolver::new(&p, &self.q, &a, &self.b, &cones, self.settings.clone())
-                    .map_err(|e| MpcError::Solver(e.to_string()))?;
-                self.solver = Some(s);
-            }
+        if self.set_up {
+            self.backend
+                .update(&self.p_nz, &self.q, &self.a_nz, &self.b)?;
+        } else {
+            self.backend.setup(&SparseQp {
+                n: self.nz,
+                m: self.m,
+                n_eq: self.n_eq,
+                p: Csc {
+                    colptr: &self.p_colptr,
+                    rowval: &self.p_rowval,
+                    nzval: &self.p_nz,
+                },
+                q: &self.q,
+                a: Csc {
+                    colptr: &self.a_colptr,
+                    rowval: &self.a_rowval,
+                    nzval: &self.a_nz,
+                },
+                b: &self.b,
+            })?;
+            self.set_up = true;
         }
-        let s = self.solver.as_mut().expect("solver built above");
-        s.solve();
-        let status = s.solution.status;
-        let finite = s.solution.x.iter().all(|v| v.is_finite());
-        self.solution.copy_from_slice(&s.solution.x);
+        let out = self.backend.solve()?;
+        let x = self.backend.solution();
+        if x.len() != self.nz {
+            return Err(MpcError::Solver(format!(
+                "{} returned {} values for {} variables",
+                self.backend.name(),
+                x.len(),
+                self.nz
+            )));
+        }
+        let finite = x.iter().all(|v| v.is_finite());
+        self.solution.copy_from_slice(x);
         for i in 0..self.n_steps {
             for c in 0..4 {
                 self.inputs[4 * i + c] = self.solution[BLOCK * i + OFF_U + c];
             }
         }
         let status = if finite {
-            status
+            out.status
         } else {
-            SolverStatus::NumericalError
+            QpStatus::NumericalError
         };
         Ok(SolveInfo {
             status,
-            iterations: s.solution.iterations,
+            iterations: out.iterations,
             solve_us: t0.elapsed().as_secs_f64() * 1e6,
         })
     }
@@ -645,16 +738,13 @@ impl LtvQp {
         (all, clear)
     }
 
-    /// Writes the last solved QP as Clarabel JSON (`save_to_file`, atomically); loadable with
-    /// `DefaultSolver::load_from_file` or Clarabel's Python/Julia readers.
+    /// Writes the last solved QP in the backend's format (Clarabel: its JSON, atomically;
+    /// loadable with [`clarabel::solve_exported`] or Clarabel's Python/Julia readers).
     pub fn save_json(&self, path: &std::path::Path) -> Result<(), MpcError> {
-        let s = self
-            .solver
-            .as_ref()
-            .ok_or_else(|| MpcError::Export("no QP has been solved yet".into()))?;
-        // Atomic (temporary, fsync, rename): a killed run leaves no half file.
-        crate::store::parquet::write_file_atomic(path, |f| s.save_to_file(f))
-            .map_err(|e| MpcError::Export(e.to_string()))
+        if !self.set_up {
+            return Err(MpcError::Export("no QP has been solved yet".into()));
+        }
+        self.backend.export(path)
     }
 }
 
@@ -753,11 +843,9 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let f = dir.path().join("qp.json");
         qp.save_json(&f).unwrap();
-        let mut file = std::fs::File::open(&f).unwrap();
-        let mut s2 = DefaultSolver::<f64>::load_from_file(&mut file, None).unwrap();
-        s2.solve();
-        assert!(matches!(s2.solution.status, SolverStatus::Solved));
-        for (a, b) in s2.solution.x.iter().zip(&qp.solution) {
+        let (status, x) = clarabel::solve_exported(&f).unwrap();
+        assert_eq!(status, QpStatus::Solved);
+        for (a, b) in x.iter().zip(&qp.solution) {
             assert!((a - b).abs() < 1e-5);
         }
     }
