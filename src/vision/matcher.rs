@@ -586,8 +586,60 @@ impl RowPrefix {
     }
 
     /// Masked window sums for output row `j`: acc[i] = Σ over runs of the run's row sum at
-    /// output position i.
+    /// output position i. Dispatches to a wider-vector build of the same code (the same
+    /// operations in the same order, no fused multiply-add, so every CPU gives the same bits).
     fn masked_row(
+        &self,
+        runs: &[(usize, usize, usize)],
+        j: usize,
+        acc1: &mut Vec<f64>,
+        acc2: &mut Vec<f64>,
+        ow: usize,
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU supports AVX-512F (checked just above).
+                unsafe { self.masked_row_avx512(runs, j, acc1, acc2, ow) };
+                return;
+            }
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU supports AVX2 (checked just above).
+                unsafe { self.masked_row_avx2(runs, j, acc1, acc2, ow) };
+                return;
+            }
+        }
+        self.masked_row_generic(runs, j, acc1, acc2, ow)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    fn masked_row_avx512(
+        &self,
+        runs: &[(usize, usize, usize)],
+        j: usize,
+        acc1: &mut Vec<f64>,
+        acc2: &mut Vec<f64>,
+        ow: usize,
+    ) {
+        self.masked_row_generic(runs, j, acc1, acc2, ow)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn masked_row_avx2(
+        &self,
+        runs: &[(usize, usize, usize)],
+        j: usize,
+        acc1: &mut Vec<f64>,
+        acc2: &mut Vec<f64>,
+        ow: usize,
+    ) {
+        self.masked_row_generic(runs, j, acc1, acc2, ow)
+    }
+
+    #[inline(always)]
+    fn masked_row_generic(
         &self,
         runs: &[(usize, usize, usize)],
         j: usize,
@@ -647,12 +699,7 @@ fn correlate_row_generic(acc: &mut [f32], img: &[f32], t: &[f32]) {
     let mut tx = 0;
     while tx + 8 <= t.len() {
         let k: [f32; 8] = t[tx..tx + 8].try_into().expect("8 taps");
-        let r = &img[tx..tx + n + 7];
-        for (i, o) in acc.iter_mut().enumerate() {
-            let w = &r[i..i + 8];
-            *o += (k[0] * w[0] + k[1] * w[1] + k[2] * w[2] + k[3] * w[3])
-                + (k[4] * w[4] + k[5] * w[5] + k[6] * w[6] + k[7] * w[7]);
-        }
+        correlate_8(acc, &img[tx..tx + n + 7], &k);
         tx += 8;
     }
     while tx + 4 <= t.len() {
@@ -678,10 +725,27 @@ fn correlate_row_generic(acc: &mut [f32], img: &[f32], t: &[f32]) {
 /// Numerators of one output row: out[i] = Σ_ty Σ_tx T'[ty][tx] · I[y + ty][x0 + i + tx].
 #[inline(always)]
 fn numerator_row_generic(out: &mut [f32], frame: &Frame, template: &Template, x0: usize, y: usize) {
+    numerator_row_impl::<true>(out, frame, template, x0, y)
+}
+
+/// The numerator kernel. With `SKIP_ZERO`, 8-tap chunks whose template taps are all zero (a
+/// masked template is 0 outside its mask) are skipped, and a chunk pair with one zero half
+/// adds only the other half. Exact: the skipped terms are products of 0 with finite pixels,
+/// i.e. ±0, and adding ±0 to a sum that starts at +0 changes no bit; the order of the other
+/// terms is kept.
+#[inline(always)]
+fn numerator_row_impl<const SKIP_ZERO: bool>(
+    out: &mut [f32],
+    frame: &Frame,
+    template: &Template,
+    x0: usize,
+    y: usize,
+) {
     out.iter_mut().for_each(|v| *v = 0.0);
     let tw = template.width();
     let n = out.len();
     let span = n + tw - 1;
+    let zero = |k: &[f32; 8]| SKIP_ZERO && k.iter().all(|v| *v == 0.0);
     let mut ty = 0;
     // Two template rows per pass, 8 taps each: 16 products per load/store of the accumulator.
     while ty + 2 <= template.height() {
@@ -695,13 +759,20 @@ fn numerator_row_generic(out: &mut [f32], frame: &Frame, template: &Template, x0
             let kb: [f32; 8] = tb[tx..tx + 8].try_into().expect("8 taps");
             let ra = &ia[tx..tx + n + 7];
             let rb = &ib[tx..tx + n + 7];
-            for (i, o) in out.iter_mut().enumerate() {
-                let a = &ra[i..i + 8];
-                let b = &rb[i..i + 8];
-                *o += ((ka[0] * a[0] + ka[1] * a[1] + ka[2] * a[2] + ka[3] * a[3])
-                    + (ka[4] * a[4] + ka[5] * a[5] + ka[6] * a[6] + ka[7] * a[7]))
-                    + ((kb[0] * b[0] + kb[1] * b[1] + kb[2] * b[2] + kb[3] * b[3])
-                        + (kb[4] * b[4] + kb[5] * b[5] + kb[6] * b[6] + kb[7] * b[7]));
+            match (zero(&ka), zero(&kb)) {
+                (true, true) => {}
+                (true, false) => correlate_8(out, rb, &kb),
+                (false, true) => correlate_8(out, ra, &ka),
+                (false, false) => {
+                    for (i, o) in out.iter_mut().enumerate() {
+                        let a = &ra[i..i + 8];
+                        let b = &rb[i..i + 8];
+                        *o += ((ka[0] * a[0] + ka[1] * a[1] + ka[2] * a[2] + ka[3] * a[3])
+                            + (ka[4] * a[4] + ka[5] * a[5] + ka[6] * a[6] + ka[7] * a[7]))
+                            + ((kb[0] * b[0] + kb[1] * b[1] + kb[2] * b[2] + kb[3] * b[3])
+                                + (kb[4] * b[4] + kb[5] * b[5] + kb[6] * b[6] + kb[7] * b[7]));
+                    }
+                }
             }
             tx += 8;
         }
@@ -715,6 +786,16 @@ fn numerator_row_generic(out: &mut [f32], frame: &Frame, template: &Template, x0
         let img = &frame.row(y + ty)[x0..x0 + span];
         let t = &template.zero_mean()[ty * tw..(ty + 1) * tw];
         correlate_row_generic(out, img, t);
+    }
+}
+
+/// acc[i] += Σ_{tx<8} k[tx] · r[i + tx], grouped as one half of the paired kernel above.
+#[inline(always)]
+fn correlate_8(acc: &mut [f32], r: &[f32], k: &[f32; 8]) {
+    for (i, o) in acc.iter_mut().enumerate() {
+        let w = &r[i..i + 8];
+        *o += (k[0] * w[0] + k[1] * w[1] + k[2] * w[2] + k[3] * w[3])
+            + (k[4] * w[4] + k[5] * w[5] + k[6] * w[6] + k[7] * w[7]);
     }
 }
 
@@ -989,6 +1070,55 @@ mod tests {
             numerator_row_generic(&mut a, &f, &t, 0, y);
             numerator_row(&mut b, &f, &t, 0, y);
             assert_eq!(a, b);
+        }
+    }
+
+    #[test]
+    fn skipping_zero_taps_is_bit_identical_to_the_dense_kernel() {
+        let f = pseudo_frame(97, 40, 4);
+        let t = Template::from_frame(&f, 5, 3, 24, 13, [0.0; 2]).unwrap();
+        // A ring-like mask: whole zero chunks, pairs with one zero half, partial chunks.
+        let mask: Vec<bool> = (0..24 * 13)
+            .map(|k| {
+                let (r, c) = ((k / 24) as f64 - 6.0, (k % 24) as f64 - 14.0);
+                (4.0..7.0).contains(&(r * r + c * c).sqrt())
+            })
+            .collect();
+        let t = t.with_mask(mask).unwrap();
+        let n = 97 - 24 + 1;
+        let (mut a, mut b, mut c) = (vec![0.0f32; n], vec![0.0f32; n], vec![0.0f32; n]);
+        for y in [0usize, 11, 27] {
+            numerator_row_impl::<false>(&mut a, &f, &t, 0, y);
+            numerator_row_generic(&mut b, &f, &t, 0, y);
+            numerator_row(&mut c, &f, &t, 0, y);
+            assert_eq!(
+                a.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                b.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+            );
+            assert_eq!(b, c);
+        }
+    }
+
+    #[test]
+    fn simd_and_generic_masked_sums_are_bit_identical() {
+        let f = pseudo_frame(97, 40, 5);
+        let rp = RowPrefix::new(&f, 0, 0, 97, 40);
+        // Runs (template row, first column, end column) of a ring-like mask.
+        let runs = [
+            (0, 2, 9),
+            (1, 0, 3),
+            (1, 8, 11),
+            (2, 0, 2),
+            (2, 9, 11),
+            (3, 1, 10),
+        ];
+        let ow = 97 - 11 + 1;
+        let (mut a1, mut a2, mut b1, mut b2) = (vec![], vec![], vec![], vec![]);
+        for j in [0usize, 9, 36] {
+            rp.masked_row_generic(&runs, j, &mut a1, &mut a2, ow);
+            rp.masked_row(&runs, j, &mut b1, &mut b2, ow);
+            assert_eq!((&a1, &a2), (&b1, &b2));
+            assert!(a1.iter().any(|v| *v != 0.0));
         }
     }
 
