@@ -695,3 +695,150 @@ fn dead_zone_end_by_bisection() {
         off.join("\n")
     );
 }
+
+/// Step of the independent fine reference below [s] (issue 13: ≤ 20 ns, 12.5× finer than the
+/// plant's 0.25 µs sliding sub-step).
+const FINE_STEP_S: f64 = 20e-9;
+/// Agreement of the plant's per-period steps with the fine reference (relative; measured
+/// 0.7e-6..7e-6 at 90 V / 20 Hz, issue 13 asked for ≈ 1e-4).
+const FINE_AGREEMENT_REL: f64 = 2e-5;
+
+/// An independent integrator of the same physics, written from the documented equations
+/// (docs/plant.md) in SI units: classical RK4 at ≤ 20 ns over every ramp and flyback, with none
+/// of the plant's machinery (no stick model, matrix exponentials, energy bounds or closed-form
+/// ramps). Returns the slider position [µm] at the end of ramps 0 ..= periods.
+fn fine_reference_ramp_ends_um(
+    p: &PlatformParams,
+    axis: Axis,
+    d: Direction,
+    amplitude_v: f64,
+    frequency_hz: f64,
+    periods: usize,
+) -> Vec<f64> {
+    let ap = p.axis(axis);
+    let dp = ap.direction(d);
+    let mp = ap.piezo_mass_g * 1e-3;
+    let kp = mp * (2.0 * std::f64::consts::PI * ap.piezo_resonance_khz * 1e3).powi(2);
+    let cp = 2.0 * ap.piezo_damping_ratio * (kp * mp).sqrt();
+    let ms = ap.slider_mass_g * 1e-3;
+    let (fc, fs, vs) = (
+        dp.coulomb_force_n,
+        dp.static_force_n,
+        dp.stribeck_velocity_mm_s * 1e-3,
+    );
+    let (s0, s1, s2) = (
+        dp.bristle_stiffness_n_per_m,
+        dp.bristle_damping_n_s_per_m,
+        dp.viscous_damping_n_s_per_m,
+    );
+    let z_ba = dp.breakaway_ratio * fc / s0;
+    // Dupont et al. elasto-plastic contact: ż = v − α(z, v) |v| z / z_ss(v),
+    // z_ss(v) = (F_c + (F_s − F_c) e^{−(v/v_s)²}) / σ0, F = σ0 z + σ1 ż + σ2 v.
+    let rhs = |x: &[f64; 5], u: f64| -> [f64; 5] {
+        let v = x[1] - x[3];
+        let z = x[4];
+        let z_ss = (fc + (fs - fc) * (-(v / vs) * (v / vs)).exp()) / s0;
+        let alpha = if z * v <= 0.0 || z.abs() <= z_ba {
+            0.0
+        } else if z.abs() >= z_ss {
+            1.0
+        } else {
+            let mid = 0.5 * (z_ss + z_ba);
+            0.5 * (std::f64::consts::PI * (z.abs() - mid) / (z_ss - z_ba)).sin() + 0.5
+        };
+        let zdot = v - alpha * v.abs() * z / z_ss;
+        let f = s0 * z + s1 * zdot + s2 * v;
+        // m_p ẍ_p = k_p (u − x_p) − c_p ẋ_p − F,  m_s ẍ_s = F.
+        [
+            x[1],
+            (kp * (u - x[0]) - cp * x[1] - f) / mp,
+            x[3],
+            f / ms,
+            zdot,
+        ]
+    };
+    let u_top = d.sign() * dp.gain_nm_per_v * 1e-9 * amplitude_v;
+    let flyback = ap.flyback_time_us * 1e-6;
+    let ramp = 1.0 / frequency_hz - flyback;
+    // RK4 over one segment of affine input u(τ) = u0 + (u1 − u0) τ / len.
+    let segment = |x: &mut [f64; 5], len: f64, u0: f64, u1: f64| {
+        let n = (len / FINE_STEP_S).ceil() as usize;
+        let h = len / n as f64;
+        let u = |tau: f64| u0 + (u1 - u0) * tau / len;
+        for i in 0..n {
+            let t = i as f64 * h;
+            let k1 = rhs(x, u(t));
+            let k2 = rhs(
+                &std::array::from_fn(|j| x[j] + 0.5 * h * k1[j]),
+                u(t + 0.5 * h),
+            );
+            let k3 = rhs(
+                &std::array::from_fn(|j| x[j] + 0.5 * h * k2[j]),
+                u(t + 0.5 * h),
+            );
+            let k4 = rhs(&std::array::from_fn(|j| x[j] + h * k3[j]), u(t + h));
+            for j in 0..5 {
+                x[j] += h / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j]);
+            }
+        }
+    };
+    let mut x = [0.0f64; 5];
+    let mut ends = Vec::with_capacity(periods + 1);
+    for k in 0..=periods {
+        if k > 0 {
+            segment(&mut x, flyback, u_top, 0.0);
+        }
+        segment(&mut x, ramp, 0.0, u_top);
+        ends.push(x[2] * 1e6);
+    }
+    ends
+}
+
+/// The default (event-driven) plant against the independent 20 ns reference at 90 V / 20 Hz:
+/// per-period steps agree to ≤ 2e-5 relative (measured 0.7e-6 (Y forward) to 7e-6 (Y
+/// backward)); RK4 at the plant's 0.25 µs step is as far off, so the difference is that step.
+#[test]
+fn plant_agrees_with_an_independent_20_ns_reference() {
+    let p = quiet_platform();
+    for (axis, d) in [
+        (Axis::Y, Direction::Forward),
+        (Axis::Y, Direction::Backward),
+        (Axis::X, Direction::Forward),
+    ] {
+        let (a, f, periods) = (90.0, 20.0, 2);
+        let ends = fine_reference_ramp_ends_um(&p, axis, d, a, f, periods);
+        let fine: Vec<f64> = ends.windows(2).map(|w| w[1] - w[0]).collect();
+        let plant = period_steps_um(
+            &p,
+            axis,
+            drive(a, f, d),
+            periods,
+            Integrator::EventDriven,
+            0,
+        )
+        .unwrap();
+        let rk4 = period_steps_um(
+            &p,
+            axis,
+            drive(a, f, d),
+            periods,
+            Integrator::ReferenceRk4,
+            0,
+        )
+        .unwrap();
+        for k in 0..periods {
+            let rel = (plant[k] - fine[k]).abs() / fine[k].abs();
+            let rel_rk4 = (rk4[k] - fine[k]).abs() / fine[k].abs();
+            println!(
+                "{axis} {d} {a} V {f} Hz period {k}: fine {:.6} µm, plant {:.6} µm (rel {rel:.2e}), \
+                 RK4 0.25 µs {:.6} µm (rel {rel_rk4:.2e})",
+                fine[k], plant[k], rk4[k]
+            );
+            assert!(fine[k] * d.sign() > 0.1, "the reference moves: {fine:?}");
+            assert!(
+                rel <= FINE_AGREEMENT_REL,
+                "{axis} {d} period {k}: {rel:.2e}"
+            );
+        }
+    }
+}
