@@ -56,7 +56,14 @@ impl Frame {
                 ),
             });
         }
-        if let Some(i) = pixels.iter().position(|v| !v.is_finite()) {
+        // Chunked so the common all-finite case vectorizes; the position only on failure.
+        let all_finite = pixels
+            .chunks(64)
+            .all(|c| c.iter().fold(true, |ok, v| ok & v.is_finite()));
+        if let Some(i) = (!all_finite)
+            .then(|| pixels.iter().position(|v| !v.is_finite()))
+            .flatten()
+        {
             return Err(VisionError::InvalidSetting {
                 field: "pixels".into(),
                 reason: format!("pixel {i} is not finite"),

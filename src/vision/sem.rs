@@ -6,6 +6,9 @@
 //! spot) is sampled with the current drift and the line's jitter; the probe silhouette is blended
 //! on top at the stage's true position; then brightness/contrast, detector noise (Gaussian, or
 //! Poisson shot noise) and clipping to full scale.
+//!
+//! Probe templates are cut from a seed-free plain render and cached process-wide by the rest of
+//! the configuration, so a cached template is bit-identical to a fresh one.
 
 use super::frame::{check_size, Frame};
 use super::matcher::Template;
@@ -48,6 +51,12 @@ impl Default for MaskBand {
 }
 /// Smallest blur σ used for the probe edge [px] (a sharper edge would alias when point-sampled).
 const MIN_EDGE_BLUR_PX: f64 = 0.05;
+
+/// Probe templates already cut, by their inputs (see [`Sem::probe_template_with_band`]).
+static TEMPLATE_CACHE: std::sync::Mutex<Vec<(String, Template)>> =
+    std::sync::Mutex::new(Vec::new());
+/// Distinct microscopes remembered by the cache (oldest dropped first).
+const TEMPLATE_CACHE_ENTRIES: usize = 16;
 
 /// SEM scan mode 1..9 (1 fastest and noisiest).
 ///
@@ -522,6 +531,39 @@ impl Sem {
         let mut plain_scene = self.scene.clone();
         plain_scene.substrate.amplitude = 0.0;
         plain_scene.particles.clear();
+        // The plain render uses neither seed (no texture, no noise), so the template is a
+        // function of the rest of the configuration: every unit of a sweep or a trial set with
+        // the same microscope shares one render (exact f64 round-trip in the JSON key).
+        let mut key_cfg = self.cfg.clone();
+        key_cfg.seed = 0;
+        let mut key_scene = plain_scene.clone();
+        key_scene.seed = 0;
+        let key = serde_json::to_string(&(&key_cfg, &key_scene, width_px, height_px, band))
+            .map_err(|e| VisionError::InvalidSetting {
+                field: "probe template".into(),
+                reason: e.to_string(),
+            })?;
+        let cache = || TEMPLATE_CACHE.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some((_, t)) = cache().iter().find(|(k, _)| *k == key) {
+            return Ok(t.clone());
+        }
+        let t = self.cut_probe_template(plain_scene, width_px, height_px, band)?;
+        let mut c = cache();
+        if c.len() == TEMPLATE_CACHE_ENTRIES {
+            c.remove(0);
+        }
+        c.push((key, t.clone()));
+        Ok(t)
+    }
+
+    /// The probe template of [`Sem::probe_template_with_band`], rendered (no cache).
+    fn cut_probe_template(
+        &self,
+        plain_scene: SceneConfig,
+        width_px: usize,
+        height_px: usize,
+        band: Option<MaskBand>,
+    ) -> Result<Template, VisionError> {
         let mut plain = Sem::new(self.cfg.clone(), plain_scene)?;
         let frame = plain.render_clean([0.0, 0.0])?;
         let tip = self.tip_px([0.0, 0.0]);
@@ -710,6 +752,47 @@ mod tests {
             let e = Sem::new(c, SceneConfig::default()).unwrap_err().to_string();
             assert!(e.contains(field), "{field}: {e}");
         }
+    }
+
+    #[test]
+    fn cached_probe_templates_equal_fresh_renders_whatever_the_seeds() {
+        let cut = |sem_seed: u64, scene_seed: u64| {
+            let cfg = SemConfig {
+                seed: sem_seed,
+                ..Default::default()
+            };
+            let scene = SceneConfig {
+                seed: scene_seed,
+                ..Default::default()
+            };
+            let sem = Sem::new(cfg, scene).unwrap();
+            let mut plain = sem.scene.clone();
+            plain.substrate.amplitude = 0.0;
+            plain.particles.clear();
+            let fresh = sem
+                .cut_probe_template(plain, 40, 40, Some(MaskBand::default()))
+                .unwrap();
+            (sem, fresh)
+        };
+        let (mut a, fresh_a) = cut(1, 2);
+        let (mut b, fresh_b) = cut(7, 99);
+        assert_eq!(fresh_a, fresh_b, "the plain render uses no seed");
+        assert_eq!(a.probe_template(40, 40).unwrap(), fresh_a);
+        assert_eq!(
+            b.probe_template(40, 40).unwrap(),
+            fresh_a,
+            "served from the cache"
+        );
+        // Another microscope (contrast) is another entry.
+        let mut c = Sem::new(
+            SemConfig {
+                contrast: 0.7,
+                ..Default::default()
+            },
+            SceneConfig::default(),
+        )
+        .unwrap();
+        assert_ne!(c.probe_template(40, 40).unwrap(), fresh_a);
     }
 
     #[test]
