@@ -622,7 +622,8 @@ pub fn run_closed_loop(
         // The end criterion (controller information only): projection at the end and the
         // estimate inside the end radius.
         let completed = s >= l - cfg.end_tolerance_um
-            && norm(sub(step.estimate_um, end_pt)) <= cfg.end_radius_um;
+            && norm(sub(step.estimate_um, end_pt)) <= cfg.end_radius_um
+            && controller.goal_reached(step.estimate_um);
         let aborted = cfg.live.stop_requested();
         if completed || aborted {
             for c in &mut step.command {

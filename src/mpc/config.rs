@@ -179,6 +179,52 @@ pub struct MpcConfig {
     /// and the optimizer floor to the maps' fitted box (and say so in the log) instead of
     /// refusing the maps.
     pub fit_bounds_to_map: bool,
+    /// Speed cap near obstacles [µm/s] (an addition to the paper, docs/mpc.md "Robustness"):
+    /// while any obstacle is within r_h1 + N·T_h^min·V_d (cases 2–3 and the preview before
+    /// them), the QP's desired speed and the reference spacing use min(V_d, this). One frame of
+    /// travel then stays a few µm, comparable to r_s − r_c. 0 disables it (the paper: V_d
+    /// everywhere).
+    pub obstacle_speed_um_s: f64,
+    /// Clearance margin from the measured uncertainty (an addition): the planning radius grows by
+    /// `clearance_innovation_sigmas` · σ_inn · max(1, (age + t)/Δt_meas), with σ_inn the RMS
+    /// innovation of the estimator (measured position − position predicted from the previous
+    /// measurement, an exponential average over ≈ 10 frames, started at
+    /// `clearance_innovation_init_um`), age the measurement's age, Δt_meas the mean interval
+    /// between measurements and t the time ahead in the horizon, capped at one T_h: the
+    /// constraint tightens along the first interval and stays there. The innovation holds the
+    /// noise, the latency error and the velocity-model error at this speed, so the margin grows
+    /// with V_d × latency. 0 disables it (the paper's fixed margin only).
+    pub clearance_innovation_sigmas: f64,
+    pub clearance_innovation_init_um: f64,
+    /// Rejoin after a bypass (an addition to §VI): an obstacle within r_h1 keeps the tip in
+    /// case 2/3 while the path at the tip's projection P_s is still inside its safety disc
+    /// (ρ(P_s) < r_s), not only until l_border. On a path that bends round the obstacle (a
+    /// corner next to it) the paper's l_border is crossed while the path still runs inside the
+    /// disc, and case 1 then steers into it (infeasible QP, safe stops). On a straight path the
+    /// two criteria coincide. `false`: the paper's γ·v_b only.
+    pub rejoin_outside_safety_disc: bool,
+    /// Recovery from an infeasible QP (an addition): when the primary QP, the shifted plan and
+    /// the slack retry all fail, the step is re-planned with other directions d before a safe
+    /// stop: the axes that move towards the nearest obstacle reversed, then a step back (both
+    /// axes away from it), then the step back on one axis. The first candidate whose QP solves
+    /// is applied (`qp_status` `replanned`). `false`: the paper's chain ends in a safe stop.
+    pub infeasible_recovery: bool,
+    /// Deadlock re-plan (an addition): when the projection advanced less than 2 µm over this
+    /// time [s] while an obstacle is within r_h1, the avoidance side δ is reversed (the other
+    /// side of the obstacle) and T_h is T_h^max until the projection advances again. 0 disables
+    /// it. Must be below the closed loop's stall window (60 s).
+    pub deadlock_window_s: f64,
+    /// Goal radius [µm]: the controller reports the end reached
+    /// ([`crate::mpc::Controller::goal_reached`]) only with its estimate this close to the end
+    /// point, so that the estimation error leaves the true tip inside the trial's 5 µm end
+    /// radius. In the end approach the desired speed falls to the distance to cover in one
+    /// T_h. Must be > 0; 5 µm (the loop's end radius) is the behaviour without it.
+    pub goal_radius_um: f64,
+    /// Projection window from the motion (an addition): the forward window of the continued
+    /// projection is `projection_forward_um` + 2 × the estimate's displacement since the
+    /// previous step, instead of `projection_forward_um` + 3·V_d·T_h^max (≈ 92 µm at 3 µm/s),
+    /// so that a tip beside the path cannot project onto a later segment it has not reached.
+    pub projection_window_from_motion: bool,
     /// Clarabel iteration limit and tolerances.
     pub solver_max_iter: u32,
     pub solver_tol: f64,
@@ -224,6 +270,14 @@ impl Default for MpcConfig {
             axis_off_error_time_s: 4.0,
             direction_blend_um: 1.0,
             fit_bounds_to_map: false,
+            obstacle_speed_um_s: 3.0,
+            clearance_innovation_sigmas: 2.0,
+            clearance_innovation_init_um: 0.5,
+            rejoin_outside_safety_disc: true,
+            infeasible_recovery: true,
+            deadlock_window_s: 30.0,
+            goal_radius_um: 3.0,
+            projection_window_from_motion: true,
             solver_max_iter: 100,
             solver_tol: 1e-7,
             solver_iterative_refinement: false,
@@ -453,6 +507,36 @@ impl MpcConfig {
             "0 to 100 µm".into(),
         )?;
         range(
+            "obstacle_speed_um_s",
+            c.obstacle_speed_um_s,
+            c.obstacle_speed_um_s >= 0.0,
+            "≥ 0 µm/s (0: no cap)".into(),
+        )?;
+        range(
+            "clearance_innovation_sigmas",
+            c.clearance_innovation_sigmas,
+            (0.0..=10.0).contains(&c.clearance_innovation_sigmas),
+            "0 to 10".into(),
+        )?;
+        range(
+            "clearance_innovation_init_um",
+            c.clearance_innovation_init_um,
+            (0.0..=20.0).contains(&c.clearance_innovation_init_um),
+            "0 to 20 µm".into(),
+        )?;
+        range(
+            "deadlock_window_s",
+            c.deadlock_window_s,
+            (0.0..60.0).contains(&c.deadlock_window_s),
+            "0 (off) to below the 60 s stall window".into(),
+        )?;
+        range(
+            "goal_radius_um",
+            c.goal_radius_um,
+            c.goal_radius_um > 0.0 && c.goal_radius_um <= 100.0,
+            "greater than 0 and at most 100 µm".into(),
+        )?;
+        range(
             "solver_max_iter",
             c.solver_max_iter as f64,
             c.solver_max_iter >= 5,
@@ -571,11 +655,53 @@ impl MpcConfig {
         Ok(notes)
     }
 
-    /// Planning radius for an obstacle of safety radius r_s at sampling period T_h [µm].
+    /// Planning radius for an obstacle of safety radius r_s at sampling period T_h [µm], with
+    /// the speed in effect near obstacles ([`MpcConfig::near_obstacle_speed_um_s`]).
     pub fn planning_radius_um(&self, r_s_um: f64, th_s: f64) -> f64 {
         r_s_um
             + self.clearance_margin_um
-            + self.clearance_model_error * self.desired_speed_um_s * th_s
+            + self.clearance_model_error * self.near_obstacle_speed_um_s() * th_s
+    }
+
+    /// The desired speed near obstacles: min(V_d, `obstacle_speed_um_s`), or V_d without a cap.
+    pub fn near_obstacle_speed_um_s(&self) -> f64 {
+        if self.obstacle_speed_um_s > 0.0 {
+            self.desired_speed_um_s.min(self.obstacle_speed_um_s)
+        } else {
+            self.desired_speed_um_s
+        }
+    }
+
+    /// The paper's literal controller: every addition of this implementation off (sign rule in
+    /// case 1, δ towards the path, direction held until l_border, both axes always driven, no
+    /// speed cap, fixed margin, no rejoin rule, no re-plan, pure map, wide projection window).
+    /// The goal radius stays at the loop's 5 µm.
+    pub fn paper_literal() -> MpcConfig {
+        MpcConfig {
+            avoidance_side: AvoidanceSide::PaperTowardPath,
+            avoidance_direction: AvoidanceDirection::PaperHeld,
+            bypass_axis_off: false,
+            axis_switch_off: false,
+            direction_blend_um: 0.0,
+            map_gain_adaptation: 0.0,
+            ..MpcConfig::default().without_robustness()
+        }
+    }
+
+    /// These defaults without the robustness additions of issue 13 (speed cap, innovation
+    /// margin, rejoin rule, re-plan on infeasibility, deadlock re-plan, goal radius, projection
+    /// window from the motion): the controller as it was before them.
+    pub fn without_robustness(self) -> MpcConfig {
+        MpcConfig {
+            obstacle_speed_um_s: 0.0,
+            clearance_innovation_sigmas: 0.0,
+            rejoin_outside_safety_disc: false,
+            infeasible_recovery: false,
+            deadlock_window_s: 0.0,
+            goal_radius_um: 5.0,
+            projection_window_from_motion: false,
+            ..self
+        }
     }
 }
 

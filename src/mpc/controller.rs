@@ -60,6 +60,9 @@ pub enum StepStatus {
     ShiftedPlan,
     /// Primary QP failed; the exact-penalty (L1 slack) retry on non-safety constraints solved.
     SlackRetry,
+    /// Primary QP, shifted plan and slack retry failed; the QP solved with other directions d
+    /// (reversed axes or a step back from the nearest obstacle, [`MpcConfig::infeasible_recovery`]).
+    Replanned,
     /// Everything failed (or no measurement yet): amplitudes below the dead zone.
     SafeStop,
 }
@@ -71,6 +74,7 @@ impl StepStatus {
             StepStatus::AlmostSolved => "almost_solved",
             StepStatus::ShiftedPlan => "shifted_plan",
             StepStatus::SlackRetry => "slack_retry",
+            StepStatus::Replanned => "replanned",
             StepStatus::SafeStop => "safe_stop",
         }
     }
@@ -139,7 +143,22 @@ pub struct Controller {
     rho0: Vec<f64>,
     /// Online map-gain factors per axis (1 = map as fitted).
     gain: [f64; 2],
+    /// Mean square innovation per axis [µm²] and mean interval between measurements [s]
+    /// (exponential averages, [`MpcConfig::clearance_innovation_sigmas`]).
+    innovation_var_um2: f64,
+    meas_interval_s: f64,
+    /// Age of the measurement behind the current step's estimate [s].
+    age_now_s: f64,
+    /// Estimate at the previous step (projection window from the motion).
+    p_prev_um: Option<Vec2>,
+    /// (time, projection) when the projection last advanced by 2 µm (deadlock re-plan).
+    progress_mark: Option<(f64, f64)>,
 }
+
+/// Weight of a new sample in the innovation and interval averages (≈ 10 frames).
+const INNOVATION_ALPHA: f64 = 0.1;
+/// Progress of the projection [µm] that resets the deadlock timer.
+const DEADLOCK_PROGRESS_UM: f64 = 2.0;
 
 const PLANE: [Axis; 2] = [Axis::X, Axis::Y];
 
@@ -158,6 +177,18 @@ fn scaled_sample(
         d_da_um_s_per_v: gain * s.d_da_um_s_per_v,
         d_df_um_s_per_hz: gain * s.d_df_um_s_per_hz,
     }
+}
+
+/// Clearance margin from the measured uncertainty `[k·σ_inn, age, Δt_meas]`
+/// ([`Controller::uncertainty`]) at `t_ahead_s` into a horizon of period `th_s` [µm]:
+/// k·σ_inn·max(1, (age + min(t, T_h))/Δt_meas) — it tightens along the first interval and then
+/// stays constant (later intervals are re-planned with newer measurements).
+fn uncertainty_margin_um(u: [f64; 3], t_ahead_s: f64, th_s: f64) -> f64 {
+    let [k_sigma, age, dt] = u;
+    if k_sigma <= 0.0 {
+        return 0.0;
+    }
+    k_sigma * ((age + t_ahead_s.min(th_s)) / dt).max(1.0)
 }
 
 /// Distance below which the tip counts as at the end point for the end approach [µm].
@@ -282,6 +313,11 @@ impl Controller {
             nom_vel: vec![[0.0; 2]; n],
             rho0: vec![0.0; no],
             gain: [1.0; 2],
+            innovation_var_um2: cfg.clearance_innovation_init_um.powi(2),
+            meas_interval_s: f64::NAN,
+            age_now_s: 0.0,
+            p_prev_um: None,
+            progress_mark: None,
             cfg,
             path,
             obstacles: frames,
@@ -312,6 +348,7 @@ impl Controller {
                 && position_um[1].is_finite()
             {
                 if let Some((tp, pp)) = self.last_meas {
+                    self.update_innovation(tp, pp, timestamp_s, position_um);
                     self.adapt_gain(tp, pp, timestamp_s, position_um);
                 }
                 self.last_meas = Some((timestamp_s, position_um));
@@ -339,6 +376,53 @@ impl Controller {
             }
         }
         d
+    }
+
+    /// Innovation of a new measurement: its distance to the position predicted from the
+    /// previous one with the drives commanded in between (before the gain update). Updates the
+    /// mean square innovation per axis and the mean measurement interval.
+    fn update_innovation(&mut self, tp: f64, pp: Vec2, tm: f64, pm: Vec2) {
+        if tm <= tp {
+            return;
+        }
+        let d = self.map_displacement_um(tp, tm);
+        let pred = [pp[0] + self.gain[0] * d[0], pp[1] + self.gain[1] * d[1]];
+        let inn2 = 0.5 * norm(sub(pm, pred)).powi(2);
+        if inn2.is_finite() {
+            self.innovation_var_um2 =
+                (1.0 - INNOVATION_ALPHA) * self.innovation_var_um2 + INNOVATION_ALPHA * inn2;
+        }
+        let dt = tm - tp;
+        self.meas_interval_s = if self.meas_interval_s.is_nan() {
+            dt
+        } else {
+            (1.0 - INNOVATION_ALPHA) * self.meas_interval_s + INNOVATION_ALPHA * dt
+        };
+    }
+
+    /// RMS innovation per axis [µm] (the measured uncertainty of the estimate).
+    pub fn innovation_rms_um(&self) -> f64 {
+        self.innovation_var_um2.sqrt()
+    }
+
+    /// Returns (k·σ_inn, age, Δt_meas) for [`uncertainty_margin_um`].
+    fn uncertainty(&self, th_s: f64) -> [f64; 3] {
+        let dt = if self.meas_interval_s.is_finite() && self.meas_interval_s > 0.0 {
+            self.meas_interval_s
+        } else {
+            th_s
+        };
+        [
+            self.cfg.clearance_innovation_sigmas * self.innovation_rms_um(),
+            self.age_now_s.max(0.0),
+            dt,
+        ]
+    }
+
+    /// Whether `estimate_um` is within the goal radius of the path's end point
+    /// ([`MpcConfig::goal_radius_um`]); the closed loop stops at the end only then.
+    pub fn goal_reached(&self, estimate_um: Vec2) -> bool {
+        norm(sub(estimate_um, self.path.end_um())) <= self.cfg.goal_radius_um
     }
 
     /// Online map-gain correction from two consecutive measurements (see
@@ -394,6 +478,7 @@ impl Controller {
         let n = self.cfg.horizon_steps;
         let m_pts = self.cfg.constraint_points_per_interval;
         let th = dec.th_s;
+        let unc = self.uncertainty(th);
         let d = &mut self.data;
         let dirs = dec.directions;
         let gain = self.gain;
@@ -465,10 +550,11 @@ impl Controller {
                         };
                     }
                     let t_ahead = (j as f64 + theta) * th;
-                    let r_eff = if rho0[o] < r_plan {
-                        r_plan.min(rho0[o] + self.cfg.clearance_recovery_um_s * t_ahead)
+                    let r_need = r_plan + uncertainty_margin_um(unc, t_ahead, th);
+                    let r_eff = if rho0[o] < r_need {
+                        r_need.min(rho0[o] + self.cfg.clearance_recovery_um_s * t_ahead)
                     } else {
-                        r_plan
+                        r_need
                     };
                     d.clear_n[k] = nv;
                     d.clear_r_um[k] = r_eff;
@@ -503,10 +589,18 @@ impl Controller {
             );
         };
         let l = self.path.length_um();
+        self.age_now_s = age;
+        let moved_um = self.p_prev_um.map_or(0.0, |q| norm(sub(p0, q)));
+        self.p_prev_um = Some(p0);
         let proj = match self.s_prev {
             Some(s) => {
-                let fwd = self.cfg.projection_forward_um
-                    + 3.0 * self.cfg.desired_speed_um_s * self.cfg.th_max_s;
+                let fwd = if self.cfg.projection_window_from_motion {
+                    // Continued in arclength by at most twice the motion since the last step.
+                    self.cfg.projection_forward_um + 2.0 * moved_um
+                } else {
+                    self.cfg.projection_forward_um
+                        + 3.0 * self.cfg.desired_speed_um_s * self.cfg.th_max_s
+                };
                 self.path
                     .project_near(p0, s, self.cfg.projection_back_um, fwd)
             }
@@ -520,7 +614,24 @@ impl Controller {
         // tip converges to the end point instead of following the final tangent away from it.
         let end_target = end_approach_frame(&self.path, &proj, p0);
         let frame = end_target.unwrap_or_else(|| self.path.frame_at(proj.s_um));
-        let mut dec = upper::decide(&self.cfg, p0, &frame, &self.obstacles, &mut self.memory);
+        // Speed near obstacles: V_d capped within r_h1 + N·T_h^min·V_d of any obstacle.
+        let preview_um =
+            self.cfg.horizon_steps as f64 * self.cfg.th_min_s * self.cfg.desired_speed_um_s;
+        let near = self
+            .obstacles
+            .iter()
+            .any(|o| o.obstacle.rho_um(p0) <= o.obstacle.r_h1_um() + preview_um);
+        let vd = if near {
+            self.cfg.near_obstacle_speed_um_s()
+        } else {
+            self.cfg.desired_speed_um_s
+        };
+        let cfg = MpcConfig {
+            desired_speed_um_s: vd,
+            ..self.cfg.clone()
+        };
+        let deadlock = self.check_deadlock(now_s, proj.s_um, p0);
+        let mut dec = upper::decide(&cfg, p0, &frame, &self.obstacles, &mut self.memory);
         let n = self.cfg.horizon_steps;
         // Minor-axis switch-off against each axis' slowest driven speed (map at the floor).
         let mut v_min = [[0.0; 2]; 2];
@@ -539,7 +650,7 @@ impl Controller {
             }
         }
         upper::switch_axes(
-            &self.cfg,
+            &cfg,
             &mut dec,
             p0,
             &frame,
@@ -553,9 +664,10 @@ impl Controller {
             *v = self.sample(h, dec.directions[h], a, f).velocity_um_s;
         }
         upper::bypass_axes(
-            &self.cfg,
+            &cfg,
             &mut dec,
             p0,
+            &frame,
             &self.obstacles,
             v_min,
             v_now,
@@ -607,8 +719,14 @@ impl Controller {
         // the reference continues along the final tangent, so the speed does not sag before
         // the end is reached.
         let end_frame = self.path.frame_at(l);
+        // Desired speed of the QP: V_d (capped near obstacles); in the end approach no more
+        // than the distance to the end point per period, so the tip settles on it.
+        self.data.desired_speed_um_s = match end_target {
+            Some(_) => vd.min(norm(sub(end_frame.origin_um, p0)) / th),
+            None => vd,
+        };
         for m in 1..=n {
-            let s = proj.s_um + m as f64 * th * self.cfg.desired_speed_um_s;
+            let s = proj.s_um + m as f64 * th * vd;
             self.data.refs_um[m - 1] = if end_target.is_some() {
                 // End approach: every reference is the end point.
                 end_frame.origin_um
@@ -622,9 +740,50 @@ impl Controller {
         for (o, ob) in self.obstacles.iter().enumerate() {
             rho0[o] = ob.obstacle.rho_um(p0);
         }
-        let out = self.finish_step(now_s, k, p0, age, proj, dec, &rho0, t_start);
+        let mut out = self.finish_step(now_s, k, p0, age, proj, dec, &rho0, t_start);
         self.rho0 = rho0;
+        if let Some(note) = deadlock {
+            out.detail = if out.detail.is_empty() {
+                note
+            } else {
+                format!("{note}; {}", out.detail)
+            };
+        }
         out
+    }
+
+    /// Deadlock re-plan ([`MpcConfig::deadlock_window_s`]): when the projection has advanced
+    /// less than 2 µm over the window with an obstacle within r_h1, the avoidance side is
+    /// reversed (once per window). Returns the note for the step record.
+    fn check_deadlock(&mut self, now_s: f64, s_um: f64, p_um: Vec2) -> Option<String> {
+        let w = self.cfg.deadlock_window_s;
+        if w <= 0.0 {
+            return None;
+        }
+        match self.progress_mark {
+            Some((_, s0)) if s_um < s0 + DEADLOCK_PROGRESS_UM => {}
+            Some(_) | None => {
+                if self.progress_mark.is_some() {
+                    self.memory.clear_reversal();
+                }
+                self.progress_mark = Some((now_s, s_um));
+                return None;
+            }
+        }
+        let (t0, s0) = self.progress_mark?;
+        let near = self
+            .obstacles
+            .iter()
+            .any(|o| o.obstacle.rho_um(p_um) <= o.obstacle.r_h1_um());
+        if now_s - t0 < w || !near {
+            return None;
+        }
+        self.memory.reverse_side();
+        self.progress_mark = Some((now_s, s0));
+        Some(format!(
+            "deadlock: projection advanced < {DEADLOCK_PROGRESS_UM} µm in {w} s at s = {s0:.2} \
+             µm; avoidance side reversed"
+        ))
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -635,7 +794,7 @@ impl Controller {
         p0: Vec2,
         age: f64,
         proj: Projection,
-        dec: UpperDecision,
+        mut dec: UpperDecision,
         rho0: &[f64],
         t_start: std::time::Instant,
     ) -> ControlStep {
@@ -707,30 +866,45 @@ impl Controller {
                 } else {
                     // 2. Exact-penalty retry: L1 slack on (13)/(14) of steps ≥ 1, clearance hard.
                     self.qp_soft.assemble(&self.data);
-                    match self.qp_soft.solve() {
+                    let failed = match self.qp_soft.solve() {
                         Ok(info) => {
                             iters += info.iterations;
                             solve_us += info.solve_us;
                             if info.is_solved() && self.qp_soft.violation(None).1 <= ACCEPT_TOL {
-                                self.plan.copy_from_slice(self.qp_soft.inputs());
-                                self.plan_age = 0;
-                                self.last_solver_soft = true;
-                                (
-                                    StepStatus::SlackRetry,
-                                    format!("{f}; L1 slack retry solved"),
-                                )
+                                None
                             } else {
-                                let reason = format!("{f}; slack retry {:?}", info.status);
-                                return self.safe_stop(
-                                    k, now_s, p0, age, proj, dec, reason, iters, solve_us, t_start,
-                                );
+                                Some(format!("{f}; slack retry {:?}", info.status))
                             }
                         }
-                        Err(e) => {
-                            let reason = format!("{f}; slack retry error: {e}");
-                            return self.safe_stop(
-                                k, now_s, p0, age, proj, dec, reason, iters, solve_us, t_start,
-                            );
+                        Err(e) => Some(format!("{f}; slack retry error: {e}")),
+                    };
+                    match failed {
+                        None => {
+                            self.plan.copy_from_slice(self.qp_soft.inputs());
+                            self.plan_age = 0;
+                            self.last_solver_soft = true;
+                            (
+                                StepStatus::SlackRetry,
+                                format!("{f}; L1 slack retry solved"),
+                            )
+                        }
+                        Some(reason) => {
+                            // 3. Re-plan with other directions, else a safe stop.
+                            match self.replan(p0, &dec, rho0, &mut iters, &mut solve_us) {
+                                Some((new_dec, what)) => {
+                                    dec = new_dec;
+                                    self.plan.copy_from_slice(self.qp.inputs());
+                                    self.plan_age = 0;
+                                    self.last_solver_soft = false;
+                                    (StepStatus::Replanned, format!("{reason}; {what}"))
+                                }
+                                None => {
+                                    return self.safe_stop(
+                                        k, now_s, p0, age, proj, dec, reason, iters, solve_us,
+                                        t_start,
+                                    );
+                                }
+                            }
                         }
                     }
                 }
@@ -799,6 +973,100 @@ impl Controller {
             step_us: t_start.elapsed().as_secs_f64() * 1e6,
             map_gain: self.gain,
         }
+    }
+
+    /// Re-plan after every QP of the failure chain failed ([`MpcConfig::infeasible_recovery`]):
+    /// tries other directions d against the nearest obstacle C — the axes moving towards C
+    /// reversed, then both axes away from C (a step back), then the step back on the axis with
+    /// the larger |P − C| component alone — each with a fresh nominal plan. Returns the decision
+    /// whose primary QP solved (its solution is in `self.qp`) and what was done.
+    fn replan(
+        &mut self,
+        p0: Vec2,
+        dec: &UpperDecision,
+        rho0: &[f64],
+        iters: &mut u32,
+        solve_us: &mut f64,
+    ) -> Option<(UpperDecision, String)> {
+        if !self.cfg.infeasible_recovery {
+            return None;
+        }
+        let (oi, _) = rho0.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1))?;
+        let u = sub(p0, self.obstacles[oi].obstacle.center_um());
+        let away = [Direction::from_sign(u[0]), Direction::from_sign(u[1])];
+        let mut candidates: Vec<(UpperDecision, &'static str)> = Vec::with_capacity(3);
+        let mut flipped = *dec;
+        let mut any = false;
+        for h in 0..2 {
+            if dec.axis_on[h] && dec.directions[h] != away[h] {
+                flipped.directions[h] = away[h];
+                any = true;
+            }
+        }
+        if any {
+            candidates.push((flipped, "axes towards the obstacle reversed"));
+        }
+        let back = UpperDecision {
+            directions: away,
+            axis_on: [true; 2],
+            ..*dec
+        };
+        if back != flipped {
+            candidates.push((back, "step back from the obstacle"));
+        }
+        let major = if u[0].abs() >= u[1].abs() { 0 } else { 1 };
+        let mut one = back;
+        one.axis_on[1 - major] = false;
+        candidates.push((one, "step back from the obstacle on one axis"));
+        let n = self.cfg.horizon_steps;
+        for (cand, what) in candidates {
+            for h in 0..2 {
+                if !cand.axis_on[h] {
+                    self.applied[2 * h] = self.data.state_min[2 * h];
+                    self.applied[2 * h + 1] = self.data.state_min[2 * h + 1];
+                }
+            }
+            self.data.prev_inputs = self.applied;
+            for h in 0..2 {
+                self.data.v_init_um_s[h] = if cand.axis_on[h] {
+                    self.sample(
+                        h,
+                        cand.directions[h],
+                        self.applied[2 * h],
+                        self.applied[2 * h + 1],
+                    )
+                    .velocity_um_s
+                } else {
+                    0.0
+                };
+            }
+            self.nominal.iter_mut().for_each(|v| *v = 0.0);
+            self.linearize(p0, &cand, rho0);
+            self.qp.assemble(&self.data);
+            if let Ok(info) = self.qp.solve() {
+                *iters += info.iterations;
+                *solve_us += info.solve_us;
+                if info.is_solved()
+                    && self.qp.violation(None).0 <= ACCEPT_TOL.max(self.cfg.solver_tol * 100.0)
+                {
+                    let d = |h: usize| {
+                        if !cand.axis_on[h] {
+                            "0"
+                        } else if cand.directions[h] == Direction::Forward {
+                            "+"
+                        } else {
+                            "-"
+                        }
+                    };
+                    debug_assert_eq!(self.qp.inputs().len(), 4 * n);
+                    return Some((
+                        cand,
+                        format!("re-planned: {what}, d = ({}, {})", d(0), d(1)),
+                    ));
+                }
+            }
+        }
+        None
     }
 
     /// Records the new drive: inputs, and the velocity segment used by the estimator. A new

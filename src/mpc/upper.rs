@@ -59,6 +59,24 @@ pub struct UpperDecision {
 pub struct AvoidanceMemory {
     /// (δ, j_c it refers to) while an avoidance is in progress.
     side: Option<(f64, Vec2)>,
+    /// Deadlock re-plan in effect: a new avoidance starts on the side opposite the rule's.
+    reversed: bool,
+}
+
+impl AvoidanceMemory {
+    /// Deadlock re-plan: reverses the remembered side (the other side of the obstacle), and
+    /// makes an avoidance that starts later take the other side too, until [`Self::clear_reversal`].
+    pub fn reverse_side(&mut self) {
+        if let Some((d, _)) = &mut self.side {
+            *d = -*d;
+        }
+        self.reversed = !self.reversed;
+    }
+
+    /// Progress resumed: sides are chosen by the rule again.
+    pub fn clear_reversal(&mut self) {
+        self.reversed = false;
+    }
 }
 
 /// sign with sign(0) = +1 (the paper's sign is only used to pick a side).
@@ -98,11 +116,9 @@ pub fn decide(
         if nearest.is_nan() || rho < nearest {
             nearest = rho;
         }
-        // Case 2/3 condition: ρ ≤ r_h1 and γ·v_b > 0.
-        if rho <= o.obstacle.r_h1_um()
-            && o.gamma_dot_vb_um(p_um) > 0.0
-            && governing.is_none_or(|(_, r)| rho < r)
-        {
+        // Case 2/3 condition: ρ ≤ r_h1 and γ·v_b > 0 (or, with the rejoin rule, P_s inside
+        // the safety disc).
+        if in_avoidance(cfg, o, p_um, frame_s.origin_um) && governing.is_none_or(|(_, r)| rho < r) {
             governing = Some((i, rho));
         }
     }
@@ -140,15 +156,18 @@ pub fn decide(
                     // Tip exactly in line with C: go to the side of the path opposite C.
                     -sgn(dot(sub(c, o.frame_c.origin_um), j_c) - 1e-12)
                 };
+                let d = if memory.reversed { -d } else { d };
                 memory.side = Some((d, j_c));
                 d
             }
         },
     };
     let dv = match cfg.avoidance_direction {
-        AvoidanceDirection::SafetyCircleTangent => circle_tangent(p_um, obstacles, delta, j_c)
-            // The paper's v_c + δ j_c until the tip is abeam every obstacle in case 2/3.
-            .unwrap_or(add(v_c, scale(j_c, delta))),
+        AvoidanceDirection::SafetyCircleTangent => {
+            { circle_tangent(cfg, p_um, frame_s, obstacles, delta, j_c) }
+                // The paper's v_c + δ j_c until the tip is abeam every obstacle in case 2/3.
+                .unwrap_or(add(v_c, scale(j_c, delta)))
+        }
         AvoidanceDirection::PaperHeld => add(v_c, scale(j_c, delta)),
     };
     let (case, th_s) = if rho > r2 {
@@ -173,9 +192,13 @@ pub fn decide(
     }
 }
 
-/// Whether obstacle `o` is in case 2/3 at `p` (ρ ≤ r_h1 and γ·v_b > 0).
-fn in_avoidance(o: &ObstacleFrame, p_um: Vec2) -> bool {
-    o.obstacle.rho_um(p_um) <= o.obstacle.r_h1_um() && o.gamma_dot_vb_um(p_um) > 0.0
+/// Whether obstacle `o` is in case 2/3 at `p` with projection `p_s`: ρ ≤ r_h1 and γ·v_b > 0
+/// (§VI), or, with [`MpcConfig::rejoin_outside_safety_disc`], ρ ≤ r_h1 and P_s still inside
+/// the safety disc (the path has not left it yet, so case 1 would steer into it).
+fn in_avoidance(cfg: &MpcConfig, o: &ObstacleFrame, p_um: Vec2, p_s_um: Vec2) -> bool {
+    o.obstacle.rho_um(p_um) <= o.obstacle.r_h1_um()
+        && (o.gamma_dot_vb_um(p_um) > 0.0
+            || (cfg.rejoin_outside_safety_disc && o.obstacle.rho_um(p_s_um) < o.obstacle.r_s_um()))
 }
 
 /// Tangent of the circle round C at the tip's angle, oriented forward on side δ
@@ -183,14 +206,22 @@ fn in_avoidance(o: &ObstacleFrame, p_um: Vec2) -> bool {
 /// in the obstacle's frame (v, j) and δ' = δ re-expressed in it. `None` while the tip is not
 /// yet abeam ((P − C)·v_c ≥ 0) every obstacle in case 2/3; otherwise the tangent of the one
 /// passed last (the shallowest turn back, which keeps clear of obstacles still overhead).
+/// With [`MpcConfig::rejoin_outside_safety_disc`] the tangent is oriented along the path at
+/// the tip's projection (t·v_s ≥ 0) rather than along v_c: where the path bends round the
+/// obstacle (P_c on another segment than the tip's), v_c's "forward" would send the tip back.
 fn circle_tangent(
+    cfg: &MpcConfig,
     p_um: Vec2,
+    frame_s: &Frame,
     obstacles: &[ObstacleFrame],
     delta: f64,
     j_gov: Vec2,
 ) -> Option<Vec2> {
     let mut best: Option<(f64, Vec2)> = None;
-    for o in obstacles.iter().filter(|o| in_avoidance(o, p_um)) {
+    for o in obstacles
+        .iter()
+        .filter(|o| in_avoidance(cfg, o, p_um, frame_s.origin_um))
+    {
         let (v, j) = (o.frame_c.tangent, o.frame_c.normal);
         let cp = sub(p_um, o.obstacle.center_um());
         let along = dot(cp, v);
@@ -200,7 +231,10 @@ fn circle_tangent(
         }
         let d = delta * sgn(dot(j_gov, j));
         let n = scale(cp, 1.0 / r);
-        let t = add(scale(v, d * dot(n, j)), scale(j, -d * dot(n, v)));
+        let mut t = add(scale(v, d * dot(n, j)), scale(j, -d * dot(n, v)));
+        if cfg.rejoin_outside_safety_disc && dot(t, frame_s.tangent) < 0.0 {
+            t = scale(t, -1.0);
+        }
         if best.is_none_or(|(a, _)| along < a) {
             best = Some((along, t));
         }
@@ -290,10 +324,12 @@ fn ray_clearance_um(p_um: Vec2, e: Vec2, c_um: Vec2) -> f64 {
 /// T_h^min) to the time the avoiding axis needs at its current speed `v_now_um_s[h]` to make
 /// the ray clear, so that a long case-3 period does not carry the tip far beyond it.
 /// `v_min_um_s[h][0]` forward, `[1]` backward, as in [`switch_axes`].
+#[allow(clippy::too_many_arguments)]
 pub fn bypass_axes(
     cfg: &MpcConfig,
     dec: &mut UpperDecision,
     p_um: Vec2,
+    frame_s: &Frame,
     obstacles: &[ObstacleFrame],
     v_min_um_s: [[f64; 2]; 2],
     v_now_um_s: [f64; 2],
@@ -328,7 +364,7 @@ pub fn bypass_axes(
         })
         .fold(f64::INFINITY, f64::min);
     let abeam = cfg.avoidance_direction == AvoidanceDirection::SafetyCircleTangent
-        && circle_tangent(p_um, obstacles, dec.delta, o.frame_c.normal).is_some();
+        && circle_tangent(cfg, p_um, frame_s, obstacles, dec.delta, o.frame_c.normal).is_some();
     let off = if memory.off == Some(h) {
         // Stay off while the ray clears and, past C, until the slope of d is steep enough
         // for the avoiding axis' minimum speed against a progress speed of ratio·V_d.
