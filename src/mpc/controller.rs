@@ -153,8 +153,12 @@ pub struct Controller {
     p_prev_um: Option<Vec2>,
     /// (time, projection) when the projection last advanced by 2 µm (deadlock re-plan).
     progress_mark: Option<(f64, f64)>,
+    /// Path tangent of the current step's frame (re-plan candidates keep progress along it).
+    tangent_now: Vec2,
 }
 
+/// Shortest period of the end approach [s].
+const END_MIN_PERIOD_S: f64 = 0.5;
 /// Weight of a new sample in the innovation and interval averages (≈ 10 frames).
 const INNOVATION_ALPHA: f64 = 0.1;
 /// Progress of the projection [µm] that resets the deadlock timer.
@@ -181,14 +185,15 @@ fn scaled_sample(
 
 /// Clearance margin from the measured uncertainty `[k·σ_inn, age, Δt_meas]`
 /// ([`Controller::uncertainty`]) at `t_ahead_s` into a horizon of period `th_s` [µm]:
-/// k·σ_inn·max(1, (age + min(t, T_h))/Δt_meas) — it tightens along the first interval and then
-/// stays constant (later intervals are re-planned with newer measurements).
+/// k·σ_inn·√max(1, (age + min(t, T_h))/Δt_meas) — one innovation per measurement interval,
+/// accumulated as a random walk over the prediction time; it tightens along the first interval
+/// and then stays constant (later intervals are re-planned with newer measurements).
 fn uncertainty_margin_um(u: [f64; 3], t_ahead_s: f64, th_s: f64) -> f64 {
     let [k_sigma, age, dt] = u;
     if k_sigma <= 0.0 {
         return 0.0;
     }
-    k_sigma * ((age + t_ahead_s.min(th_s)) / dt).max(1.0)
+    k_sigma * ((age + t_ahead_s.min(th_s)) / dt).max(1.0).sqrt()
 }
 
 /// Distance below which the tip counts as at the end point for the end approach [µm].
@@ -318,6 +323,7 @@ impl Controller {
             age_now_s: 0.0,
             p_prev_um: None,
             progress_mark: None,
+            tangent_now: [1.0, 0.0],
             cfg,
             path,
             obstacles: frames,
@@ -626,8 +632,16 @@ impl Controller {
         } else {
             self.cfg.desired_speed_um_s
         };
+        // The upper layer plans with the same radius as the QP: the uncertainty margin at
+        // T_h^max is added to the fixed margin.
         let cfg = MpcConfig {
             desired_speed_um_s: vd,
+            clearance_margin_um: self.cfg.clearance_margin_um
+                + uncertainty_margin_um(
+                    self.uncertainty(self.cfg.th_max_s),
+                    self.cfg.th_max_s,
+                    self.cfg.th_max_s,
+                ),
             ..self.cfg.clone()
         };
         let deadlock = self.check_deadlock(now_s, proj.s_um, p0);
@@ -673,6 +687,27 @@ impl Controller {
             v_now,
             &mut self.bypass_memory,
         );
+        if end_target.is_some() && self.cfg.goal_radius_um < 5.0 {
+            // End approach: a last period no longer than the slowest driven motion needs to
+            // cover the distance to the end point (not below 0.5 s), so the tip settles on it
+            // instead of stepping round it by ≥ v_min·T_h^min.
+            let mut floor2 = 0.0;
+            for h in 0..2 {
+                if dec.axis_on[h] {
+                    let i = if dec.directions[h] == Direction::Forward {
+                        0
+                    } else {
+                        1
+                    };
+                    floor2 += v_min[h][i] * v_min[h][i];
+                }
+            }
+            let dist = norm(sub(self.path.end_um(), p0));
+            if floor2 > 0.0 {
+                dec.th_s = dec.th_s.min((dist / floor2.sqrt()).max(END_MIN_PERIOD_S));
+            }
+        }
+        self.tangent_now = frame.tangent;
         let th = dec.th_s;
 
         // Previous inputs (restart from the optimizer minimum after a stop).
@@ -994,30 +1029,39 @@ impl Controller {
         let (oi, _) = rho0.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1))?;
         let u = sub(p0, self.obstacles[oi].obstacle.center_um());
         let away = [Direction::from_sign(u[0]), Direction::from_sign(u[1])];
-        let mut candidates: Vec<(UpperDecision, &'static str)> = Vec::with_capacity(3);
-        let mut flipped = *dec;
-        let mut any = false;
-        for h in 0..2 {
-            if dec.axis_on[h] && dec.directions[h] != away[h] {
-                flipped.directions[h] = away[h];
-                any = true;
+        let mut candidates: Vec<(UpperDecision, &'static str)> = Vec::with_capacity(5);
+        let mut push = |c: UpperDecision, what: &'static str| {
+            if c != *dec && !candidates.iter().any(|(o, _)| *o == c) {
+                candidates.push((c, what));
+            }
+        };
+        // 1. One axis turned away from C (driven if it was off), the axis that contributes
+        //    least to the progress along the path first: the other keeps its direction.
+        let t = self.tangent_now;
+        let order = if t[0].abs() <= t[1].abs() {
+            [0, 1]
+        } else {
+            [1, 0]
+        };
+        for h in order {
+            if !dec.axis_on[h] || dec.directions[h] != away[h] {
+                let mut c = *dec;
+                c.axis_on[h] = true;
+                c.directions[h] = away[h];
+                push(c, "one axis turned away from the obstacle");
             }
         }
-        if any {
-            candidates.push((flipped, "axes towards the obstacle reversed"));
-        }
+        // 2. A step back: both axes away from C; 3. the step back on the major axis alone.
         let back = UpperDecision {
             directions: away,
             axis_on: [true; 2],
             ..*dec
         };
-        if back != flipped {
-            candidates.push((back, "step back from the obstacle"));
-        }
+        push(back, "step back from the obstacle");
         let major = if u[0].abs() >= u[1].abs() { 0 } else { 1 };
         let mut one = back;
         one.axis_on[1 - major] = false;
-        candidates.push((one, "step back from the obstacle on one axis"));
+        push(one, "step back from the obstacle on one axis");
         let n = self.cfg.horizon_steps;
         for (cand, what) in candidates {
             for h in 0..2 {
