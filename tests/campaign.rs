@@ -144,6 +144,35 @@ fn robustness_script_writes_scenarios_joinable_with_trials() {
     }
 }
 
+/// Issue 13 "Robustness target" on a seeded slice of the shipped campaign (SEM feedback,
+/// trials 0–11 of the default seed): every trial completes, none comes inside r_s (exact ρ
+/// between samples) and none collides. Before the robustness additions of the controller, 3 of
+/// these trials stalled (QP infeasible in case 2/3 with 32 safe stops, a path cut across) and
+/// one collided at V_d = 5.8 µm/s.
+#[test]
+fn a_seeded_campaign_slice_completes_with_the_clearance() {
+    let d = tempfile::tempdir().unwrap();
+    let run = run(&robustness_script(), d.path(), &["--set", "n=12"], None);
+    let trials = table(&run, "trials");
+    let clearance = table(&run, "clearance");
+    assert_eq!(trials.height(), 12);
+    let outcome = trials.column("outcome").unwrap().str().unwrap().clone();
+    let reason = trials.column("reason").unwrap().str().unwrap().clone();
+    for (i, (o, r)) in outcome.iter().zip(reason.iter()).enumerate() {
+        assert_eq!(o, Some("completed"), "trial {i}: {r:?}");
+    }
+    for (i, m) in f64s(&clearance, "min_margin_um").iter().enumerate() {
+        assert!(*m >= 0.0, "trial {i}: exact min ρ − r_s = {m} µm");
+    }
+    let coll = clearance
+        .column("collision_exact")
+        .unwrap()
+        .bool()
+        .unwrap()
+        .clone();
+    assert!(coll.iter().all(|c| c == Some(false)), "{coll:?}");
+}
+
 /// The ideal sensor keeps these tests fast; `only=K` re-runs trial K alone.
 const FAST: &[&str] = &["--set", "sensor=ideal", "--set", "n=4"];
 

@@ -811,3 +811,138 @@ fn an_interrupt_ends_the_trial_at_its_next_event_with_the_axes_stopped() {
     );
     assert!(stage.drive(Axis::X).is_none() && stage.drive(Axis::Y).is_none());
 }
+
+/// The zig-zag of issue 10 item 1 on the kinematic stage: one obstacle below the first corner
+/// (the path runs inside its safety disc on both sides of the corner, past the paper's
+/// l_border) and one on the last segment just before the end.
+fn zigzag() -> (Path, [Obstacle; 2]) {
+    let path = Path::polyline(vec![[0.0, 0.0], [60.0, 60.0], [120.0, 0.0], [180.0, 60.0]]).unwrap();
+    let obs = [
+        Obstacle::new([60.0, 40.0], 18.0, 20.0).unwrap(),
+        Obstacle::new([170.0, 40.0], 18.0, 20.0).unwrap(),
+    ];
+    (path, obs)
+}
+
+/// Issue 10 item 1 (rejoin after a bypass) and issue 13 (no parked tip): round the corner the
+/// controller stays in avoidance until the path leaves the safety disc, follows the circle on
+/// the path's side of "forward", and rejoins the path in order; every trial completes with
+/// ρ ≥ r_s and without a safe stop. Without the robustness additions (the controller before
+/// them) the same trials stall or cut across.
+#[test]
+fn a_corner_bypass_rejoins_the_path_in_order() {
+    let (path, obs) = zigzag();
+    let mut before_completed = 0;
+    for seed in 0..3 {
+        let r = run(
+            path.clone(),
+            &obs,
+            MpcConfig::default(),
+            seed,
+            [0.0, 0.0],
+            0.05,
+            0.0,
+        );
+        let s = &r.summary;
+        assert_eq!(s.outcome, TrialOutcome::Completed, "seed {seed}: {s:?}");
+        assert!(s.min_rho_um >= 20.0, "seed {seed}: {s:?}");
+        assert_eq!(s.safe_stops, 0, "seed {seed}: {s:?}");
+        assert!(s.end_distance_um <= 5.0, "seed {seed}: {s:?}");
+        let old = run(
+            path.clone(),
+            &obs,
+            MpcConfig::default().without_robustness(),
+            seed,
+            [0.0, 0.0],
+            0.05,
+            0.0,
+        );
+        if old.summary.outcome == TrialOutcome::Completed {
+            before_completed += 1;
+        }
+    }
+    assert!(
+        before_completed < 3,
+        "the test must fail without the additions"
+    );
+}
+
+/// Issue 13: an infeasible QP is re-planned with other directions instead of a safe stop that
+/// leaves the tip parked. The tip sits past the first corner's l_border, 23.4 µm from an
+/// obstacle whose safety disc the path runs through; case 1 (rejoin rule off) steers d into
+/// the disc and the QP with the clearance rows is infeasible. With `infeasible_recovery` the
+/// step turns an axis away from the obstacle (`replanned`) and drives; without it, a safe stop.
+#[test]
+fn an_infeasible_qp_is_replanned_instead_of_parking_the_tip() {
+    let (path, obs) = zigzag();
+    let path = Arc::new(path);
+    let step_at = |recovery: bool| {
+        let cfg = MpcConfig {
+            rejoin_outside_safety_disc: false,
+            infeasible_recovery: recovery,
+            ..MpcConfig::default()
+        };
+        let model = Arc::new(AnalyticVelocityModel::paper_like());
+        let mut c = Controller::new(cfg, path.clone(), &obs, model).unwrap();
+        // Walk the projection up to the corner first (it continues from the previous one).
+        let mut t = 0.0;
+        for p in [
+            [10.0, 10.0],
+            [30.0, 30.0],
+            [50.0, 62.0],
+            [64.0, 72.0],
+            [73.0, 59.5],
+        ] {
+            c.observe(SensorReading::Measured {
+                position_um: p,
+                timestamp_s: t,
+            });
+            let out = c.step(t);
+            t += 2.0;
+            if p == [73.0, 59.5] {
+                return out;
+            }
+        }
+        unreachable!()
+    };
+    let parked = step_at(false);
+    assert_eq!(parked.status, StepStatus::SafeStop, "{:?}", parked.detail);
+    let out = step_at(true);
+    assert_eq!(out.status, StepStatus::Replanned, "{}", out.detail);
+    assert!(out.detail.contains("re-planned"), "{}", out.detail);
+    assert!(out.command.iter().any(|c| !c.stopped), "{:?}", out.command);
+    // The re-planned motion over the period keeps the tip outside r_s of the centre (60, 40).
+    let v = out.velocity_um_s;
+    let th = out.decision.th_s;
+    let q = [73.0 + v[0] * th - 60.0, 59.5 + v[1] * th - 40.0];
+    assert!(q[0].hypot(q[1]) >= 20.0, "{v:?} over {th} s");
+}
+
+/// The paper's literal controller stays available: `MpcConfig::paper_literal()` switches every
+/// addition off, `without_robustness()` only those of issue 13.
+#[test]
+fn the_paper_literal_controller_stays_available() {
+    let p = MpcConfig::paper_literal();
+    p.validate().unwrap();
+    assert_eq!(p.avoidance_side, AvoidanceSide::PaperTowardPath);
+    assert_eq!(p.avoidance_direction, AvoidanceDirection::PaperHeld);
+    assert!(!p.axis_switch_off && !p.bypass_axis_off && p.direction_blend_um == 0.0);
+    assert_eq!(p.map_gain_adaptation, 0.0);
+    let w = MpcConfig::default().without_robustness();
+    assert_eq!(w.obstacle_speed_um_s, 0.0);
+    assert_eq!(w.clearance_innovation_sigmas, 0.0);
+    assert!(!w.rejoin_outside_safety_disc && !w.infeasible_recovery && !w.avoidance_arclength_gate);
+    assert!(!w.projection_window_from_motion);
+    assert_eq!(w.deadlock_window_s, 0.0);
+    assert_eq!(w.goal_radius_um, 5.0);
+    // On the line with an on-path obstacle the literal controller never collides.
+    let path = Path::line([0.0, 0.0], [300.0, 0.0]).unwrap();
+    let obs = [Obstacle::new([150.0, 0.0], 18.0, 20.0).unwrap()];
+    let r = run(path, &obs, p, 3, [0.0, 0.0], 0.0, 0.0);
+    assert_ne!(
+        r.summary.outcome,
+        TrialOutcome::Collision,
+        "{:?}",
+        r.summary
+    );
+}

@@ -370,6 +370,17 @@ fn zigzag_with_obstacles_completes_only_at_the_end_point() {
         err.contains(&format!("experiment zig: {completed}/4 completed")),
         "{err}"
     );
+    // The controller rejoins the path after each bypass (issue 10 item 1): every trial
+    // completes in order, and the true tip never comes inside r_s = 20 µm (trace and steps).
+    assert_eq!(completed, 4, "outcomes {outcome:?}, reasons {reason:?}");
+    let trace = parquet::read_table(&run.join("trace")).unwrap();
+    let rho = f64s(&trace, "rho_true_um");
+    let min_trace = rho.iter().cloned().fold(f64::INFINITY, f64::min);
+    assert!(min_trace >= 20.0, "min true ρ {min_trace} µm");
+    let min_steps = f64s(&steps, "rho_true_um")
+        .into_iter()
+        .fold(f64::INFINITY, f64::min);
+    assert!(min_steps >= 20.0, "min ρ at steps {min_steps} µm");
 }
 
 /// A map set fitted on 40–100 V × 2–18 Hz (narrower than the controller's box 35–80 V ×
@@ -474,7 +485,8 @@ fn stalls_are_warned_and_counted_and_summaries_are_rounded() {
     let (_d, code, out, err, run) = run_script(
         "let line = path(#{ kind: \"line\", start_um: [0, 0], end_um: [300, 0] });\n\
          let rs = trials(1, #{ experiment: \"stall\", path: line, obstacles: [obstacle([150, 0], 18, 20)],\n\
-                               controller: #{ avoidance_side: \"paper_toward_path\" } });\n\
+                               controller: #{ avoidance_side: \"paper_toward_path\",\n\
+                                             infeasible_recovery: false, deadlock_window_s: 0.0 } });\n\
          let free = trials(1, #{ experiment: \"free\", path: path(#{ kind: \"line\", start_um: [0, 0], end_um: [30, 0] }) });\n\
          print(`free: ${trials_summary(free)}`);\n",
     );

@@ -203,6 +203,13 @@ pub struct MpcConfig {
     /// disc, and case 1 then steers into it (infeasible QP, safe stops). On a straight path the
     /// two criteria coincide. `false`: the paper's γ·v_b only.
     pub rejoin_outside_safety_disc: bool,
+    /// Arclength gate of case 2/3 (an addition): an obstacle within r_h1 of the tip enters
+    /// case 2/3 only when its P_c lies at most r_h1 + 10 µm ahead of the tip's projection along
+    /// the path. On a curved path an obstacle can be within r_h1 while the path reaches it
+    /// only much later (a sinusoid's next flank); the obstacle frame (v_c, j_c) there points
+    /// away from the path and the tip left it. The QP's clearance rows still hold against
+    /// every obstacle. On a straight path the gate never applies. `false`: the paper's ρ ≤ r_h1.
+    pub avoidance_arclength_gate: bool,
     /// Recovery from an infeasible QP (an addition): when the primary QP, the shifted plan and
     /// the slack retry all fail, the step is re-planned with other directions d before a safe
     /// stop: the axes that move towards the nearest obstacle reversed, then a step back (both
@@ -274,6 +281,7 @@ impl Default for MpcConfig {
             clearance_innovation_sigmas: 2.0,
             clearance_innovation_init_um: 0.5,
             rejoin_outside_safety_disc: true,
+            avoidance_arclength_gate: true,
             infeasible_recovery: true,
             deadlock_window_s: 30.0,
             goal_radius_um: 3.0,
@@ -696,6 +704,7 @@ impl MpcConfig {
             obstacle_speed_um_s: 0.0,
             clearance_innovation_sigmas: 0.0,
             rejoin_outside_safety_disc: false,
+            avoidance_arclength_gate: false,
             infeasible_recovery: false,
             deadlock_window_s: 0.0,
             goal_radius_um: 5.0,

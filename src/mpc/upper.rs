@@ -118,7 +118,7 @@ pub fn decide(
         }
         // Case 2/3 condition: ρ ≤ r_h1 and γ·v_b > 0 (or, with the rejoin rule, P_s inside
         // the safety disc).
-        if in_avoidance(cfg, o, p_um, frame_s.origin_um) && governing.is_none_or(|(_, r)| rho < r) {
+        if in_avoidance(cfg, o, p_um, frame_s) && governing.is_none_or(|(_, r)| rho < r) {
             governing = Some((i, rho));
         }
     }
@@ -192,14 +192,25 @@ pub fn decide(
     }
 }
 
-/// Whether obstacle `o` is in case 2/3 at `p` with projection `p_s`: ρ ≤ r_h1 and γ·v_b > 0
-/// (§VI), or, with [`MpcConfig::rejoin_outside_safety_disc`], ρ ≤ r_h1 and P_s still inside
-/// the safety disc (the path has not left it yet, so case 1 would steer into it).
-fn in_avoidance(cfg: &MpcConfig, o: &ObstacleFrame, p_um: Vec2, p_s_um: Vec2) -> bool {
-    o.obstacle.rho_um(p_um) <= o.obstacle.r_h1_um()
+/// Whether obstacle `o` is in case 2/3 at `p` with the frame `frame_s` at its projection P_s:
+/// ρ ≤ r_h1 and γ·v_b > 0 (§VI), or, with [`MpcConfig::rejoin_outside_safety_disc`], ρ ≤ r_h1
+/// and P_s still inside the safety disc (the path has not left it yet, so case 1 would steer
+/// into it). With [`MpcConfig::avoidance_arclength_gate`] an obstacle whose P_c lies more than
+/// r_h1 + 10 µm ahead of P_s along the path is not in case 2/3 yet.
+fn in_avoidance(cfg: &MpcConfig, o: &ObstacleFrame, p_um: Vec2, frame_s: &Frame) -> bool {
+    let r_h1 = o.obstacle.r_h1_um();
+    o.obstacle.rho_um(p_um) <= r_h1
+        && (!cfg.avoidance_arclength_gate
+            || o.frame_c.s_um - frame_s.s_um <= r_h1 + ARCLENGTH_GATE_SLACK_UM)
         && (o.gamma_dot_vb_um(p_um) > 0.0
-            || (cfg.rejoin_outside_safety_disc && o.obstacle.rho_um(p_s_um) < o.obstacle.r_s_um()))
+            || (cfg.rejoin_outside_safety_disc
+                && o.obstacle.rho_um(frame_s.origin_um) < o.obstacle.r_s_um()))
 }
+
+/// Slack of the arclength gate over r_h1 [µm]: on a straight path the arclength to P_c is at
+/// most ρ, so the gate never delays the paper's entry into case 2; on a gently curved path
+/// (the paper's sinusoid) the arclength exceeds the chord by less than this.
+const ARCLENGTH_GATE_SLACK_UM: f64 = 10.0;
 
 /// Tangent of the circle round C at the tip's angle, oriented forward on side δ
 /// ([`AvoidanceDirection::SafetyCircleTangent`]): t = δ' (n·j) v − δ' (n·v) j with n = (P − C)/ρ
@@ -220,7 +231,7 @@ fn circle_tangent(
     let mut best: Option<(f64, Vec2)> = None;
     for o in obstacles
         .iter()
-        .filter(|o| in_avoidance(cfg, o, p_um, frame_s.origin_um))
+        .filter(|o| in_avoidance(cfg, o, p_um, frame_s))
     {
         let (v, j) = (o.frame_c.tangent, o.frame_c.normal);
         let cp = sub(p_um, o.obstacle.center_um());
