@@ -1,7 +1,10 @@
 //! The two-layer MPC controller (paper §V–VI): state estimation from timestamped position
 //! measurements, the upper layer (direction d, period T_h), the lower layer (LTV prediction,
 //! condensed QP solved by Clarabel) and the failure chain (shifted previous plan → L1-slack
-//! retry → safe stop). It never sees the true position: only measurements and its own model.
+//! retry → re-plan with other directions d → safe stop). It never sees the true position: only
+//! measurements and its own model. The clearance rows are never relaxed: the robustness
+//! additions (speed cap near obstacles, margin from the measured innovation, deadlock and
+//! infeasibility re-plans, goal radius; docs/mpc.md) only tighten them or change d.
 //!
 //! Timing convention (documented deviation from the letter of eq. 5): the increment U_k computed
 //! at instant k is applied at once, so the velocity held over [kT_h, (k+1)T_h] is

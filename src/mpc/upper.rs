@@ -6,6 +6,10 @@
 //! over `direction_blend_um`), so measurement noise on the path cannot flip an axis that moves
 //! along it.
 //!
+//! With the rejoin rule an obstacle keeps the tip in case 2/3 while the path at its projection
+//! is still inside the safety disc, and the circle tangent is oriented along the path there,
+//! so a bypass round a corner rejoins the path after the disc, in order.
+//!
 //! Several obstacles: the governing obstacle is the one in case 2/3 (ρ ≤ r_h1 and γ·v_b > 0)
 //! with the smallest ρ; the chosen avoidance side is remembered while any obstacle keeps the
 //! tip in case 2/3, so that overlapping safety discs are bypassed on one side instead of
