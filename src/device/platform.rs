@@ -517,15 +517,22 @@ mod tests {
 
     #[test]
     fn physical_stage_is_opened_through_its_driver() {
-        let p = parse("[stage]\ndriver = \"smaract-mcs\"\naddress = \"127.0.0.1\"\n").unwrap();
+        // The driver's table is checked when the file is read, naming the key.
+        let e = parse("[stage]\ndriver = \"smaract-mcs\"\naddress = \"127.0.0.1\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("missing field `axes`"), "{e}");
+        // Nothing listens on port 9 (discard): opening fails with the device's address.
+        let p = parse(
+            "[stage]\ndriver = \"smaract-mcs\"\naddress = \"127.0.0.1:9\"\ntimeout_ms = 200\n\
+             reconnect_attempts = 0\n[stage.axes.x]\nchannel = 0\n",
+        )
+        .unwrap();
         assert!(p.sim_stage().is_none());
         assert_eq!(p.stage_driver(), "smaract-mcs");
         let mut d = Devices::default();
         d.select(p);
-        let e = d.stage().err().expect("not built here").to_string();
-        assert!(
-            e.contains("stage driver `smaract-mcs` is not built in this branch"),
-            "{e}"
-        );
+        let e = d.stage().err().expect("nothing listens").to_string();
+        assert!(e.contains("127.0.0.1:9"), "{e}");
     }
 }
