@@ -169,8 +169,6 @@ impl SemSensor {
             frame_time_s: timing.frame_time_s,
             height,
             sample_every_lines: sample_every_lines.clamp(1, height),
-            source,
-            truth,
             localizer,
             frame_start_s: 0.0,
             next_line: 0,
@@ -178,32 +176,32 @@ impl SemSensor {
             pending: None,
             measurements: Vec::new(),
             live: None,
-            source_is_live: false,
+            source_is_live: truth.is_none() && source.is_live(),
             clock_offset_s: None,
+            source,
+            truth,
         }
-        .with_live_source()
     }
 
-    fn with_live_source(mut self) -> SemSensor {
-        self.source_is_live = self.truth.is_none() && self.source.is_live();
-        self
-    }
-
-    /// A frame from a live source that arrived at loop time `now_s`: its measurement with the
-    /// timestamp in the loop's clock (§ latency compensation uses it).
-    fn live_frame(&mut self, frame: crate::vision::Frame, now_s: f64) -> SensorReading {
-        let frame_end_s = frame.t_start_s() + frame.duration_s();
-        let offset = now_s - frame_end_s;
-        let offset = *self
-            .clock_offset_s
-            .insert(self.clock_offset_s.map_or(offset, |o| o.min(offset)));
-        let m = self.localizer.localize(&frame, None);
-        if let Some(sink) = &self.live {
-            sink.on_frame(&frame, m.as_ref().ok());
-        }
+    /// Localizes `frame` (shown to the live sink), records the measurement with its timestamp
+    /// moved by `offset_s` onto the loop's clock, and returns the reading; a frame that cannot
+    /// be localized is lost at `unlocalized_t_s`.
+    fn read_frame(
+        &mut self,
+        frame: Result<crate::vision::Frame, VisionError>,
+        offset_s: f64,
+        unlocalized_t_s: f64,
+    ) -> SensorReading {
+        let m = frame.and_then(|frame| {
+            let m = self.localizer.localize(&frame, None);
+            if let Some(sink) = &self.live {
+                sink.on_frame(&frame, m.as_ref().ok());
+            }
+            m
+        });
         match m {
             Ok(mut m) => {
-                m.t_s += offset;
+                m.t_s += offset_s;
                 self.measurements.push(m);
                 if m.status.is_valid() {
                     SensorReading::Measured {
@@ -215,12 +213,23 @@ impl SemSensor {
                 }
             }
             Err(e) => {
-                tracing::warn!("frame at {:.2} s not localized: {e}", frame.t_start_s());
+                tracing::warn!("frame ending at {unlocalized_t_s:.2} s not localized: {e}");
                 SensorReading::Lost {
-                    timestamp_s: frame_end_s + offset,
+                    timestamp_s: unlocalized_t_s,
                 }
             }
         }
+    }
+
+    /// A frame from a live source that arrived at loop time `now_s`: its measurement with the
+    /// timestamp in the loop's clock (§ latency compensation uses it).
+    fn live_frame(&mut self, frame: crate::vision::Frame, now_s: f64) -> SensorReading {
+        let frame_end_s = frame.t_start_s() + frame.duration_s();
+        let offset = now_s - frame_end_s;
+        let offset = *self
+            .clock_offset_s
+            .insert(self.clock_offset_s.map_or(offset, |o| o.min(offset)));
+        self.read_frame(Ok(frame), offset, frame_end_s + offset)
     }
 
     /// Shows every scanned frame and its measurement to `sink` (live view).
@@ -246,34 +255,9 @@ impl SemSensor {
             samples: &self.samples,
             t_s: self.frame_start_s,
         };
-        let measured = self.source.acquire(&mut replay).and_then(|frame| {
-            let m = self.localizer.localize(&frame, None);
-            if let Some(sink) = &self.live {
-                sink.on_frame(&frame, m.as_ref().ok());
-            }
-            m
-        });
+        let frame = self.source.acquire(&mut replay);
         let end = self.frame_start_s + self.frame_time_s;
-        let reading = match measured {
-            Ok(m) if m.status.is_valid() => {
-                self.measurements.push(m);
-                SensorReading::Measured {
-                    position_um: [m.x_um, m.y_um],
-                    timestamp_s: m.t_s,
-                }
-            }
-            Ok(m) => {
-                self.measurements.push(m);
-                SensorReading::Lost { timestamp_s: m.t_s }
-            }
-            Err(e) => {
-                tracing::warn!(
-                    "SEM frame at {:.2} s not localized: {e}",
-                    self.frame_start_s
-                );
-                SensorReading::Lost { timestamp_s: end }
-            }
-        };
+        let reading = self.read_frame(frame, 0.0, end);
         self.frame_start_s = end;
         self.next_line = 0;
         self.samples.clear();

@@ -65,27 +65,36 @@ fn run_with(
     run_closed_loop(st, truth, sensor, &mut ctl, &cfg)
 }
 
-#[test]
-fn stop_request_aborts_with_stop_to_every_axis_and_keeps_steps() {
+/// A 200 µm trial whose sensor raises a flag from `after_s` on; `hooks` says which flag it is.
+fn run_raising(
+    seed: u64,
+    after_s: f64,
+    hooks: impl FnOnce(Arc<AtomicBool>) -> LiveHooks,
+) -> (SimStage, Result<TrialRun, nanompc::mpc::MpcError>) {
     let (mut st, truth) = stage();
     let flag = Arc::new(AtomicBool::new(false));
     let mut sensor = FaultySensor {
-        inner: IdealSensor::new(truth.clone(), 1.3, 0.1, 1).unwrap(),
-        after_s: 6.0,
+        inner: IdealSensor::new(truth.clone(), 1.3, 0.1, seed).unwrap(),
+        after_s,
         fault: SensorFault::Raise(flag.clone()),
-    };
-    let live = LiveHooks {
-        stop_request: Some(flag),
-        ..LiveHooks::default()
     };
     let r = run_with(
         &mut st,
         Some(truth.as_ref()),
         &mut sensor,
         Watchdog::default(),
-        live,
-    )
-    .unwrap();
+        hooks(flag),
+    );
+    (st, r)
+}
+
+#[test]
+fn stop_request_aborts_with_stop_to_every_axis_and_keeps_steps() {
+    let (st, r) = run_raising(1, 6.0, |flag| LiveHooks {
+        stop_request: Some(flag),
+        ..LiveHooks::default()
+    });
+    let r = r.unwrap();
     assert_eq!(r.summary.outcome, TrialOutcome::Aborted);
     assert_eq!(r.summary.outcome.as_str(), "aborted");
     assert_eq!(r.summary.reason, "stop requested");
@@ -98,25 +107,11 @@ fn stop_request_aborts_with_stop_to_every_axis_and_keeps_steps() {
 
 #[test]
 fn interrupt_flag_stops_every_axis_and_ends_the_trial_as_an_interrupt() {
-    let (mut st, truth) = stage();
-    let flag = Arc::new(AtomicBool::new(false));
-    let mut sensor = FaultySensor {
-        inner: IdealSensor::new(truth.clone(), 1.3, 0.1, 2).unwrap(),
-        after_s: 4.0,
-        fault: SensorFault::Raise(flag.clone()),
-    };
-    let live = LiveHooks {
+    let (st, r) = run_raising(2, 4.0, |flag| LiveHooks {
         interrupt: Some(flag),
         ..LiveHooks::default()
-    };
-    let e = run_with(
-        &mut st,
-        Some(truth.as_ref()),
-        &mut sensor,
-        Watchdog::default(),
-        live,
-    )
-    .unwrap_err();
+    });
+    let e = r.unwrap_err();
     assert!(nanompc::interrupt::is_interrupt(&e), "{e}");
     assert!(all_stopped(&st));
 }

@@ -61,9 +61,6 @@ pub enum DeviceError {
     /// The run was interrupted or asked to stop while the device was in use.
     #[error("stopped: {reason}")]
     Stopped { reason: String },
-    /// A driver that this build does not contain.
-    #[error("stage driver `{driver}` is not built in this branch ({hint})")]
-    NotBuilt { driver: String, hint: String },
 }
 
 /// A hardware driver's error in the device layer's terms: timeouts, lost links and controller
