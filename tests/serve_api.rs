@@ -641,3 +641,67 @@ async fn a_platform_file_selects_the_devices_of_every_plan() {
     let e = Server::start(cfg).err().expect("refused").to_string();
     assert!(e.contains("warp"), "{e}");
 }
+
+/// A platform whose microscope is a recording (`source = "replay"`): between runs the live view
+/// plays the recorded frames, localized, at the frame period and from the start again at the
+/// end; the status names the source.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_idle_view_shows_the_platform_microscope() {
+    use nanompc::vision::{BitDepth, FrameRecorder, SceneConfig, Sem, SemConfig};
+    let data = tempfile::tempdir().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let mut sem = Sem::new(SemConfig::default(), SceneConfig::default()).unwrap();
+    let mut rec = FrameRecorder::create(&dir.path().join("rec"), BitDepth::Eight).unwrap();
+    for (i, p) in [[0.0, 0.0], [20.0, -10.0]].into_iter().enumerate() {
+        rec.record(&sem.render_static(p, i as f64).unwrap())
+            .unwrap();
+    }
+    let plat = dir.path().join("replay.toml");
+    std::fs::write(
+        &plat,
+        "name = \"replay\"\n[stage]\ndriver = \"sim\"\n[microscope]\nsource = \"replay\"\n\
+         path = \"rec\"\nscale_um_per_px = 1.0\norigin_um = [-305.0, -230.0]\n",
+    )
+    .unwrap();
+    let mut cfg = Config::local(0, data.path());
+    cfg.platform = Some(plat);
+    let s = Server::start(cfg).unwrap();
+    let status = get(s.addr(), "/api/status").json();
+    assert_eq!(status["microscope"]["source"], "replay", "{status}");
+    let mut ws = connect(s.addr(), "").await.unwrap();
+    let hello = until(&mut ws, "hello", is("hello")).await;
+    assert_eq!(hello["microscope"]["source"], "replay");
+    // Three frames of a two-frame recording: it starts again at its end.
+    let mut tips = Vec::new();
+    while tips.len() < 3 {
+        let m = until(&mut ws, "an idle frame", is("frame")).await;
+        assert_eq!(m["source"], "idle");
+        assert_eq!(m["scale_um_per_px"], 1.0);
+        let tip = &m["tip"];
+        tips.push([tip["x_um"].as_f64().unwrap(), tip["y_um"].as_f64().unwrap()]);
+    }
+    // Every frame is localized where the recording has the probe (the replay may start with
+    // either frame, as the view comes up while the first is being shown).
+    for t in &tips {
+        let near = |p: [f64; 2]| (t[0] - p[0]).hypot(t[1] - p[1]) < 2.0;
+        assert!(near([0.0, 0.0]) || near([20.0, -10.0]), "tip at {t:?}");
+    }
+    assert!(
+        tips.windows(2).any(|w| w[0] != w[1]),
+        "both recorded frames shown: {tips:?}"
+    );
+    assert!(get(s.addr(), "/api/status").json()["microscope"]["error"].is_null());
+    // A platform whose microscope cannot open is refused at start, naming the problem.
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(
+        &bad,
+        "[stage]\ndriver = \"sim\"\n[microscope]\nsource = \"folder\"\npath = \"nowhere\"\n\
+         scale_um_per_px = 1.0\n",
+    )
+    .unwrap();
+    let mut cfg = Config::local(0, data.path());
+    cfg.platform = Some(bad);
+    let e = Server::start(cfg).err().expect("refused").to_string();
+    assert!(e.contains("does not exist"), "{e}");
+    s.shutdown();
+}

@@ -190,22 +190,22 @@ async fn screenshot(c: &Client, name: &str) -> Vec<u8> {
 }
 
 /// Opens the page, waits for a live frame, draws the path and the zone with the mouse.
-async fn draw_plan(c: &Client, url: &str) {
+async fn draw_plan(c: &Client, url: &str, points: &[[f64; 2]], zone_center: [f64; 2], r_c: f64) {
     c.goto(url).await.unwrap();
     wait_for(c, "frames", "a live frame", |v| count(v) >= 1).await;
     // The view is fitted to the first frame; let a second one arrive before clicking.
     wait_for(c, "frames", "a second live frame", |v| count(v) >= 2).await;
-    for p in POINTS {
+    for &p in points {
         click_at(c, p).await;
     }
-    assert_eq!(count(&dataset(c, "points").await), 4);
+    assert_eq!(count(&dataset(c, "points").await), points.len() as u64);
     c.find(Locator::Css("input[name=mode][value=zone]"))
         .await
         .unwrap()
         .click()
         .await
         .unwrap();
-    drag(c, ZONE_CENTER, [ZONE_CENTER[0], ZONE_CENTER[1] + ZONE_RC]).await;
+    drag(c, zone_center, [zone_center[0], zone_center[1] + r_c]).await;
     assert_eq!(count(&dataset(c, "zones").await), 1);
 }
 
@@ -224,7 +224,7 @@ async fn session() -> (tempfile::TempDir, Server, Driver, Client) {
     let server = Server::start(Config::local(0, data.path())).unwrap();
     let driver = start_driver();
     let c = browser(&driver).await;
-    draw_plan(&c, &server.url()).await;
+    draw_plan(&c, &server.url(), &POINTS, ZONE_CENTER, ZONE_RC).await;
     (data, server, driver, c)
 }
 
@@ -358,5 +358,169 @@ async fn stop_mid_run_aborts_with_the_axes_stopped() {
     let steps = table(&dir, "steps");
     let s = floats(&steps, "s_um");
     assert!(s[s.len() - 1] < 140.0, "stopped before the end of the path");
+    server.shutdown();
+}
+
+/// The path and zone clicked on the emulated instrument (short: it runs in real time).
+const HW_POINTS: [[f64; 2]; 4] = [[0.0, 0.0], [20.0, 0.0], [40.0, 0.0], [60.0, 0.0]];
+const HW_ZONE_CENTER: [f64; 2] = [30.0, 0.0];
+const HW_ZONE_RC: f64 = 6.0;
+
+/// The true tip positions of the emulator, sampled every 10 ms until `done` is set.
+fn sample_truth(
+    emu: std::sync::Arc<nanompc::instrument::Emulator>,
+    done: std::sync::Arc<std::sync::atomic::AtomicBool>,
+) -> std::thread::JoinHandle<Vec<[f64; 2]>> {
+    std::thread::spawn(move || {
+        let mut out = Vec::new();
+        while !done.load(std::sync::atomic::Ordering::Relaxed) {
+            let p = emu.true_position_um();
+            out.push([p[0], p[1]]);
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        out
+    })
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn on_the_emulated_smaract_platform_folder_frames_show_and_a_clicked_trial_avoids_the_zone() {
+    use common::emulated;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Arc;
+    if tools_missing() {
+        return;
+    }
+    // The instrument: the MCS emulator on loopback, its SEM writing frames into a folder, and
+    // the workspace serving the platform file that names both.
+    let d = tempfile::tempdir().unwrap();
+    let frames = d.path().join("frames");
+    std::fs::create_dir_all(&frames).unwrap();
+    let emu = Arc::new(emulated::emulator(&frames, 21));
+    emulated::wait_for_frames(&emu, 1);
+    let plat = emulated::platform_file(d.path(), &emu, &frames);
+    let data = d.path().join("data");
+    let mut cfg = Config::local(0, &data);
+    cfg.platform = Some(plat);
+    let server = Server::start(cfg).unwrap();
+    let driver = start_driver();
+    let c = browser(&driver).await;
+
+    // The live view shows the folder's frames (no simulated SEM), localized.
+    draw_plan(&c, &server.url(), &HW_POINTS, HW_ZONE_CENTER, HW_ZONE_RC).await;
+    assert_eq!(dataset(&c, "microscope").await, "folder");
+    let info = js(
+        &c,
+        "return document.getElementById('frameinfo').textContent;",
+        vec![],
+    )
+    .await;
+    assert!(
+        info.as_str().unwrap().starts_with("idle (folder) frame"),
+        "{info}"
+    );
+    let tip = js(&c, "return window.workspace.tip();", vec![]).await;
+    assert!(
+        tip["x_um"].as_f64().unwrap().abs() < 3.0 && tip["y_um"].as_f64().unwrap().abs() < 3.0,
+        "the probe is found at the stage origin: {tip}"
+    );
+    for id in ["sensor", "scan", "speed"] {
+        let off = js(
+            &c,
+            "return document.getElementById(arguments[0]).disabled;",
+            vec![json!(id)],
+        )
+        .await;
+        assert_eq!(off, json!(true), "{id} is the platform's, not the page's");
+    }
+    js(&c, "document.getElementById('vd').value = '4';", vec![]).await;
+    screenshot(&c, "emulated_drawn.png").await;
+
+    // Start: the trial runs on the wall clock through the driver and the folder source.
+    let done = Arc::new(AtomicBool::new(false));
+    let sampler = sample_truth(emu.clone(), done.clone());
+    let stops_before = emulated::stops(&emu);
+    c.find(Locator::Id("start"))
+        .await
+        .unwrap()
+        .click()
+        .await
+        .unwrap();
+    wait_for(&c, "runState", "the run starts", |v| v != "idle").await;
+    wait_for(&c, "steps", "three control steps", |v| count(v) >= 3).await;
+    screenshot(&c, "emulated_running.png").await;
+    wait_for(&c, "runState", "the run ends", |v| v == "finished").await;
+    done.store(true, Ordering::Relaxed);
+    let truth = sampler.join().unwrap();
+    screenshot(&c, "emulated_finished.png").await;
+    let id = dataset(&c, "runId").await.as_str().unwrap().to_string();
+    let dir = data.join(&id);
+    let trials = table(&dir, "trials");
+    assert_eq!(
+        dataset(&c, "outcome").await,
+        "completed",
+        "{:?}",
+        strings(&trials, "reason")
+    );
+    let plan: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("plan.json")).unwrap()).unwrap();
+    let zone = &plan["zones"][0];
+    let center = [
+        zone["center_um"][0].as_f64().unwrap(),
+        zone["center_um"][1].as_f64().unwrap(),
+    ];
+    let r_s = zone["r_s_um"].as_f64().unwrap();
+    // The emulator's ground truth (never seen by the run) stayed outside the safety disc.
+    assert!(truth.len() > 100, "{} truth samples", truth.len());
+    let rho = emulated::min_distance_um(&truth, center);
+    println!("emulated platform: true min ρ {rho:.2} µm, r_s {r_s:.2} µm");
+    assert!(rho >= r_s, "true ρ {rho} < r_s {r_s}");
+    let end = truth[truth.len() - 1];
+    assert!(
+        (end[0] - 60.0).hypot(end[1]) < 6.0,
+        "the tip ended at {end:?}, not at the last clicked point"
+    );
+    // The run's tables: no truth on hardware, frames localized, the axes stopped at the end.
+    assert_eq!(strings(&trials, "outcome"), vec!["completed"]);
+    let steps = table(&dir, "steps");
+    assert!(floats(&steps, "x_true_um").iter().all(|v| v.is_nan()));
+    assert!(table(&dir, "trial_localization").height() >= 3);
+    assert!(emulated::stops(&emu) > stops_before);
+
+    // Start again and press Stop: aborted, and the emulated stage stands still.
+    c.find(Locator::Id("start"))
+        .await
+        .unwrap()
+        .click()
+        .await
+        .unwrap();
+    wait_for(&c, "runId", "a second run", |v| {
+        v.as_str() != Some(id.as_str())
+    })
+    .await;
+    wait_for(&c, "runState", "the second run runs", |v| v == "running").await;
+    wait_for(&c, "steps", "two control steps", |v| count(v) >= 2).await;
+    let stops_before = emulated::stops(&emu);
+    c.find(Locator::Id("stop"))
+        .await
+        .unwrap()
+        .click()
+        .await
+        .unwrap();
+    wait_for(&c, "runState", "the run ends", |v| v == "finished").await;
+    assert_eq!(dataset(&c, "outcome").await, "aborted");
+    assert!(
+        emulated::stops(&emu) > stops_before,
+        "stops sent to the controller"
+    );
+    // Every burst ends within the MCS driver's burst limit; after that the tip stands still.
+    std::thread::sleep(Duration::from_secs(2));
+    let p0 = emu.true_position_um();
+    std::thread::sleep(Duration::from_secs(1));
+    let p1 = emu.true_position_um();
+    assert!(
+        (p1[0] - p0[0]).hypot(p1[1] - p0[1]) < 0.05,
+        "the stage still moves after Stop: {p0:?} → {p1:?}"
+    );
+    c.close().await.unwrap();
     server.shutdown();
 }

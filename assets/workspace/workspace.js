@@ -287,8 +287,11 @@
   function plots() {
     const run = S.run || S.lastPlan;
     const zones = (run && run.plan && run.plan.zones) || [];
-    plot($("rhoplot"), zones.map((z, j) => ({ v: S.steps.map((r) => (r.rho_true_um || [])[j] ?? (r.rho_um || [])[j]), c: COLORS[j % 4] })),
-      zones.map((z, j) => ({ v: z.r_s_um, c: COLORS[j % 4] })), "ρ to each zone (true; dashed: r_s) [µm]");
+    // The true ρ where the platform has a truth (simulation), else the measured one (hardware).
+    const truth = S.steps.some((r) => (r.rho_true_um || []).some((v) => v !== null && isFinite(v)));
+    const key = truth ? "rho_true_um" : "rho_um";
+    plot($("rhoplot"), zones.map((z, j) => ({ v: S.steps.map((r) => (r[key] || [])[j] ?? null), c: COLORS[j % 4] })),
+      zones.map((z, j) => ({ v: z.r_s_um, c: COLORS[j % 4] })), `ρ to each zone (${truth ? "true" : "measured"}; dashed: r_s) [µm]`);
     const l = S.limits || {};
     plot($("aplot"), [{ v: S.steps.map((r) => r.stopped[0] ? null : r.amplitude_v[0]), c: "#ff8a80" }, { v: S.steps.map((r) => r.stopped[1] ? null : r.amplitude_v[1]), c: "#82b1ff" }],
       l.amplitude_min_v ? [{ v: l.amplitude_min_v[0], c: "#ff8a80" }, { v: l.amplitude_max_v[0], c: "#777" }, { v: l.amplitude_min_v[1], c: "#82b1ff" }] : [], "a_x (red), a_y (blue) vs (15) [V]");
@@ -315,7 +318,7 @@
         if (!S.fitted) { S.fitted = true; fitView(); }
         const t = meta && meta.tip;
         $("tip").textContent = t ? `tip: x ${fmt(t.x_um)} y ${fmt(t.y_um)} µm  score ${t.score.toFixed(3)}  ${t.status}` : "tip: not localized";
-        $("frameinfo").textContent = `${meta.source} frame #${meta.seq}  t ${fmt(meta.t_s, 1)} s  ${meta.scale_um_per_px} µm/px`;
+        $("frameinfo").textContent = `${meta.source} (${S.microscope || "sim"}) frame #${meta.seq}  t ${fmt(meta.t_s, 1)} s  ${meta.scale_um_per_px} µm/px`;
         draw();
         return;
       }
@@ -324,6 +327,14 @@
         case "frame": S.pendingMeta = m; break;
         case "hello":
           S.defaults = m.defaults; S.limits = m.limits; setRole(m.controller); setRun(m.running);
+          S.microscope = (m.microscope && m.microscope.source) || "sim";
+          document.body.dataset.microscope = S.microscope;
+          // A platform's own microscope: the simulated SEM's choices do not apply.
+          for (const id of ["sensor", "scan", "speed"]) {
+            $(id).disabled = S.microscope !== "sim";
+            $(id).title = S.microscope !== "sim" ? "set by the platform file (" + S.microscope + " microscope)" : "";
+          }
+          if (m.microscope && m.microscope.error) say(m.microscope.error, true);
           if (m.running && m.running.plan) { S.lastPlan = m.running; }
           break;
         case "control": setRole(m.controller); break;
@@ -408,6 +419,8 @@
       return [s[0] * r.width / canvas.width - r.width / 2, s[1] * r.height / canvas.height - r.height / 2];
     },
     drawing: () => ({ points: S.points, zones: S.zones }),
+    // The localized tip of the latest frame (null before the first or when not found).
+    tip: () => (S.meta && S.meta.tip) || null,
     plan,
   };
 

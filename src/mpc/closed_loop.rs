@@ -594,7 +594,8 @@ impl Evaluator {
 
 /// Outcome and reason of a trial that reached the loop's end criterion at the path end:
 /// completed only if the tip (true, else the estimate) is within `end_radius_um` of the end
-/// point, its continued projection reached L − `end_radius_um` and no checkpoint was missed.
+/// point, its continued projection reached L − `end_radius_um` and no checkpoint was missed (the
+/// true tip's, else — hardware — the estimate's at every control step).
 fn end_outcome(
     cfg: &ClosedLoopConfig,
     l_um: f64,
@@ -879,8 +880,12 @@ fn closed_loop(
                     .save_last_qp(&dir.join(format!("qp_trial{}_k{}.json", cfg.trial, step.k)))?;
             }
         }
-        // Evaluation at the control instant.
+        // Evaluation at the control instant. Without truth (hardware) the path checkpoints
+        // and the continued projection follow the measured trajectory.
         let (err, rho_true, q) = ev.eval(truth, false);
+        if truth.is_none() && estimate[0].is_finite() {
+            ev.track(estimate);
+        }
         if let Some(lp) = last_true {
             if q[0].is_finite() {
                 true_len += norm(sub(q, lp));

@@ -198,9 +198,23 @@ pub struct App {
     control: Mutex<Control>,
     run: Mutex<Option<ActiveRun>>,
     last_run: Mutex<Option<Value>>,
-    idle_frame: Mutex<Option<Frame>>,
+    idle_frame: Mutex<Option<(Frame, Option<Measurement>)>>,
     idle_scan_mode: u8,
+    /// The microscope of the idle view (`sim`, `replay`, `folder`, `capture`) and its last
+    /// error (cleared by the next frame).
+    idle_source: &'static str,
+    idle_error: Mutex<Option<String>>,
     shutting_down: AtomicBool,
+}
+
+/// The microscope between runs: the simulated SEM scanning a still probe, or the platform's
+/// recorded or live frames (`[microscope]` source `replay`, `folder`, `capture`).
+enum IdleMicroscope {
+    Sim(Sem, Localizer),
+    Live {
+        config: crate::device::MicroscopeConfig,
+        opened: Option<(crate::feedback::BoxedFrameSource, Localizer)>,
+    },
 }
 
 /// The objects of the idle scene (stage frame, µm): obstacles for the operator to draw zones
@@ -241,20 +255,52 @@ impl App {
                     .and_then(|t| t.parse::<toml::Table>().ok())
                     .is_some_and(|t| t.contains_key("stage"));
                 if is_devices {
-                    crate::device::Platform::from_file(&abs).map_err(|e| bad(e.to_string()))?;
-                    Some(super::plan::ServePlatform::Devices(abs))
+                    let devices =
+                        crate::device::Platform::from_file(&abs).map_err(|e| bad(e.to_string()))?;
+                    Some((super::plan::ServePlatform::Devices(abs), Some(devices)))
                 } else {
                     PlatformParams::from_file(&abs).map_err(|e| bad(e.to_string()))?;
-                    Some(super::plan::ServePlatform::Params(abs))
+                    Some((super::plan::ServePlatform::Params(abs), None))
                 }
             }
             None => None,
         };
-        SemConfig {
-            scan_mode: cfg.idle_scan_mode,
-            ..Default::default()
-        }
-        .validate()?;
+        let (platform, devices) = match platform {
+            Some((p, d)) => (Some(p), d),
+            None => (None, None),
+        };
+        // The idle view shows the platform's microscope: its own frames when it has a live or
+        // recorded source (opened now, so a wrong `[microscope]` table fails at start), else
+        // the simulated SEM at the platform's (or the configured) scan mode.
+        let (idle, idle_scan_mode) = match devices.map(|d| d.microscope) {
+            Some(config @ crate::device::MicroscopeConfig::Live { .. }) => {
+                let (source, localizer, _) =
+                    crate::feedback::live_source(&config).map_err(|reason| {
+                        ServeError::Platform {
+                            path: cfg.platform.as_ref().unwrap().display().to_string(),
+                            reason,
+                        }
+                    })?;
+                let opened = Some((source, localizer));
+                (IdleMicroscope::Live { config, opened }, cfg.idle_scan_mode)
+            }
+            Some(crate::device::MicroscopeConfig::Sim { scan_mode }) => {
+                let (sem, loc) = idle_sem(scan_mode)?;
+                (IdleMicroscope::Sim(sem, loc), scan_mode)
+            }
+            None => {
+                let (sem, loc) = idle_sem(cfg.idle_scan_mode)?;
+                (IdleMicroscope::Sim(sem, loc), cfg.idle_scan_mode)
+            }
+        };
+        let idle_source = match &idle {
+            IdleMicroscope::Sim(..) => "sim",
+            IdleMicroscope::Live { config, .. } => match config.source() {
+                "replay" => "replay",
+                "capture" => "capture",
+                _ => "folder",
+            },
+        };
         let (frames, _) = watch::channel(None);
         let (events, _) = broadcast::channel(EVENT_BUFFER);
         let app = Arc::new(App {
@@ -268,14 +314,18 @@ impl App {
             run: Mutex::new(None),
             last_run: Mutex::new(None),
             idle_frame: Mutex::new(None),
-            idle_scan_mode: cfg.idle_scan_mode,
+            idle_scan_mode,
+            idle_source,
+            idle_error: Mutex::new(None),
             shutting_down: AtomicBool::new(false),
         });
-        let sem = idle_sem(cfg.idle_scan_mode)?;
         let a = app.clone();
         std::thread::Builder::new()
-            .name("nanompc-idle-sem".into())
-            .spawn(move || a.idle_loop(sem))
+            .name("nanompc-idle-view".into())
+            .spawn(move || match idle {
+                IdleMicroscope::Sim(sem, localizer) => a.idle_loop(sem, localizer),
+                IdleMicroscope::Live { config, opened } => a.idle_live_loop(config, opened),
+            })
             .map_err(|e| ServeError::Runtime(e.to_string()))?;
         let a = app.clone();
         std::thread::Builder::new()
@@ -310,7 +360,7 @@ impl App {
     }
 
     /// The microscope between runs: scans a still probe at the scan rate.
-    fn idle_loop(self: Arc<App>, (mut sem, mut localizer): (Sem, Localizer)) {
+    fn idle_loop(self: Arc<App>, mut sem: Sem, mut localizer: Localizer) {
         // Never driven: the probe rests at the stage origin, where a trial starts.
         let model: Arc<dyn crate::axis::VelocityModel> = crate::script::trial::default_maps();
         let Ok(mut stage) = IdealStage::new(model, 1.0e3) else {
@@ -323,19 +373,86 @@ impl App {
                 continue;
             }
             match sem.acquire(&mut stage) {
-                Ok(frame) => {
-                    let m = localizer.localize(&frame, None).ok();
-                    self.slot.put(&frame, m.as_ref(), "idle");
-                    *self.idle_frame.lock().unwrap() = Some(frame);
-                }
-                Err(e) => tracing::warn!("idle SEM frame: {e}"),
+                Ok(frame) => self.show_idle(frame, &mut localizer),
+                Err(e) => self.idle_failed(format!("idle SEM frame: {e}")),
             }
             // Wait one frame time (the scan itself is simulated instantly).
-            let t = std::time::Instant::now();
-            while t.elapsed().as_secs_f64() < period && !self.shutting_down() && !self.run_active()
-            {
-                std::thread::sleep(Duration::from_millis(50));
+            self.idle_wait(period);
+        }
+    }
+
+    /// The platform's own microscope between runs: waits for its frames (a folder or a
+    /// camera) or plays its recording at the frame period (a replay, from the start again at
+    /// its end). The source is closed while a run is active — the run opens the microscope
+    /// itself, and a camera cannot be opened twice — and reopened after it; a source that
+    /// fails is reported (status `microscope.error`, an `error` event) and reopened every
+    /// second.
+    fn idle_live_loop(
+        self: Arc<App>,
+        config: crate::device::MicroscopeConfig,
+        mut opened: Option<(crate::feedback::BoxedFrameSource, Localizer)>,
+    ) {
+        while !self.shutting_down() {
+            if self.run_active() {
+                opened = None;
+                std::thread::sleep(Duration::from_millis(100));
+                continue;
             }
+            if opened.is_none() {
+                match crate::feedback::live_source(&config) {
+                    Ok((source, localizer, _)) => opened = Some((source, localizer)),
+                    Err(e) => {
+                        self.idle_failed(format!("microscope: {e}"));
+                        self.idle_wait(1.0);
+                        continue;
+                    }
+                }
+            }
+            let (source, localizer) = opened.as_mut().expect("opened above");
+            match source.wait_frame(Duration::from_millis(200)) {
+                Ok(Some(frame)) => {
+                    self.show_idle(frame, localizer);
+                    if !source.is_live() {
+                        self.idle_wait(source.frame_period_s().unwrap_or(1.0));
+                    }
+                }
+                Ok(None) => {}
+                Err(e) => {
+                    self.idle_failed(format!("microscope: {e}"));
+                    opened = None;
+                    self.idle_wait(1.0);
+                }
+            }
+        }
+    }
+
+    /// Localizes an idle frame (without a prediction) and publishes it.
+    fn show_idle(&self, frame: Frame, localizer: &mut Localizer) {
+        let m = localizer.localize(&frame, None).ok();
+        self.slot.put(&frame, m.as_ref(), "idle");
+        *self.idle_frame.lock().unwrap() = Some((frame, m));
+        *self.idle_error.lock().unwrap() = None;
+    }
+
+    /// Reports an idle-view failure once per distinct message (log, `error` event, status).
+    fn idle_failed(&self, message: String) {
+        let mut last = self.idle_error.lock().unwrap();
+        if last.as_deref() != Some(message.as_str()) {
+            tracing::warn!("{message}");
+            let _ = self.events.send(
+                json!({"type": "error", "message": message})
+                    .to_string()
+                    .into(),
+            );
+            *last = Some(message);
+        }
+    }
+
+    /// Sleeps up to `period_s`, ending early when a run starts or the server shuts down.
+    fn idle_wait(&self, period_s: f64) {
+        let t = std::time::Instant::now();
+        while t.elapsed().as_secs_f64() < period_s && !self.shutting_down() && !self.run_active() {
+            std::thread::sleep(Duration::from_millis(50));
         }
     }
 
@@ -423,6 +540,10 @@ impl App {
             "last_run": self.last_run.lock().unwrap().clone(),
             "token_required": self.token.is_some(),
             "idle_scan_mode": self.idle_scan_mode,
+            "microscope": {
+                "source": self.idle_source,
+                "error": self.idle_error.lock().unwrap().clone(),
+            },
             "platform": self.platform.as_ref().map(|p| p.path().display().to_string()),
             "data_dir": self.data_dir.display().to_string(),
             "defaults": plan_defaults(),
@@ -432,12 +553,16 @@ impl App {
 
     /// Zones proposed by obstacle detection on the latest idle frame.
     pub fn detect(&self) -> Result<Value, String> {
-        let frame = self.idle_frame.lock().unwrap().clone();
-        let Some(frame) = frame else {
+        let idle = self.idle_frame.lock().unwrap().clone();
+        let Some((frame, m)) = idle else {
             return Err("no idle frame yet".into());
         };
-        // The probe is bright too: keep its tip region out of the proposals.
-        let tip = frame.um_to_px([0.0, 0.0]);
+        // The probe is bright too: keep its tip region out of the proposals (where the
+        // localizer found it, else at the stage origin where a trial starts).
+        let tip = match m.filter(|m| m.status.is_valid()) {
+            Some(m) => [m.x_px, m.y_px],
+            None => frame.um_to_px([0.0, 0.0]),
+        };
         let cfg = DetectionConfig {
             exclude_px: vec![[tip[0] - 30.0, tip[1] - 30.0, tip[0] + 30.0, tip[1] + 30.0]],
             ..Default::default()

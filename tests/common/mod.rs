@@ -2,6 +2,8 @@
 //! of a served plan from the command line (`serve_api`, `serve_browser`).
 #![allow(dead_code)]
 
+pub mod emulated;
+
 use polars::prelude::DataFrame;
 use std::path::{Path, PathBuf};
 
