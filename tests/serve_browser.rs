@@ -209,6 +209,16 @@ async fn draw_plan(c: &Client, url: &str, points: &[[f64; 2]], zone_center: [f64
     assert_eq!(count(&dataset(c, "zones").await), 1);
 }
 
+/// Clicks the element with id `id`.
+async fn click_id(c: &Client, id: &str) {
+    c.find(Locator::Id(id))
+        .await
+        .unwrap()
+        .click()
+        .await
+        .unwrap();
+}
+
 async fn select(c: &Client, id: &str, value: &str) {
     js(
         c,
@@ -237,12 +247,7 @@ async fn an_obstacle_trial_from_mouse_clicks_completes_and_reruns_from_its_plan(
     screenshot(&c, "drawn.png").await;
     select(&c, "speed", "max").await;
     select(&c, "sensor", "sem").await;
-    c.find(Locator::Id("start"))
-        .await
-        .unwrap()
-        .click()
-        .await
-        .unwrap();
+    click_id(&c, "start").await;
     wait_for(&c, "runState", "the run starts", |v| v != "idle").await;
     let _ = std::fs::remove_file(shots_dir().join("running.png"));
     let mut mid_shot = false;
@@ -328,20 +333,10 @@ async fn stop_mid_run_aborts_with_the_axes_stopped() {
     }
     let (data, server, _driver, c) = session().await;
     select(&c, "speed", "x10").await;
-    c.find(Locator::Id("start"))
-        .await
-        .unwrap()
-        .click()
-        .await
-        .unwrap();
+    click_id(&c, "start").await;
     wait_for(&c, "steps", "three control steps", |v| count(v) >= 3).await;
     screenshot(&c, "before_stop.png").await;
-    c.find(Locator::Id("stop"))
-        .await
-        .unwrap()
-        .click()
-        .await
-        .unwrap();
+    click_id(&c, "stop").await;
     wait_for(&c, "runState", "the run ends", |v| v == "finished").await;
     screenshot(&c, "stopped.png").await;
     assert_eq!(dataset(&c, "outcome").await, "aborted");
@@ -439,12 +434,7 @@ async fn on_the_emulated_smaract_platform_folder_frames_show_and_a_clicked_trial
     let done = Arc::new(AtomicBool::new(false));
     let sampler = sample_truth(emu.clone(), done.clone());
     let stops_before = emulated::stops(&emu);
-    c.find(Locator::Id("start"))
-        .await
-        .unwrap()
-        .click()
-        .await
-        .unwrap();
+    click_id(&c, "start").await;
     wait_for(&c, "runState", "the run starts", |v| v != "idle").await;
     wait_for(&c, "steps", "three control steps", |v| count(v) >= 3).await;
     screenshot(&c, "emulated_running.png").await;
@@ -487,12 +477,7 @@ async fn on_the_emulated_smaract_platform_folder_frames_show_and_a_clicked_trial
     assert!(emulated::stops(&emu) > stops_before);
 
     // Start again and press Stop: aborted, and the emulated stage stands still.
-    c.find(Locator::Id("start"))
-        .await
-        .unwrap()
-        .click()
-        .await
-        .unwrap();
+    click_id(&c, "start").await;
     wait_for(&c, "runId", "a second run", |v| {
         v.as_str() != Some(id.as_str())
     })
@@ -500,12 +485,7 @@ async fn on_the_emulated_smaract_platform_folder_frames_show_and_a_clicked_trial
     wait_for(&c, "runState", "the second run runs", |v| v == "running").await;
     wait_for(&c, "steps", "two control steps", |v| count(v) >= 2).await;
     let stops_before = emulated::stops(&emu);
-    c.find(Locator::Id("stop"))
-        .await
-        .unwrap()
-        .click()
-        .await
-        .unwrap();
+    click_id(&c, "stop").await;
     wait_for(&c, "runState", "the run ends", |v| v == "finished").await;
     assert_eq!(dataset(&c, "outcome").await, "aborted");
     assert!(
