@@ -32,6 +32,11 @@ const ZONE_RC: f64 = 12.0;
 /// The page's default r_s − r_c.
 const ZONE_MARGIN: f64 = 2.0;
 
+/// The tests take turns: the emulated-instrument test runs in real time (a control step later
+/// than the watchdog's deadline aborts it), so it must not share the two cores with a
+/// simulation running as fast as it can.
+static ONE_AT_A_TIME: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
 fn external_missing(why: &str) -> bool {
     if std::env::var("NANOMPC_REQUIRE_EXTERNAL").as_deref() == Ok("1") {
         panic!("NANOMPC_REQUIRE_EXTERNAL=1 but {why}");
@@ -243,6 +248,7 @@ async fn an_obstacle_trial_from_mouse_clicks_completes_and_reruns_from_its_plan(
     if tools_missing() {
         return;
     }
+    let _turn = ONE_AT_A_TIME.lock().await;
     let (data, server, _driver, c) = session().await;
     screenshot(&c, "drawn.png").await;
     select(&c, "speed", "max").await;
@@ -331,6 +337,7 @@ async fn stop_mid_run_aborts_with_the_axes_stopped() {
     if tools_missing() {
         return;
     }
+    let _turn = ONE_AT_A_TIME.lock().await;
     let (data, server, _driver, c) = session().await;
     select(&c, "speed", "x10").await;
     click_id(&c, "start").await;
@@ -385,6 +392,7 @@ async fn on_the_emulated_smaract_platform_folder_frames_show_and_a_clicked_trial
     if tools_missing() {
         return;
     }
+    let _turn = ONE_AT_A_TIME.lock().await;
     // The instrument: the MCS emulator on loopback, its SEM writing frames into a folder, and
     // the workspace serving the platform file that names both.
     let d = tempfile::tempdir().unwrap();
@@ -462,7 +470,11 @@ async fn on_the_emulated_smaract_platform_folder_frames_show_and_a_clicked_trial
     // The emulator's ground truth (never seen by the run) stayed outside the safety disc.
     assert!(truth.len() > 100, "{} truth samples", truth.len());
     let rho = emulated::min_distance_um(&truth, center);
-    println!("emulated platform: true min ρ {rho:.2} µm, r_s {r_s:.2} µm");
+    let late = floats(&table(&dir, "steps"), "late_s");
+    println!(
+        "emulated platform: true min ρ {rho:.2} µm, r_s {r_s:.2} µm, latest step {:.3} s late",
+        late.iter().cloned().fold(0.0, f64::max)
+    );
     assert!(rho >= r_s, "true ρ {rho} < r_s {r_s}");
     let end = truth[truth.len() - 1];
     assert!(
