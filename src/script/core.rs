@@ -21,7 +21,7 @@ pub struct TableHandle {
 
 /// A read-only table loaded from Parquet (or a snapshot of a live table).
 #[derive(Clone)]
-pub struct Frame {
+pub struct TableSnapshot {
     pub df: Rc<DataFrame>,
     pub source: String,
 }
@@ -269,7 +269,7 @@ impl ScriptModule for CoreModule {
     fn register(&self, engine: &mut Engine, session: &SessionRef) {
         engine
             .register_type_with_name::<TableHandle>("Table")
-            .register_type_with_name::<Frame>("Frame")
+            .register_type_with_name::<TableSnapshot>("TableSnapshot")
             .register_type_with_name::<ScriptRng>("Rng");
 
         // ---- tables ------------------------------------------------------------------
@@ -370,15 +370,15 @@ impl ScriptModule for CoreModule {
         reg!(
             engine,
             "frame",
-            ["table: Table", "Frame"],
-            |t: &mut TableHandle| -> RhaiResult<Frame> {
+            ["table: Table", "TableSnapshot"],
+            |t: &mut TableHandle| -> RhaiResult<TableSnapshot> {
                 let sess = upgrade(t)?;
                 let mut sess = sess.borrow_mut();
                 let df = match sess.table_ref(&t.name) {
                     Some(b) => b.frame().map_err(lib_err("frame"))?,
                     None => DataFrame::empty(),
                 };
-                Ok(Frame {
+                Ok(TableSnapshot {
                     df: Rc::new(df),
                     source: t.name.clone(),
                 })
@@ -449,8 +449,8 @@ impl ScriptModule for CoreModule {
         reg!(
             engine,
             "load_table",
-            ["name_or_path: string", "Frame"],
-            move |what: &str| -> RhaiResult<Frame> {
+            ["name_or_path: string", "TableSnapshot"],
+            move |what: &str| -> RhaiResult<TableSnapshot> {
                 let sess = s.upgrade().expect("session outlives the engine");
                 let sess = sess.borrow();
                 // A table of this run by name, else a path (file or partitioned folder).
@@ -467,7 +467,7 @@ impl ScriptModule for CoreModule {
                     }
                     store::parquet::read_table(&p).map_err(lib_err("load_table"))?
                 };
-                Ok(Frame {
+                Ok(TableSnapshot {
                     df: Rc::new(df),
                     source: what.to_string(),
                 })
@@ -478,32 +478,32 @@ impl ScriptModule for CoreModule {
         reg!(
             engine,
             "len",
-            ["frame: Frame", "int"],
-            |f: &mut Frame| f.df.height() as i64
+            ["snapshot: TableSnapshot", "int"],
+            |f: &mut TableSnapshot| f.df.height() as i64
         );
         reg!(
             engine,
             "columns",
-            ["frame: Frame", "array"],
-            |f: &mut Frame| names_array(&f.df)
+            ["snapshot: TableSnapshot", "array"],
+            |f: &mut TableSnapshot| names_array(&f.df)
         );
         reg!(
             engine,
             "column",
-            ["frame: Frame", "name: string", "array"],
-            |f: &mut Frame, name: &str| { column_array(&f.df, name, "column") }
+            ["snapshot: TableSnapshot", "name: string", "array"],
+            |f: &mut TableSnapshot, name: &str| { column_array(&f.df, name, "column") }
         );
         reg!(
             engine,
             "row",
-            ["frame: Frame", "index: int", "map"],
-            |f: &mut Frame, i: i64| frame_row(&f.df, i)
+            ["snapshot: TableSnapshot", "index: int", "map"],
+            |f: &mut TableSnapshot, i: i64| frame_row(&f.df, i)
         );
         reg!(
             engine,
             "mean",
-            ["frame: Frame", "column: string", "float"],
-            |f: &mut Frame, name: &str| -> RhaiResult<f64> {
+            ["snapshot: TableSnapshot", "column: string", "float"],
+            |f: &mut TableSnapshot, name: &str| -> RhaiResult<f64> {
                 let v = numeric(&f.df, name, "mean")?;
                 if v.is_empty() {
                     return fail(format!("mean(): column `{name}` has no values"));
@@ -514,16 +514,16 @@ impl ScriptModule for CoreModule {
         reg!(
             engine,
             "sum",
-            ["frame: Frame", "column: string", "float"],
-            |f: &mut Frame, name: &str| -> RhaiResult<f64> {
+            ["snapshot: TableSnapshot", "column: string", "float"],
+            |f: &mut TableSnapshot, name: &str| -> RhaiResult<f64> {
                 Ok(numeric(&f.df, name, "sum")?.iter().sum())
             }
         );
         reg!(
             engine,
             "min",
-            ["frame: Frame", "column: string", "float"],
-            |f: &mut Frame, name: &str| -> RhaiResult<f64> {
+            ["snapshot: TableSnapshot", "column: string", "float"],
+            |f: &mut TableSnapshot, name: &str| -> RhaiResult<f64> {
                 let v = numeric(&f.df, name, "min")?;
                 v.into_iter()
                     .reduce(f64::min)
@@ -533,8 +533,8 @@ impl ScriptModule for CoreModule {
         reg!(
             engine,
             "max",
-            ["frame: Frame", "column: string", "float"],
-            |f: &mut Frame, name: &str| -> RhaiResult<f64> {
+            ["snapshot: TableSnapshot", "column: string", "float"],
+            |f: &mut TableSnapshot, name: &str| -> RhaiResult<f64> {
                 let v = numeric(&f.df, name, "max")?;
                 v.into_iter()
                     .reduce(f64::max)
@@ -544,14 +544,14 @@ impl ScriptModule for CoreModule {
         reg!(
             engine,
             "to_string",
-            ["frame: Frame", "string"],
-            |f: &mut Frame| format!("{}", f.df)
+            ["snapshot: TableSnapshot", "string"],
+            |f: &mut TableSnapshot| format!("{}", f.df)
         );
         reg!(
             engine,
             "to_debug",
-            ["frame: Frame", "string"],
-            |f: &mut Frame| format!("{}", f.df)
+            ["snapshot: TableSnapshot", "string"],
+            |f: &mut TableSnapshot| format!("{}", f.df)
         );
 
         // ---- units of work -----------------------------------------------------------

@@ -32,7 +32,8 @@ pub mod units;
 pub mod vision;
 
 pub use self::core::{
-    column_array, from_json_exact, stream_seed, to_json_exact, to_json_plain, Frame, TableHandle,
+    column_array, from_json_exact, stream_seed, to_json_exact, to_json_plain, TableHandle,
+    TableSnapshot,
 };
 pub use error::{ScriptError, ScriptErrorKind};
 pub use modules::modules;
