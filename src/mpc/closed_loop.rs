@@ -449,7 +449,7 @@ pub struct TrialSummary {
     /// Trace samples with true ρ < r_s.
     pub clearance_violations: u64,
     pub safe_stops: u64,
-    /// Steps that needed the shifted plan or the slack retry.
+    /// Steps that needed the shifted plan, the slack retry or a re-plan with other directions.
     pub qp_fallbacks: u64,
     pub mean_solve_us: f64,
     pub max_solve_us: f64,
@@ -902,7 +902,7 @@ fn closed_loop(
         }
         if matches!(
             step.status,
-            StepStatus::ShiftedPlan | StepStatus::SlackRetry
+            StepStatus::ShiftedPlan | StepStatus::SlackRetry | StepStatus::Replanned
         ) {
             fallbacks += 1;
         }
