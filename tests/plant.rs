@@ -701,7 +701,7 @@ fn dead_zone_end_by_bisection() {
 const FINE_STEP_S: f64 = 20e-9;
 /// Agreement of the plant's per-period steps with the fine reference (relative; measured
 /// 0.7e-6..7e-6 at 90 V / 20 Hz, issue 13 asked for ≈ 1e-4).
-const FINE_AGREEMENT_REL: f64 = 2e-5;
+const FINE_AGREEMENT_REL: f64 = 1e-5;
 
 /// An independent integrator of the same physics, written from the documented equations
 /// (docs/plant.md) in SI units: classical RK4 at ≤ 20 ns over every ramp and flyback, with none
@@ -795,7 +795,7 @@ fn fine_reference_ramp_ends_um(
 }
 
 /// The default (event-driven) plant against the independent 20 ns reference at 90 V / 20 Hz:
-/// per-period steps agree to ≤ 2e-5 relative (measured 0.7e-6 (Y forward) to 7e-6 (Y
+/// per-period steps agree to ≤ 1e-5 relative (measured 0.7e-6 (Y forward) to 7e-6 (Y
 /// backward)); RK4 at the plant's 0.25 µs step is as far off, so the difference is that step.
 #[test]
 fn plant_agrees_with_an_independent_20_ns_reference() {

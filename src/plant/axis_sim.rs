@@ -13,7 +13,7 @@
 //! points are evaluated from the last committed grid state without committing, so logging at
 //! any rate yields bit-identical trajectories.
 
-use super::dynamics::{Dynamics, State, LEVELS, STICK_MARGIN};
+use super::dynamics::{Affine, Dynamics, State, LEVELS, STICK_MARGIN};
 use super::params::{dir_index, PlatformParams};
 use super::{Drive, PlantError};
 use crate::axis::{Axis, Direction};
@@ -65,31 +65,116 @@ struct Period {
 struct Segment {
     start_s: f64,
     len_us: f64,
-    u0_um: f64,
-    r_um_us: f64,
+    /// The input and the lag of its steady solution (stick model).
+    input: Affine,
     dir: usize,
     /// Reference integrator step for this segment [µs].
     ref_step_us: f64,
 }
 
-/// Slow drift of the measured position: constant rate plus a slow sinusoidal wander.
+/// One grid step: (state, τ [µs], settled contact offset, integrated while sliding).
+type Step = (State, f64, Option<f64>, bool);
+
+/// Slow drift of the measured position: constant rate plus a slow sinusoidal wander,
+/// x_drift(t) = r t + A (sin(ω t + φ) − sin φ) (docs/plant.md §4).
+///
+/// sin(ω t + φ) is evaluated from anchors at t_k = k Δ (ω Δ ≤ 0.01 rad):
+/// sin(ω t_k + φ) cos(ω δ) + cos(ω t_k + φ) sin(ω δ), δ = t − t_k, with short Taylor series of
+/// cos(ω δ) and sin(ω δ) (truncation < 3e-18). The anchor k is a function of t alone (the kept
+/// anchor only saves its two libm calls), so the drift stays a pure function of time.
 #[derive(Debug, Clone, Copy)]
 struct Drift {
     rate_um_s: f64,
     amplitude_um: f64,
     omega_rad_s: f64,
     phase_rad: f64,
+    /// sin(φ), computed once (the wander starts at 0).
+    sin_phase: f64,
+    /// Anchor spacing Δ [s] and its inverse.
+    anchor_step_s: f64,
+    inv_anchor_step: f64,
+    /// The anchor of the last `advance_to`.
+    anchor: DriftAnchor,
 }
 
+/// sin and cos of the wander phase at t_k = k Δ.
+#[derive(Debug, Clone, Copy)]
+struct DriftAnchor {
+    k: i64,
+    sin: f64,
+    cos: f64,
+}
+
+/// Largest phase step ω Δ between drift anchors [rad].
+const DRIFT_ANCHOR_PHASE_RAD: f64 = 0.01;
+
 impl Drift {
+    fn new(rate_um_s: f64, amplitude_um: f64, period_s: f64, phase_rad: f64) -> Drift {
+        let omega_rad_s = 2.0 * std::f64::consts::PI / period_s;
+        let anchor_step_s = (DRIFT_ANCHOR_PHASE_RAD / omega_rad_s).min(1.0);
+        let mut d = Drift {
+            rate_um_s,
+            amplitude_um,
+            omega_rad_s,
+            phase_rad,
+            sin_phase: phase_rad.sin(),
+            anchor_step_s,
+            inv_anchor_step: 1.0 / anchor_step_s,
+            anchor: DriftAnchor {
+                k: 0,
+                sin: 0.0,
+                cos: 0.0,
+            },
+        };
+        d.anchor = d.anchor_at(0);
+        d
+    }
+
+    #[inline]
+    fn is_off(&self) -> bool {
+        self.amplitude_um == 0.0 && self.rate_um_s == 0.0
+    }
+
+    #[inline]
+    fn anchor_index(&self, t_s: f64) -> i64 {
+        (t_s * self.inv_anchor_step) as i64
+    }
+
+    fn anchor_at(&self, k: i64) -> DriftAnchor {
+        let phase = self.omega_rad_s * (k as f64 * self.anchor_step_s) + self.phase_rad;
+        DriftAnchor {
+            k,
+            sin: phase.sin(),
+            cos: phase.cos(),
+        }
+    }
+
+    /// Keeps the anchor of `t_s` (called as the axis advances).
+    #[inline]
+    fn follow(&mut self, t_s: f64) {
+        let k = self.anchor_index(t_s);
+        if k != self.anchor.k && !self.is_off() {
+            self.anchor = self.anchor_at(k);
+        }
+    }
+
     #[inline]
     fn at(&self, t_s: f64) -> f64 {
-        if self.amplitude_um == 0.0 && self.rate_um_s == 0.0 {
+        if self.is_off() {
             return 0.0;
         }
+        let k = self.anchor_index(t_s);
+        let a = if k == self.anchor.k {
+            self.anchor
+        } else {
+            self.anchor_at(k)
+        };
+        let x = self.omega_rad_s * (t_s - k as f64 * self.anchor_step_s);
+        let x2 = x * x;
+        let sin_x = x * (1.0 - x2 * (1.0 / 6.0) * (1.0 - x2 * (1.0 / 20.0)));
+        let cos_x = 1.0 - x2 * 0.5 * (1.0 - x2 * (1.0 / 12.0) * (1.0 - x2 * (1.0 / 30.0)));
         self.rate_um_s * t_s
-            + self.amplitude_um
-                * ((self.omega_rad_s * t_s + self.phase_rad).sin() - self.phase_rad.sin())
+            + self.amplitude_um * ((a.sin * cos_x + a.cos * sin_x) - self.sin_phase)
     }
 }
 
@@ -113,6 +198,9 @@ pub struct AxisSimulator {
     tau_us: f64,
     /// Contact offset c when the transient has died out (closed-form mode).
     settled_c_um: Option<f64>,
+    /// The next grid step from the committed state when a query stopped short of it (it is a
+    /// pure function of the committed state, so keeping it changes nothing but the cost).
+    pending: Option<Step>,
     /// Number of committed integration steps (diagnostics and benchmarks).
     steps: u64,
     /// Committed steps that needed RK4 (sliding contact).
@@ -135,17 +223,18 @@ impl AxisSimulator {
             Dynamics::new(ap, ap.direction(Direction::Forward), h0_us),
             Dynamics::new(ap, ap.direction(Direction::Backward), h0_us),
         ];
+        let idle_input = dynamics[0].affine(0.0, 0.0);
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(axis.index() as u64 + 1);
         let r = &platform.realism;
         let rate_draw: f64 = rng.sample(StandardNormal);
         let phase_draw: f64 = rng.random::<f64>();
-        let drift = Drift {
-            rate_um_s: rate_draw * r.drift_rate_sigma_nm_s * 1e-3,
-            amplitude_um: r.drift_wander_amplitude_nm * 1e-3,
-            omega_rad_s: 2.0 * std::f64::consts::PI / r.drift_wander_period_s,
-            phase_rad: 2.0 * std::f64::consts::PI * phase_draw,
-        };
+        let drift = Drift::new(
+            rate_draw * r.drift_rate_sigma_nm_s * 1e-3,
+            r.drift_wander_amplitude_nm * 1e-3,
+            r.drift_wander_period_s,
+            2.0 * std::f64::consts::PI * phase_draw,
+        );
         AxisSimulator {
             axis,
             dynamics,
@@ -161,14 +250,14 @@ impl AxisSimulator {
             seg: Segment {
                 start_s: 0.0,
                 len_us: f64::INFINITY,
-                u0_um: 0.0,
-                r_um_us: 0.0,
+                input: idle_input,
                 dir: 0,
                 ref_step_us: RK4_MAX_STEP_US,
             },
             x: [0.0; 5],
             tau_us: 0.0,
             settled_c_um: Some(0.0),
+            pending: None,
             steps: 0,
             slide_steps: 0,
         }
@@ -232,11 +321,12 @@ impl AxisSimulator {
             if tau > self.tau_us {
                 self.x = self.eval(tau);
                 self.tau_us = tau;
+                self.pending = None;
             }
             if let Some(c) = self.settled_c_um {
-                self.x =
-                    self.current_dyn()
-                        .particular(self.seg.u0_um, self.seg.r_um_us, c, self.tau_us);
+                self.x = self
+                    .current_dyn()
+                    .particular(&self.seg.input, c, self.tau_us);
             }
             self.start_period(t_s);
         }
@@ -287,20 +377,20 @@ impl AxisSimulator {
         self.seg = Segment {
             start_s,
             len_us,
-            u0_um,
-            r_um_us,
+            input: self.dynamics[dir].affine(u0_um, r_um_us),
             dir,
             ref_step_us,
         };
         self.tau_us = 0.0;
+        self.pending = None;
     }
 
     fn next_segment(&mut self) {
         // Materialize the closed-form state at the segment end.
         if let Some(c) = self.settled_c_um {
-            self.x =
-                self.current_dyn()
-                    .particular(self.seg.u0_um, self.seg.r_um_us, c, self.seg.len_us);
+            self.x = self
+                .current_dyn()
+                .particular(&self.seg.input, c, self.seg.len_us);
         }
         self.settled_c_um = None;
         let p = self.period.expect("a finite segment belongs to a period");
@@ -319,21 +409,24 @@ impl AxisSimulator {
 
     /// Advances the committed state to the last grid point not after `t_s`.
     pub fn advance_to(&mut self, t_s: f64) {
+        self.drift.follow(t_s);
         loop {
             let tau_target = (t_s - self.seg.start_s) * 1e6;
             if tau_target >= self.seg.len_us {
                 while self.settled_c_um.is_none() && self.tau_us < self.seg.len_us {
-                    let (x, tau, settled, slide) = self.try_step();
+                    let (x, tau, settled, slide) = self.next_step();
                     self.commit(x, tau, settled, slide);
                 }
                 self.next_segment();
                 continue;
             }
             while self.settled_c_um.is_none() {
-                let (x, tau, settled, slide) = self.try_step();
-                if tau > tau_target {
+                let step = self.next_step();
+                if step.1 > tau_target {
+                    self.pending = Some(step);
                     break;
                 }
+                let (x, tau, settled, slide) = step;
                 self.commit(x, tau, settled, slide);
             }
             return;
@@ -349,16 +442,25 @@ impl AxisSimulator {
         self.slide_steps += slide as u64;
     }
 
+    /// The next grid step: the one kept from the last query, or a fresh [`Self::try_step`].
+    #[inline]
+    fn next_step(&mut self) -> Step {
+        match self.pending.take() {
+            Some(step) => step,
+            None => self.try_step(),
+        }
+    }
+
     /// The next grid step from the committed state (pure): (state, τ, settled offset).
-    fn try_step(&self) -> (State, f64, Option<f64>, bool) {
+    fn try_step(&self) -> Step {
         let seg = &self.seg;
         let d = self.current_dyn();
         let remaining = seg.len_us - self.tau_us;
         match self.integrator {
             Integrator::ReferenceRk4 => {
                 let h = seg.ref_step_us.min(remaining);
-                let u0 = seg.u0_um + seg.r_um_us * self.tau_us;
-                let x = d.rk4_step(&self.x, u0, seg.r_um_us, h);
+                let u0 = seg.input.u0_um + seg.input.r_um_us * self.tau_us;
+                let x = d.rk4_step(&self.x, u0, seg.input.r_um_us, h);
                 let tau = if h == remaining {
                     seg.len_us
                 } else {
@@ -368,26 +470,22 @@ impl AxisSimulator {
             }
             Integrator::EventDriven => {
                 if d.is_elastic(&self.x) {
-                    let (e, c) = d.deviation(&self.x, seg.u0_um, seg.r_um_us, self.tau_us);
-                    let (zb, xb) = d.bounds_um(d.transient_energy_j(&e));
+                    let (e, c) = d.deviation(&self.x, &seg.input, self.tau_us);
+                    let energy = d.transient_energy_j(&e);
+                    let zb = d.z_bound_um(energy);
                     if zb <= STICK_MARGIN * d.z_ba_um {
-                        if xb <= SETTLE_TOLERANCE_UM {
-                            let x = d.particular(seg.u0_um, seg.r_um_us, c, self.tau_us);
+                        if d.slider_bound_um(energy, zb) <= SETTLE_TOLERANCE_UM {
+                            let x = d.particular(&seg.input, c, self.tau_us);
                             return (x, self.tau_us, Some(c), false);
                         }
-                        let big = d.h0_us * 4f64.powi(LEVELS as i32 - 1);
+                        let big = d.level_us[LEVELS - 1];
                         let (h, tau) = clip(big, remaining, self.tau_us, seg.len_us);
                         let e2 = d.propagate(&e, h);
-                        return (
-                            d.from_deviation(&e2, seg.u0_um, seg.r_um_us, c, tau),
-                            tau,
-                            None,
-                            false,
-                        );
+                        return (d.from_deviation(&e2, &seg.input, c, tau), tau, None, false);
                     }
                     let (h, tau) = clip(d.h0_us, remaining, self.tau_us, seg.len_us);
                     let e2 = d.propagate(&e, h);
-                    let x2 = d.from_deviation(&e2, seg.u0_um, seg.r_um_us, c, tau);
+                    let x2 = d.from_deviation(&e2, &seg.input, c, tau);
                     if d.is_safely_elastic(&x2) {
                         return (x2, tau, None, false);
                     }
@@ -402,12 +500,12 @@ impl AxisSimulator {
     fn rk4_span(&self, x0: &State, tau0: f64, h: f64) -> State {
         let seg = &self.seg;
         let d = self.current_dyn();
-        let n = (h / SLIDE_SUBSTEP_US - 1e-9).ceil().max(1.0) as usize;
+        let n = ceil_count(h / SLIDE_SUBSTEP_US - 1e-9);
         let hs = h / n as f64;
         let mut x = *x0;
         for i in 0..n {
-            let u0 = seg.u0_um + seg.r_um_us * (tau0 + i as f64 * hs);
-            x = d.rk4_step(&x, u0, seg.r_um_us, hs);
+            let u0 = seg.input.u0_um + seg.input.r_um_us * (tau0 + i as f64 * hs);
+            x = d.rk4_step(&x, u0, seg.input.r_um_us, hs);
         }
         x
     }
@@ -418,7 +516,7 @@ impl AxisSimulator {
         let seg = &self.seg;
         let d = self.current_dyn();
         if let Some(c) = self.settled_c_um {
-            return d.particular(seg.u0_um, seg.r_um_us, c, tau);
+            return d.particular(&seg.input, c, tau);
         }
         let dt = tau - self.tau_us;
         if dt <= 0.0 {
@@ -426,14 +524,14 @@ impl AxisSimulator {
         }
         match self.integrator {
             Integrator::ReferenceRk4 => {
-                let u0 = seg.u0_um + seg.r_um_us * self.tau_us;
-                d.rk4_step(&self.x, u0, seg.r_um_us, dt)
+                let u0 = seg.input.u0_um + seg.input.r_um_us * self.tau_us;
+                d.rk4_step(&self.x, u0, seg.input.r_um_us, dt)
             }
             Integrator::EventDriven => {
                 if d.is_elastic(&self.x) {
-                    let (e, c) = d.deviation(&self.x, seg.u0_um, seg.r_um_us, self.tau_us);
-                    let (zb, _) = d.bounds_um(d.transient_energy_j(&e));
-                    let x2 = d.from_deviation(&d.propagate(&e, dt), seg.u0_um, seg.r_um_us, c, tau);
+                    let (e, c) = d.deviation(&self.x, &seg.input, self.tau_us);
+                    let zb = d.z_bound_um(d.transient_energy_j(&e));
+                    let x2 = d.from_deviation(&d.propagate(&e, dt), &seg.input, c, tau);
                     if zb <= STICK_MARGIN * d.z_ba_um || d.is_safely_elastic(&x2) {
                         return x2;
                     }
@@ -453,6 +551,13 @@ impl AxisSimulator {
     pub fn position_um(&self, t_s: f64) -> f64 {
         self.state_at(t_s)[2] + self.drift.at(t_s)
     }
+}
+
+/// ⌈q⌉ as a count, at least 1 (`f64::ceil` is a libm call on baseline x86-64).
+#[inline]
+fn ceil_count(q: f64) -> usize {
+    let n = q as usize;
+    (if (n as f64) < q { n + 1 } else { n }).max(1)
 }
 
 #[inline]
@@ -502,6 +607,47 @@ mod tests {
         // Flyback phase just before a boundary.
         a.advance_to(0.06 - 2e-6);
         assert_eq!(a.phase, Phase::Flyback);
+    }
+
+    /// The anchored drift is the documented r t + A (sin(ω t + φ) − sin φ) to rounding, and a
+    /// pure function of time: the same bits whatever was queried or advanced before.
+    #[test]
+    fn drift_is_the_documented_wander_and_a_function_of_time_alone() {
+        let a = sim(Integrator::EventDriven, 7);
+        let d = a.drift;
+        let times: Vec<f64> = (0..4000)
+            .map(|i| i as f64 * 0.7519 + 1e-3 * (i % 7) as f64)
+            .collect();
+        let mut following = d;
+        for &t in &times {
+            let direct = d.rate_um_s * t
+                + d.amplitude_um * ((d.omega_rad_s * t + d.phase_rad).sin() - d.phase_rad.sin());
+            assert!((d.at(t) - direct).abs() <= 1e-16 * (1.0 + t), "t = {t}");
+            following.follow(t);
+            assert_eq!(following.at(t).to_bits(), d.at(t).to_bits(), "t = {t}");
+        }
+        following.follow(1234.5);
+        for &t in times.iter().rev() {
+            assert_eq!(following.at(t).to_bits(), d.at(t).to_bits(), "t = {t}");
+        }
+        assert!(d.amplitude_um > 0.0 && d.anchor_step_s <= 1.0);
+    }
+
+    #[test]
+    fn ceil_count_is_ceil() {
+        for q in [
+            -0.3,
+            0.0,
+            1e-12,
+            0.5,
+            1.0,
+            3.999_999_999,
+            4.0,
+            4.000_000_1,
+            1e6 + 0.5,
+        ] {
+            assert_eq!(ceil_count(q), (q as f64).ceil().max(1.0) as usize, "{q}");
+        }
     }
 
     #[test]

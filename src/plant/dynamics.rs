@@ -20,6 +20,84 @@ pub const LEVELS: usize = 7;
 /// that a stick step cannot skip over the start of sliding between two checks.
 pub const STICK_MARGIN: f64 = 0.97;
 
+/// An affine piezo input u(τ) = u0 + r τ [µm, µm/µs] and the lag c_p r / k_p [µm] of the
+/// steady piezo motion behind it ([`Dynamics::affine`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Affine {
+    pub u0_um: f64,
+    pub r_um_us: f64,
+    pub lag_um: f64,
+}
+
+/// Precomputed factors of the right-hand side, internal units.
+#[derive(Debug, Clone)]
+struct RhsFactors {
+    /// σ0 [N/µm], k_p [N/µm].
+    sigma0_n_per_um: f64,
+    kp_n_per_um: f64,
+    /// 1/m_p and 1/m_s as accelerations per force [µm/µs² per N].
+    piezo_acc_per_n: f64,
+    slider_acc_per_n: f64,
+    /// 1/v_s [µs/µm].
+    inv_stribeck: f64,
+    /// z_ss per unit friction force, 1/σ0 [µm/N].
+    zss_um_per_n: f64,
+    /// z_ss at high speed (F_c/σ0) [µm], its inverse, and (π/2)/(z_ss − z_ba) [1/µm].
+    zss_coulomb_um: f64,
+    inv_zss_coulomb: f64,
+    half_pi_over_width_coulomb: f64,
+}
+
+/// exp(−r²) < 1e-17 beyond r² = 40: the Stribeck term is skipped and z_ss = F_c/σ0 to rounding.
+const STRIBECK_NEGLIGIBLE_R2: f64 = 40.0;
+
+/// sin² w for w ∈ [0, π/2] without libm: its power series in t = w², Σ (−1)^{n+1} 2^{2n−1}
+/// tⁿ / (2n)!, with 2 terms below w = 1e-3, 5 below 0.1, 11 below π/4 (truncation < 1e-17),
+/// and 1 − sin²(π/2 − w) above; Estrin's scheme keeps the dependency chains short (it sits on
+/// the critical path of every RK4 stage while sliding, where w is nearly always tiny).
+#[inline(always)]
+fn sin_squared(w: f64) -> f64 {
+    if w < 1e-3 {
+        let t = w * w;
+        t * (SIN2[0] + SIN2[1] * t)
+    } else if w < 0.1 {
+        let t = w * w;
+        let t2 = t * t;
+        t * ((SIN2[0] + SIN2[1] * t) + t2 * ((SIN2[2] + SIN2[3] * t) + t2 * SIN2[4]))
+    } else if w <= std::f64::consts::FRAC_PI_4 {
+        sin_squared_series(w * w)
+    } else {
+        let u = std::f64::consts::FRAC_PI_2 - w;
+        1.0 - sin_squared_series(u * u)
+    }
+}
+
+/// Coefficients (−1)^{n+1} 2^{2n−1} / (2n)! of sin² w in powers of w², n = 1..11.
+const SIN2: [f64; 11] = [
+    1.0,
+    -8.0 / 24.0,
+    32.0 / 720.0,
+    -128.0 / 40_320.0,
+    512.0 / 3_628_800.0,
+    -2048.0 / 479_001_600.0,
+    8192.0 / 87_178_291_200.0,
+    -32_768.0 / 20_922_789_888_000.0,
+    131_072.0 / 6_402_373_705_728_000.0,
+    -524_288.0 / 2_432_902_008_176_640_000.0,
+    2_097_152.0 / 1_124_000_727_777_607_680_000.0,
+];
+
+/// The 11-term series for t = w² ≤ (π/4)² (next term < 1e-17).
+#[inline(always)]
+fn sin_squared_series(t: f64) -> f64 {
+    let t2 = t * t;
+    let t4 = t2 * t2;
+    let t8 = t4 * t4;
+    t * (((SIN2[0] + SIN2[1] * t) + t2 * (SIN2[2] + SIN2[3] * t))
+        + t4 * ((SIN2[4] + SIN2[5] * t) + t2 * (SIN2[6] + SIN2[7] * t))
+        + t8 * ((SIN2[8] + SIN2[9] * t) + t2 * SIN2[10]))
+}
+
 /// Coefficients of one axis under one direction's parameter set, in internal units.
 #[derive(Debug, Clone)]
 pub struct Dynamics {
@@ -43,10 +121,14 @@ pub struct Dynamics {
     pub z_ba_um: f64,
     /// Piezo gain [µm/V].
     pub gain_um_per_v: f64,
+    /// Factors of [`Dynamics::rhs`] with the unit conversions folded in (no divisions per call).
+    rhs_k: RhsFactors,
     /// Linear stick model of the deviation from the particular solution, ė = A e.
     pub a: Matrix4<f64>,
     /// Φ_k = exp(A h0 4^k), k = 0..LEVELS.
     pub phi: [Matrix4<f64>; LEVELS],
+    /// Step of each level, h0 4^k [µs].
+    pub level_us: [f64; LEVELS],
     /// Base step h0 [µs].
     pub h0_us: f64,
 }
@@ -80,7 +162,21 @@ impl Dynamics {
             -s0 / ms * 1e-12,
             -s12 / ms * 1e-6,
         );
-        let phi = std::array::from_fn(|k| (a * (h0_us * 4f64.powi(k as i32))).exp());
+        let z_ba_um = dir.breakaway_ratio * dir.coulomb_force_n / s0 * 1e6;
+        let zss_coulomb_um = dir.coulomb_force_n / s0 * 1e6;
+        let rhs_k = RhsFactors {
+            sigma0_n_per_um: s0 * 1e-6,
+            kp_n_per_um: kp * 1e-6,
+            piezo_acc_per_n: 1e-6 / mp,
+            slider_acc_per_n: 1e-6 / ms,
+            inv_stribeck: 1.0 / (dir.stribeck_velocity_mm_s * 1e-3),
+            zss_um_per_n: 1e6 / s0,
+            zss_coulomb_um,
+            inv_zss_coulomb: 1.0 / zss_coulomb_um,
+            half_pi_over_width_coulomb: std::f64::consts::FRAC_PI_2 / (zss_coulomb_um - z_ba_um),
+        };
+        let level_us: [f64; LEVELS] = std::array::from_fn(|k| h0_us * 4f64.powi(k as i32));
+        let phi = std::array::from_fn(|k| (a * level_us[k]).exp());
         Dynamics {
             mp_kg: mp,
             kp_n_per_m: kp,
@@ -92,44 +188,46 @@ impl Dynamics {
             sigma0_n_per_m: s0,
             sigma1_n_s_per_m: dir.bristle_damping_n_s_per_m,
             sigma2_n_s_per_m: dir.viscous_damping_n_s_per_m,
-            z_ba_um: dir.breakaway_ratio * dir.coulomb_force_n / s0 * 1e6,
+            z_ba_um,
             gain_um_per_v: dir.gain_nm_per_v * 1e-3,
+            rhs_k,
             a,
             phi,
+            level_us,
             h0_us,
         }
     }
 
-    /// Steady-state bristle deflection |z_ss(v)| = g(v)/σ0 with the Stribeck curve
-    /// g(v) = F_c + (F_s − F_c) exp(−(v/v_s)²) [µm].
-    #[inline]
-    fn z_ss_um(&self, v: f64) -> f64 {
-        let r = v / self.vs_um_us;
-        // exp(−r²) < 1e-17 beyond r² = 40: skip the call, the result is F_c to rounding.
-        let g = if r * r > 40.0 {
-            self.fc_n
+    /// (1/z_ss(v) [1/µm], 1 − α(z, v)) on the sliding side (z·v > 0, |z| > z_ba): Dupont's
+    /// α = ½ + ½ sin(π (|z| − (z_ss + z_ba)/2) / (z_ss − z_ba)) between z_ba and z_ss, 1 beyond,
+    /// with z_ss(v) = g(v)/σ0 and the Stribeck curve g(v) = F_c + (F_s − F_c) exp(−(v/v_s)²).
+    ///
+    /// Evaluated as 1 − α = sin² w with w = (π/2)(z_ss − |z|)/(z_ss − z_ba) ∈ (0, π/2) (the
+    /// same function): while sliding |z| creeps up to z_ss, so w is small nearly always and
+    /// sin² w is a short power series; the Coulomb case (|v| ≫ v_s) uses precomputed factors.
+    #[inline(always)]
+    fn alpha_parts(&self, az: f64, v: f64) -> (f64, f64) {
+        let k = &self.rhs_k;
+        let r = v * k.inv_stribeck;
+        let r2 = r * r;
+        let (zss, inv_zss, half_pi_over_width) = if r2 > STRIBECK_NEGLIGIBLE_R2 {
+            (
+                k.zss_coulomb_um,
+                k.inv_zss_coulomb,
+                k.half_pi_over_width_coulomb,
+            )
         } else {
-            self.fc_n + (self.fs_n - self.fc_n) * (-r * r).exp()
+            let zss = (self.fc_n + (self.fs_n - self.fc_n) * (-r2).exp()) * k.zss_um_per_n;
+            (
+                zss,
+                1.0 / zss,
+                std::f64::consts::FRAC_PI_2 / (zss - self.z_ba_um),
+            )
         };
-        g / self.sigma0_n_per_m * 1e6
-    }
-
-    /// Dupont's α(z, v): 0 in the elastic region (|z| ≤ z_ba, or z and v of opposite sign),
-    /// 1 beyond z_ss, a smooth sine transition between.
-    #[inline]
-    fn alpha(&self, z: f64, v: f64, zss: f64) -> f64 {
-        if z * v <= 0.0 {
-            return 0.0;
+        if az >= zss {
+            return (inv_zss, 0.0);
         }
-        let az = z.abs();
-        if az <= self.z_ba_um {
-            0.0
-        } else if az >= zss {
-            1.0
-        } else {
-            let mid = 0.5 * (zss + self.z_ba_um);
-            0.5 * (std::f64::consts::PI * (az - mid) / (zss - self.z_ba_um)).sin() + 0.5
-        }
+        (inv_zss, sin_squared(half_pi_over_width * (zss - az)))
     }
 
     /// True when the contact is in its elastic (linear, sticking) region at this state.
@@ -149,26 +247,29 @@ impl Dynamics {
     /// Right-hand side of the full nonlinear model for piezo input u = gain·V [µm]:
     /// m_p v̇_p = k_p (u − x_p) − c_p v_p − F,  m_s v̇_s = F,
     /// ż = v (1 − α z / z_ss(v)),  F = σ0 z + σ1 ż + σ2 v,  v = v_p − v_s.
-    #[inline]
+    #[inline(always)]
     pub fn rhs(&self, x: &State, u_um: f64) -> State {
+        let k = &self.rhs_k;
         let v = x[1] - x[3];
         let z = x[4];
-        let zdot = if z * v <= 0.0 || z.abs() <= self.z_ba_um {
+        let az = z.abs();
+        let zdot = if z * v <= 0.0 || az <= self.z_ba_um {
             // Elastic region: α = 0, no sliding (z_ss is not needed).
             v
         } else {
-            let zss = self.z_ss_um(v);
-            v - self.alpha(z, v, zss) * v.abs() * z / zss
+            // ż = v − α |v| z / z_ss, as (v − q) + (1 − α) q with q = |v| z / z_ss: q does
+            // not wait for α.
+            let (inv_zss, one_minus_alpha) = self.alpha_parts(az, v);
+            let q = v.abs() * z * inv_zss;
+            (v - q) + one_minus_alpha * q
         };
-        let f_n = self.sigma0_n_per_m * z * 1e-6
-            + self.sigma1_n_s_per_m * zdot
-            + self.sigma2_n_s_per_m * v;
-        let fp_n = self.kp_n_per_m * (u_um - x[0]) * 1e-6 - self.cp_n_s_per_m * x[1] - f_n;
+        let f_n = k.sigma0_n_per_um * z + self.sigma1_n_s_per_m * zdot + self.sigma2_n_s_per_m * v;
+        let fp_n = k.kp_n_per_um * (u_um - x[0]) - self.cp_n_s_per_m * x[1] - f_n;
         [
             x[1],
-            fp_n / self.mp_kg * 1e-6,
+            fp_n * k.piezo_acc_per_n,
             x[3],
-            f_n / self.ms_kg * 1e-6,
+            f_n * k.slider_acc_per_n,
             zdot,
         ]
     }
@@ -190,26 +291,31 @@ impl Dynamics {
         out
     }
 
+    /// The affine input u0 + r τ of one drive segment, with the lag of the steady piezo motion
+    /// behind it (computed once per segment).
+    #[inline]
+    pub fn affine(&self, u0_um: f64, r_um_us: f64) -> Affine {
+        Affine {
+            u0_um,
+            r_um_us,
+            lag_um: self.cp_n_s_per_m * r_um_us / self.kp_n_per_m * 1e6,
+        }
+    }
+
     /// Particular (steady) solution of the stick model for the affine input u0 + r τ with the
     /// contact offset c = x_p − x_s − z: both bodies move with the ramp, F = 0, z = 0,
     /// x_p = u0 + r τ − c_p r / k_p, x_s = x_p − c.
     #[inline]
-    pub fn particular(&self, u0_um: f64, r_um_us: f64, c_um: f64, tau_us: f64) -> State {
-        let xp = u0_um + r_um_us * tau_us - self.cp_n_s_per_m * r_um_us / self.kp_n_per_m * 1e6;
-        [xp, r_um_us, xp - c_um, r_um_us, 0.0]
+    pub fn particular(&self, input: &Affine, c_um: f64, tau_us: f64) -> State {
+        let xp = input.u0_um + input.r_um_us * tau_us - input.lag_um;
+        [xp, input.r_um_us, xp - c_um, input.r_um_us, 0.0]
     }
 
     /// Deviation e = (x − particular) of a sticking state; returns (e, c).
     #[inline]
-    pub fn deviation(
-        &self,
-        x: &State,
-        u0_um: f64,
-        r_um_us: f64,
-        tau_us: f64,
-    ) -> (Vector4<f64>, f64) {
+    pub fn deviation(&self, x: &State, input: &Affine, tau_us: f64) -> (Vector4<f64>, f64) {
         let c = x[0] - x[2] - x[4];
-        let p = self.particular(u0_um, r_um_us, c, tau_us);
+        let p = self.particular(input, c, tau_us);
         (
             Vector4::new(x[0] - p[0], x[1] - p[1], x[2] - p[2], x[3] - p[3]),
             c,
@@ -221,12 +327,11 @@ impl Dynamics {
     pub fn from_deviation(
         &self,
         e: &Vector4<f64>,
-        u0_um: f64,
-        r_um_us: f64,
+        input: &Affine,
         c_um: f64,
         tau_us: f64,
     ) -> State {
-        let p = self.particular(u0_um, r_um_us, c_um, tau_us);
+        let p = self.particular(input, c_um, tau_us);
         let xp = p[0] + e[0];
         let xs = p[2] + e[2];
         [xp, p[1] + e[1], xs, p[3] + e[3], xp - xs - c_um]
@@ -244,12 +349,16 @@ impl Dynamics {
             + self.sigma0_n_per_m * z * z)
     }
 
-    /// Upper bounds [µm] for all future |z| and |slider deviation| from the transient energy.
+    /// Upper bound [µm] for every future |z| of the stick motion, from the transient energy.
     #[inline]
-    pub fn bounds_um(&self, energy_j: f64) -> (f64, f64) {
-        let zb = (2.0 * energy_j / self.sigma0_n_per_m).sqrt() * 1e6;
-        let xpb = (2.0 * energy_j / self.kp_n_per_m).sqrt() * 1e6;
-        (zb, xpb + zb)
+    pub fn z_bound_um(&self, energy_j: f64) -> f64 {
+        (2.0 * energy_j / self.sigma0_n_per_m).sqrt() * 1e6
+    }
+
+    /// Upper bound [µm] for every future |slider deviation| (piezo bound + `z_bound_um`).
+    #[inline]
+    pub fn slider_bound_um(&self, energy_j: f64, z_bound_um: f64) -> f64 {
+        (2.0 * energy_j / self.kp_n_per_m).sqrt() * 1e6 + z_bound_um
     }
 
     /// Exact stick propagation e(τ) = exp(Aτ) e(0) for any τ ≥ 0 [µs]: greedy powers of the
@@ -258,7 +367,7 @@ impl Dynamics {
         let mut e = *e;
         let mut rest = tau_us;
         for k in (0..LEVELS).rev() {
-            let h = self.h0_us * 4f64.powi(k as i32);
+            let h = self.level_us[k];
             while rest >= h * (1.0 - 1e-12) {
                 e = self.phi[k] * e;
                 rest -= h;
@@ -311,9 +420,10 @@ mod tests {
         // A small transient around a ramp (u = 0.3 µm + 2e-5 µm/µs · τ), well inside z_ba.
         let (u0, r) = (0.3, 2e-5);
         let x0: State = [0.3 + 0.01, 0.002, 0.29, -0.001, 0.005];
-        let (e0, c) = d.deviation(&x0, u0, r, 0.0);
+        let input = d.affine(u0, r);
+        let (e0, c) = d.deviation(&x0, &input, 0.0);
         for tau in [0.37, 1.0, 5.3, 64.0, 700.25] {
-            let exact = d.from_deviation(&d.propagate(&e0, tau), u0, r, c, tau);
+            let exact = d.from_deviation(&d.propagate(&e0, tau), &input, c, tau);
             let n = (tau / 0.01).ceil() as usize;
             let h = tau / n as f64;
             let mut x = x0;
@@ -329,6 +439,43 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// The rearranged α (sin² form, power series, precomputed factors) is Dupont's sine
+    /// transition as written in docs/plant.md §2, to rounding, in the Coulomb and Stribeck ranges.
+    #[test]
+    fn alpha_matches_the_documented_sine_transition() {
+        let d = dynamics();
+        let mut worst = 0.0f64;
+        for v in [1e-4, 8e-4, 2e-3, 6.3e-3, 0.05, 0.3, -0.3, -2e-3] {
+            let g = d.fc_n + (d.fs_n - d.fc_n) * (-(v / d.vs_um_us) * (v / d.vs_um_us)).exp();
+            let zss = g / d.sigma0_n_per_m * 1e6;
+            for i in 1..=2000 {
+                let az = d.z_ba_um + (1.2 * zss - d.z_ba_um) * i as f64 / 2000.0;
+                let alpha = if az >= zss {
+                    1.0
+                } else {
+                    let mid = 0.5 * (zss + d.z_ba_um);
+                    0.5 * (std::f64::consts::PI * (az - mid) / (zss - d.z_ba_um)).sin() + 0.5
+                };
+                let (inv_zss, one_minus_alpha) = d.alpha_parts(az, v);
+                assert!((inv_zss * zss - 1.0).abs() <= 1e-15);
+                let got = 1.0 - one_minus_alpha;
+                worst = worst.max((got - alpha).abs());
+            }
+        }
+        assert!(worst <= 2e-15, "largest |Δα| = {worst:e}");
+    }
+
+    #[test]
+    fn series_sine_squared_matches_libm() {
+        let worst = (0..=20_000)
+            .map(|i| {
+                let w = std::f64::consts::FRAC_PI_2 * i as f64 / 20_000.0;
+                (sin_squared(w) - w.sin().powi(2)).abs()
+            })
+            .fold(0.0f64, f64::max);
+        assert!(worst <= 4e-16, "largest |Δ sin²| = {worst:e}");
     }
 
     #[test]
