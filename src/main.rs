@@ -242,7 +242,8 @@ struct RunArgs {
     #[arg(long, value_name = "I/N")]
     shard: Option<String>,
     /// Platform file naming the run's stage and microscope
-    /// (characterization/platforms/*.toml); default: the embedded simulated platform.
+    /// (characterization/platforms/*.toml), recorded in the manifest; default: the embedded
+    /// simulated platform. `--resume` and `merge` continue on the recorded file.
     #[arg(long, value_name = "FILE")]
     platform: Option<PathBuf>,
     /// Only errors on the terminal (the run log keeps everything).
@@ -359,6 +360,7 @@ fn cmd_run(args: RunArgs) -> Result<u8> {
     };
     let mut arguments: Vec<String> = std::env::args().skip(1).collect();
     arguments.retain(|a| !a.is_empty());
+    let mut platform_file = args.platform.clone();
     let run = match &args.resume {
         Some(dir) => {
             if args.seed.is_some() || !args.set.is_empty() || args.shard.is_some() {
@@ -379,6 +381,14 @@ fn cmd_run(args: RunArgs) -> Result<u8> {
                 tracing::warn!(
                     "the script changed since the run started; completed units are reused by key"
                 );
+            }
+            // A resume (and a merge) continues on the platform the run was started with.
+            match run.platform_for_resume(args.platform.as_deref()) {
+                Ok(p) => platform_file = p,
+                Err(e) => {
+                    eprintln!("error: cannot resume: {e}");
+                    return Ok(EXIT_USAGE);
+                }
             }
             run
         }
@@ -421,6 +431,11 @@ fn cmd_run(args: RunArgs) -> Result<u8> {
             if let Some(s) = shard {
                 run.set_shard(s)?;
             }
+            if let Some(p) = &args.platform {
+                let text = std::fs::read_to_string(p)
+                    .with_context(|| format!("reading the platform file {}", p.display()))?;
+                run.set_platform(p, &text)?;
+            }
             run
         }
     };
@@ -438,7 +453,7 @@ fn cmd_run(args: RunArgs) -> Result<u8> {
     let interrupt = Arc::new(AtomicBool::new(false));
     let signal = Arc::new(AtomicI32::new(0));
     install_run_signals(&interrupt, &signal).context("installing the signal handlers")?;
-    let platform = match &args.platform {
+    let platform = match &platform_file {
         Some(p) => Some(nanompc::device::Platform::from_file(p)?),
         None => None,
     };
@@ -647,7 +662,7 @@ fn cmd_merge(run_dir: PathBuf, shards: &[PathBuf], quiet: bool) -> Result<u8> {
         set: Vec::new(),
         resume: Some(run_dir),
         shard: None,
-        // Merging reuses the shards' completed units; campaigns run on simulated stages.
+        // The resume runs on the shards' recorded platform file (checked unchanged).
         platform: None,
         quiet,
         verbose: false,

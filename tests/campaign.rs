@@ -290,3 +290,103 @@ fn table_rows_or_zero(run: &Path, name: &str) -> usize {
         0
     }
 }
+
+/// A sharded run made with `--platform FILE` records the file; the merge replays the script on
+/// it (a table written outside the units names the platform), and refuses — before creating
+/// anything, naming the file — when it is gone or changed, or when the shards ran on different
+/// platforms.
+#[test]
+fn a_merge_runs_on_the_shards_platform_file_or_refuses_naming_it() {
+    let d = tempfile::tempdir().unwrap();
+    let params = root().join("characterization/platforms/isir-robotex-sim.toml");
+    let plat = d.path().join("merge-test.toml");
+    let plat_text = format!(
+        "name = \"merge-test\"\n[stage]\ndriver = \"sim\"\nparameters = {:?}\n\
+         [microscope]\nsource = \"sim\"\n",
+        params.display().to_string()
+    );
+    std::fs::write(&plat, &plat_text).unwrap();
+    let script = d.path().join("m.rhai");
+    std::fs::write(
+        &script,
+        "let t = table(\"where\", [\"platform\"]);\n\
+         t.append(#{ platform: platform().name });\n\
+         t.save();\n\
+         let line = path(#{ kind: \"line\", start_um: [0, 0], end_um: [10, 0] });\n\
+         trials(3, #{ experiment: \"m\", path: line, sensor: \"ideal\" });\n",
+    )
+    .unwrap();
+    let on_plat = ["--platform", plat.to_str().unwrap()];
+    let whole = run(&script, &d.path().join("whole"), &on_plat, None);
+    let shards: Vec<PathBuf> = (0..2)
+        .map(|i| {
+            let spec = format!("{i}/2");
+            let mut args = on_plat.to_vec();
+            args.extend(["--shard", spec.as_str()]);
+            run(&script, &d.path().join(format!("s{i}")), &args, None)
+        })
+        .collect();
+    for s in &shards {
+        let (m, _) = nanompc::store::open_manifest(s).unwrap();
+        let rec = m.platform.expect("the manifest records --platform");
+        assert_eq!(
+            Path::new(&rec.path),
+            std::path::absolute(&plat).unwrap(),
+            "absolute path"
+        );
+        assert_eq!(rec.sha256, nanompc::store::sha256_hex(plat_text.as_bytes()));
+    }
+    let merged = d.path().join("merged");
+    let o = merge(&merged, &shards);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let names = table(&merged, "where");
+    assert_eq!(
+        names.column("platform").unwrap().str().unwrap().get(0),
+        Some("merge-test"),
+        "the merge replayed the script on the shards' platform"
+    );
+    for name in ["where", "trials", "steps"] {
+        assert!(
+            table(&merged, name).equals_missing(&table(&whole, name)),
+            "merged table {name} differs from the unsharded run's"
+        );
+    }
+
+    // Shards of different platforms (here: one on the embedded platform) do not merge.
+    let other = run(
+        &script,
+        &d.path().join("s1-embedded"),
+        &["--shard", "1/2"],
+        None,
+    );
+    let o = merge(&d.path().join("mixed"), &[shards[0].clone(), other]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("the platform file differs"), "{err}");
+
+    // A changed or missing platform file is refused, naming it; nothing is created.
+    let shown = std::path::absolute(&plat).unwrap().display().to_string();
+    std::fs::write(&plat, format!("{plat_text}# edited\n")).unwrap();
+    let again = d.path().join("again");
+    let o = merge(&again, &shards);
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains(&format!("platform file {shown} changed since")),
+        "{err}"
+    );
+    assert!(!again.exists(), "a refused merge creates no folder");
+    std::fs::remove_file(&plat).unwrap();
+    let o = merge(&again, &shards);
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains(&format!("platform file {shown} cannot be read")),
+        "{err}"
+    );
+}

@@ -3,15 +3,19 @@
 //! and a `folder` microscope fed by the emulator's simulated SEM. The loop under test is
 //! driver → TCP → emulator → images on disk → folder source → localizer → controller, on the
 //! wall clock, without ground truth; the truth is read from the emulator only to judge the
-//! result. Faults: the controller vanishing mid-trial, frames that stop arriving, Ctrl-C.
+//! result: from its truth log (`--truth-log`, the true trajectory every 10 ms and at every
+//! command), compared with the same trial on the embedded simulation. Faults: the controller
+//! vanishing mid-trial, frames that stop arriving, Ctrl-C.
 //!
-//! These tests run in real time (a trial of ≈ 10 s, a sweep of ≈ 20 s).
+//! These tests run in real time (trials of ≈ 10–30 s, a sweep of ≈ 20 s).
 
 mod common;
 
-use common::{floats, strings, table};
-use nanompc::instrument::emulator::{EmulatorConfig, FramesConfig};
+use common::{floats, position_at, strings, table, truth_log};
+use nanompc::geometry::{Obstacle, Path as RefPath};
+use nanompc::instrument::emulator::{EmulatorConfig, FramesConfig, TruthLogConfig};
 use nanompc::instrument::Emulator;
+use nanompc::script::campaign::exact_clearance;
 use nanompc::vision::{SceneConfig, SemConfig};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -23,7 +27,16 @@ fn root() -> PathBuf {
 
 /// An emulator on a free loopback port writing SEM frames into `frames`.
 fn emulator(frames: &Path, seed: u64) -> Emulator {
+    emulator_with_truth(frames, seed, None)
+}
+
+/// [`emulator`], logging its true trajectory to `truth` (every 10 ms and at every command).
+fn emulator_with_truth(frames: &Path, seed: u64, truth: Option<&Path>) -> Emulator {
     let mut cfg = EmulatorConfig::new(seed);
+    cfg.truth_log = truth.map(|path| TruthLogConfig {
+        path: path.to_path_buf(),
+        period_s: 0.01,
+    });
     cfg.frames = Some(FramesConfig {
         dir: frames.to_path_buf(),
         sem: SemConfig::default(),
@@ -58,14 +71,20 @@ fn platform_file(dir: &Path, emu: &Emulator, frames: &Path) -> PathBuf {
 
 /// Starts `nanompc run SCRIPT --platform P --out DIR/runs --quiet`.
 fn spawn_run(dir: &Path, script: &str, platform: &Path) -> Child {
+    spawn_run_on(dir, script, Some(platform), &[])
+}
+
+/// Starts `nanompc run SCRIPT [--platform P] ARGS… --out DIR/runs --quiet` (no platform: the
+/// embedded simulation).
+fn spawn_run_on(dir: &Path, script: &str, platform: Option<&Path>, args: &[&str]) -> Child {
     let s = dir.join("s.rhai");
     std::fs::write(&s, script).unwrap();
-    Command::new(env!("CARGO_BIN_EXE_nanompc"))
-        .current_dir(root())
-        .arg("run")
-        .arg(&s)
-        .arg("--platform")
-        .arg(platform)
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_nanompc"));
+    cmd.current_dir(root()).arg("run").arg(&s);
+    if let Some(p) = platform {
+        cmd.arg("--platform").arg(p);
+    }
+    cmd.args(args)
         .arg("--out")
         .arg(dir.join("runs"))
         .arg("--quiet")
@@ -299,4 +318,180 @@ fn ctrl_c_mid_trial_stops_every_axis_and_exits_130() {
         latency_s * 1e3
     );
     emu.shutdown();
+}
+
+/// The accuracy trial: a short line whose path crosses an obstacle's safety disc (the path
+/// passes 1 µm from the centre, r_s = 7 µm), so the tip must detour.
+const AVOID: &str = r#"
+let p = path(#{ kind: "line", start_um: [0.0, 0.0], end_um: [30.0, 0.0] });
+let r = trial(#{ experiment: "avoid", path: p, sensor: "sem",
+                 obstacles: [obstacle([15.0, 1.0], 5.0, 7.0)], max_duration_s: 120.0 });
+print(`trial: ${r.outcome} ${r.reason}`);
+"#;
+const AVOID_CENTRE_UM: [f64; 2] = [15.0, 1.0];
+const AVOID_R_C_UM: f64 = 5.0;
+const AVOID_R_S_UM: f64 = 7.0;
+
+/// What the accuracy comparison measures of one trial, from the truth alone.
+#[derive(Debug)]
+struct Accuracy {
+    outcome: String,
+    duration_s: f64,
+    /// Exact min ρ along the polyline through the true samples [µm].
+    min_rho_um: f64,
+    collision: bool,
+    /// Mean distance of the true tip to the path every 0.1 s over the trial (the evaluator's
+    /// `mean_err_um`) [µm].
+    mean_err_um: f64,
+}
+
+fn avoid_obstacle() -> Obstacle {
+    Obstacle::new(AVOID_CENTRE_UM, AVOID_R_C_UM, AVOID_R_S_UM).unwrap()
+}
+
+/// Mean distance to the path of `truth` sampled every 0.1 s over [t_begin, t_begin + duration).
+fn mean_err_um(truth: &[(f64, [f64; 2])], t_begin_s: f64, duration_s: f64) -> f64 {
+    let path = RefPath::line([0.0, 0.0], [30.0, 0.0]).unwrap();
+    let n = (duration_s / 0.1).ceil() as usize;
+    let sum: f64 = (0..n)
+        .map(|k| path.distance_um(position_at(truth, t_begin_s + 0.1 * k as f64)))
+        .sum();
+    sum / n as f64
+}
+
+/// The accuracy trial on the emulated platform (physics and SEM seeded by `seed`), judged from
+/// the emulator's truth log.
+fn emulated_accuracy(seed: u64) -> Accuracy {
+    let d = tempfile::tempdir().unwrap();
+    let frames = d.path().join("frames");
+    std::fs::create_dir_all(&frames).unwrap();
+    let truth_file = d.path().join("truth.csv");
+    let emu = emulator_with_truth(&frames, seed, Some(&truth_file));
+    wait_for_frames(&emu, 1);
+    let plat = platform_file(d.path(), &emu, &frames);
+    let (code, err) = finish(spawn_run(d.path(), AVOID, &plat));
+    assert_eq!(code, Some(0), "{err}");
+    // The driver's clock starts at its connection: its first command on the emulator's clock.
+    let connected_s = emu
+        .commands()
+        .iter()
+        .find(|c| c.line == ":SCM0")
+        .expect("the driver connected")
+        .t_s;
+    emu.shutdown();
+    let run = run_dir(d.path());
+    let trials = table(&run, "trials");
+    let steps = table(&run, "steps");
+    // No truth on hardware: the run's own true columns are NaN.
+    assert!(floats(&steps, "x_true_um").iter().all(|v| v.is_nan()));
+    let truth = truth_log(&truth_file);
+    assert!(
+        truth
+            .windows(2)
+            .all(|w| w[1].0 >= w[0].0 && w[1].0 - w[0].0 <= 0.0101),
+        "the truth log is in time order, at most one period between samples"
+    );
+    let duration_s = floats(&trials, "duration_s")[0];
+    let t_begin_s = floats(&steps, "t_s")[0] + connected_s;
+    assert!(truth.last().unwrap().0 >= t_begin_s + duration_s);
+    let c = exact_clearance(&truth, &[avoid_obstacle()]);
+    Accuracy {
+        outcome: strings(&trials, "outcome")[0].clone(),
+        duration_s,
+        min_rho_um: c.min_rho_um,
+        collision: c.collision,
+        mean_err_um: mean_err_um(&truth, t_begin_s, duration_s),
+    }
+}
+
+/// The same trial on the embedded simulation (simulated time, run seed `seed`), judged the same
+/// way from its `trace` and `steps` true columns.
+fn embedded_accuracy(seed: u64) -> Accuracy {
+    let d = tempfile::tempdir().unwrap();
+    let seed = seed.to_string();
+    let (code, err) = finish(spawn_run_on(d.path(), AVOID, None, &["--seed", &seed]));
+    assert_eq!(code, Some(0), "{err}");
+    let run = run_dir(d.path());
+    let trials = table(&run, "trials");
+    let trace = table(&run, "trace");
+    let steps = table(&run, "steps");
+    let mut truth: Vec<(f64, [f64; 2])> = Vec::new();
+    for df in [&trace, &steps] {
+        let (t, x, y) = (
+            floats(df, "t_s"),
+            floats(df, "x_true_um"),
+            floats(df, "y_true_um"),
+        );
+        truth.extend((0..t.len()).map(|i| (t[i], [x[i], y[i]])));
+    }
+    truth.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let c = exact_clearance(&truth, &[avoid_obstacle()]);
+    Accuracy {
+        outcome: strings(&trials, "outcome")[0].clone(),
+        duration_s: floats(&trials, "duration_s")[0],
+        min_rho_um: c.min_rho_um,
+        collision: c.collision,
+        mean_err_um: floats(&trials, "mean_err_um")[0],
+    }
+}
+
+/// Emulated results are checked against the band [min − margin, max + margin] of the same trial
+/// on the embedded sim over `SIM_SEEDS`. The emulated and simulated trials are different random
+/// draws (emulator physics and SEM noise seeded apart from the sim's unit seeds) and the wall
+/// clock moves every control instant by milliseconds, so a tolerance is a spread, not a
+/// rounding error. Measured (table in docs/hardware.md): 11 emulated runs gave duration
+/// 12.9–19.0 s, min ρ 9.79–10.57 µm, mean error 7.4–9.2 µm (6 runs); the sim over 17 seeds
+/// 12.7–19.3 s, 9.78–10.91 µm, 7.2–9.0 µm. The margins cover the emulated values seen outside
+/// the band of `SIM_SEEDS` with room to spare.
+const SIM_SEEDS: std::ops::RangeInclusive<u64> = 1..=6;
+const DURATION_MARGIN_S: f64 = 4.0;
+const MIN_RHO_MARGIN_UM: f64 = 0.75;
+const MEAN_ERR_MARGIN_UM: f64 = 1.5;
+
+/// `value` inside [min − margin, max + margin] of `band`.
+fn assert_in_band(what: &str, value: f64, band: &[f64], margin: f64) {
+    let lo = band.iter().copied().fold(f64::INFINITY, f64::min) - margin;
+    let hi = band.iter().copied().fold(f64::NEG_INFINITY, f64::max) + margin;
+    assert!(
+        (lo..=hi).contains(&value),
+        "{what} = {value} outside [{lo}, {hi}] (the embedded sim's {band:?} ± {margin})"
+    );
+}
+
+#[test]
+fn an_obstacle_trial_on_the_emulated_platform_keeps_the_true_clearance_like_the_embedded_sim() {
+    let emu = emulated_accuracy(21);
+    println!("emulated: {emu:?}");
+    assert_eq!(emu.outcome, "completed", "{emu:?}");
+    assert!(!emu.collision, "{emu:?}");
+    // The path passes 1 µm from the centre: the tip detoured outside the safety disc.
+    assert!(
+        emu.min_rho_um >= AVOID_R_S_UM,
+        "true min ρ = {} µm inside r_s = {AVOID_R_S_UM} µm",
+        emu.min_rho_um
+    );
+    let sims: Vec<Accuracy> = SIM_SEEDS.map(embedded_accuracy).collect();
+    println!("embedded: {sims:?}");
+    for sim in &sims {
+        assert_eq!(emu.outcome, sim.outcome, "{sim:?}");
+    }
+    let band = |f: fn(&Accuracy) -> f64| sims.iter().map(f).collect::<Vec<f64>>();
+    assert_in_band(
+        "duration_s",
+        emu.duration_s,
+        &band(|a| a.duration_s),
+        DURATION_MARGIN_S,
+    );
+    assert_in_band(
+        "min_rho_um",
+        emu.min_rho_um,
+        &band(|a| a.min_rho_um),
+        MIN_RHO_MARGIN_UM,
+    );
+    assert_in_band(
+        "mean_err_um",
+        emu.mean_err_um,
+        &band(|a| a.mean_err_um),
+        MEAN_ERR_MARGIN_UM,
+    );
 }

@@ -4,12 +4,11 @@
 //! every error path and on drop, and the `nanompc emulate smaract` binary with its frames folder.
 
 use nanompc::axis::{Axis, Direction};
+use nanompc::device::{Actuator, Clock, ClockKind, DeviceError};
 use nanompc::instrument::emulator::{frame_name, EmulatorConfig, FramesConfig, LoggedCommand};
-use nanompc::instrument::mcs::{Command, Reply};
+use nanompc::instrument::mcs::{ChannelStatus, Command, Reply};
 use nanompc::instrument::smaract::McsLink;
-use nanompc::instrument::{
-    Actuator, AxisStatus, DeviceError, Emulator, SmaractConfig, SmaractStage,
-};
+use nanompc::instrument::{Emulator, SmaractConfig, SmaractStage};
 use nanompc::plant::{Drive, PhysicsStage, Stage};
 use nanompc::vision::{Frame, Localizer, LocalizerConfig, SceneConfig, Sem, SemConfig};
 use std::io::BufRead;
@@ -76,10 +75,13 @@ fn step_burst_moves_the_stage_as_the_physics_predicts() {
     let p0 = emu.true_position_um();
     let d = drive(90.0, 20.0, Direction::Forward);
     // (a, f, d, T_h) = (90 V, 20 Hz, forward, 0.5 s) → 10 steps.
-    Actuator::set_drive(&mut stage, Axis::X, Some(d), 0.5).unwrap();
-    assert_eq!(stage.status(Axis::X).unwrap(), AxisStatus::Moving);
+    stage.burst(Axis::X, &d, 0.5).unwrap();
+    assert_eq!(
+        stage.controller_status(Axis::X).unwrap(),
+        ChannelStatus::Stepping
+    );
     wait_until("the burst to end", 10.0, || {
-        stage.status(Axis::X).unwrap() == AxisStatus::Idle
+        stage.controller_status(Axis::X).unwrap().is_idle()
     });
     let p1 = emu.true_position_um();
     let log = emu.commands();
@@ -115,24 +117,16 @@ fn backward_drives_and_the_mounting_sign() {
     cfg.axes.get_mut(&Axis::Y).unwrap().direction_sign = -1;
     let mut stage = SmaractStage::connect(cfg).unwrap();
     let p0 = emu.true_position_um();
-    Actuator::set_drive(
-        &mut stage,
-        Axis::X,
-        Some(drive(80.0, 20.0, Direction::Backward)),
-        0.3,
-    )
-    .unwrap();
+    stage
+        .burst(Axis::X, &drive(80.0, 20.0, Direction::Backward), 0.3)
+        .unwrap();
     // Forward on a positioner mounted the other way round moves the stage to −y.
-    Actuator::set_drive(
-        &mut stage,
-        Axis::Y,
-        Some(drive(80.0, 20.0, Direction::Forward)),
-        0.3,
-    )
-    .unwrap();
+    stage
+        .burst(Axis::Y, &drive(80.0, 20.0, Direction::Forward), 0.3)
+        .unwrap();
     wait_until("both bursts to end", 10.0, || {
-        stage.status(Axis::X).unwrap() == AxisStatus::Idle
-            && stage.status(Axis::Y).unwrap() == AxisStatus::Idle
+        stage.controller_status(Axis::X).unwrap().is_idle()
+            && stage.controller_status(Axis::Y).unwrap().is_idle()
     });
     let p1 = emu.true_position_um();
     assert!(p1[0] - p0[0] < -2.0, "x moved {}", p1[0] - p0[0]);
@@ -149,13 +143,9 @@ fn error_replies_are_controller_errors_and_stop_every_channel() {
     let emu = emulator(cfg);
     let mut stage = SmaractStage::connect(config_for(&emu)).unwrap();
     let before = stops(&emu);
-    let e = Actuator::set_drive(
-        &mut stage,
-        Axis::Y,
-        Some(drive(50.0, 10.0, Direction::Forward)),
-        1.0,
-    )
-    .unwrap_err();
+    let e = stage
+        .burst(Axis::Y, &drive(50.0, 10.0, Direction::Forward), 1.0)
+        .unwrap_err();
     match &e {
         DeviceError::Controller {
             code,
@@ -180,7 +170,7 @@ fn error_replies_are_controller_errors_and_stop_every_channel() {
     }
     // The link survives a controller error.
     assert!(stage.is_connected());
-    assert_eq!(stage.status(Axis::Y).unwrap(), AxisStatus::Idle);
+    assert!(stage.controller_status(Axis::Y).unwrap().is_idle());
 
     // What the driver refuses to send, the controller refuses too (raw link).
     let mut link = McsLink::open(&emu.local_addr().to_string(), Duration::from_secs(2)).unwrap();
@@ -199,13 +189,9 @@ fn error_replies_are_controller_errors_and_stop_every_channel() {
     );
     // A request the controller cannot represent is refused before sending, and stops too.
     let before = stops(&emu);
-    let e = Actuator::set_drive(
-        &mut stage,
-        Axis::X,
-        Some(drive(120.0, 10.0, Direction::Forward)),
-        1.0,
-    )
-    .unwrap_err();
+    let e = stage
+        .burst(Axis::X, &drive(120.0, 10.0, Direction::Forward), 1.0)
+        .unwrap_err();
     assert!(
         matches!(
             e,
@@ -226,9 +212,9 @@ fn latency_within_the_timeout_works_beyond_it_times_out() {
     cfg.latency = Duration::from_millis(80);
     let emu = emulator(cfg);
     let mut stage = SmaractStage::connect(config_for(&emu)).unwrap();
-    assert_eq!(stage.status(Axis::Z).unwrap(), AxisStatus::Idle);
+    assert!(stage.controller_status(Axis::Z).unwrap().is_idle());
     let t0 = Instant::now();
-    stage.status(Axis::Z).unwrap();
+    stage.controller_status(Axis::Z).unwrap();
     assert!(
         t0.elapsed() >= Duration::from_millis(80),
         "the latency was injected"
@@ -258,22 +244,22 @@ fn link_drop_is_disconnected_then_the_driver_reconnects_and_stops() {
     cfg.drop_after_s = Some(0.3);
     let emu = emulator(cfg);
     let mut stage = SmaractStage::connect(config_for(&emu)).unwrap();
-    Stage::set_drive(&mut stage, Axis::X, drive(60.0, 20.0, Direction::Forward)).unwrap();
+    Actuator::set_drive(&mut stage, Axis::X, drive(60.0, 20.0, Direction::Forward)).unwrap();
     wait_until("the drop", 10.0, || emu.dropped_connections() == 1);
-    let e = stage.status(Axis::X).unwrap_err();
+    let e = stage.controller_status(Axis::X).unwrap_err();
     assert!(matches!(e, DeviceError::Disconnected { .. }), "{e}");
     // The error path reconnected and stopped every channel on the new link; the held drive is
     // forgotten.
     assert_eq!(emu.connections(), 2);
     assert_eq!(stage.reconnects(), 1);
-    assert!(Stage::drive(&stage, Axis::X).is_none());
+    assert!(stage.status(Axis::X).unwrap().requested.is_none());
     let second = lines_of(&emu.commands(), 2);
     for ch in 0..3 {
         assert!(second.contains(&format!(":S{ch}")), "{second:?}");
     }
     // Later calls work on the new link.
     wait_until("x to rest", 10.0, || {
-        stage.status(Axis::X).unwrap() == AxisStatus::Idle
+        stage.controller_status(Axis::X).unwrap().is_idle()
     });
     assert_eq!(emu.connections(), 2);
 }
@@ -285,11 +271,11 @@ fn a_vanished_controller_is_disconnected_after_the_reconnect_policy() {
     cfg.reconnect_attempts = 2;
     let mut stage = SmaractStage::connect(cfg).unwrap();
     emu.shutdown();
-    let e = stage.status(Axis::Y).unwrap_err();
+    let e = stage.controller_status(Axis::Y).unwrap_err();
     assert!(matches!(e, DeviceError::Disconnected { .. }), "{e}");
     assert!(!stage.is_connected());
-    let e =
-        Stage::set_drive(&mut stage, Axis::Y, drive(60.0, 20.0, Direction::Forward)).unwrap_err();
+    let e = Actuator::set_drive(&mut stage, Axis::Y, drive(60.0, 20.0, Direction::Forward))
+        .unwrap_err();
     assert!(e.to_string().contains("disconnected"), "{e}");
 }
 
@@ -299,8 +285,8 @@ fn dropping_the_driver_stops_every_channel() {
     let mut cfg = config_for(&emu);
     cfg.burst_s = 5.0;
     let mut stage = SmaractStage::connect(cfg).unwrap();
-    Stage::set_drive(&mut stage, Axis::X, drive(70.0, 20.0, Direction::Forward)).unwrap();
-    Stage::set_drive(&mut stage, Axis::Y, drive(70.0, 20.0, Direction::Backward)).unwrap();
+    Actuator::set_drive(&mut stage, Axis::X, drive(70.0, 20.0, Direction::Forward)).unwrap();
+    Actuator::set_drive(&mut stage, Axis::Y, drive(70.0, 20.0, Direction::Backward)).unwrap();
     let before = stops(&emu);
     drop(stage);
     let after = stops(&emu);
@@ -331,20 +317,30 @@ fn dropping_the_driver_stops_every_channel() {
 }
 
 #[test]
-fn the_stage_interface_holds_a_drive_by_renewing_bursts() {
+fn the_actuator_role_holds_a_drive_by_renewing_bursts_on_the_wall_clock() {
     let seed = 9;
     let emu = emulator(EmulatorConfig::new(seed));
     let mut cfg = config_for(&emu);
     cfg.burst_s = 0.4;
     let mut stage = SmaractStage::connect(cfg).unwrap();
+    assert_eq!(stage.kind(), ClockKind::Wall);
     let d = drive(60.0, 20.0, Direction::Forward);
     let p0 = emu.true_position_um();
-    Stage::set_drive(&mut stage, Axis::X, d).unwrap();
+    Actuator::set_drive(&mut stage, Axis::X, d).unwrap();
+    let t0 = stage.now_s();
     stage.advance(1.2).unwrap();
-    Stage::stop(&mut stage, Axis::X).unwrap();
+    assert!(stage.now_s() - t0 >= 1.2, "advance waits in real time");
+    // The status is what the driver commanded: held and, while its burst runs, active.
+    let st = stage.status(Axis::X).unwrap();
+    assert_eq!((st.requested, st.active), (Some(d), Some(d)));
+    Actuator::stop(&mut stage, Axis::X).unwrap();
+    assert_eq!(stage.status(Axis::X).unwrap().requested, None);
     wait_until("x to rest", 10.0, || {
-        stage.status(Axis::X).unwrap() == AxisStatus::Idle
+        stage.controller_status(Axis::X).unwrap().is_idle()
     });
+    // The stop ends the period being executed: within one period the driver counts it at rest.
+    std::thread::sleep(Duration::from_millis(60));
+    assert_eq!(stage.status(Axis::X).unwrap().active, None);
     let dx = emu.true_position_um()[0] - p0[0];
     let log = emu.commands();
     let bursts: Vec<&LoggedCommand> = log.iter().filter(|c| c.line.starts_with(":MST0")).collect();
@@ -396,15 +392,11 @@ fn frames_show_the_probe_where_the_emulated_stage_is() {
     let emu = emulator(cfg);
     let mut stage = SmaractStage::connect(config_for(&emu)).unwrap();
     // 20 steps at 90 V move x by ≈ 17 µm (17 px).
-    Actuator::set_drive(
-        &mut stage,
-        Axis::X,
-        Some(drive(90.0, 20.0, Direction::Forward)),
-        1.0,
-    )
-    .unwrap();
+    stage
+        .burst(Axis::X, &drive(90.0, 20.0, Direction::Forward), 1.0)
+        .unwrap();
     wait_until("the burst to end", 10.0, || {
-        stage.status(Axis::X).unwrap() == AxisStatus::Idle
+        stage.controller_status(Axis::X).unwrap().is_idle()
     });
     let t_rest = emu.time_s();
     let truth = emu.true_position_um();
@@ -475,16 +467,15 @@ fn binary_emulator_serves_the_protocol_and_writes_frames() {
     let mut cfg = SmaractConfig::new(addr);
     cfg.timeout_ms = 2000;
     let mut stage = SmaractStage::connect(cfg).unwrap();
-    Actuator::set_drive(
-        &mut stage,
-        Axis::X,
-        Some(drive(80.0, 20.0, Direction::Forward)),
-        0.3,
-    )
-    .unwrap();
-    assert_eq!(stage.status(Axis::X).unwrap(), AxisStatus::Moving);
+    stage
+        .burst(Axis::X, &drive(80.0, 20.0, Direction::Forward), 0.3)
+        .unwrap();
+    assert_eq!(
+        stage.controller_status(Axis::X).unwrap(),
+        ChannelStatus::Stepping
+    );
     wait_until("the burst to end", 10.0, || {
-        stage.status(Axis::X).unwrap() == AxisStatus::Idle
+        stage.controller_status(Axis::X).unwrap().is_idle()
     });
     drop(stage);
 

@@ -20,7 +20,6 @@ use crate::plant::{Drive, PlantError};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
-pub mod hw;
 pub mod platform;
 pub mod sim;
 pub mod testing;
@@ -28,78 +27,61 @@ pub mod world;
 
 pub use platform::{Devices, MicroscopeConfig, Platform, PlatformError, SimSpec, StageConfig};
 
-pub use hw::WallStage;
 pub use sim::{SimStage, SimTruth};
 pub use world::World;
 
-/// Errors of device calls (instrument drivers and simulations alike).
+/// Errors of device calls (instrument drivers and simulations alike): the one error type of
+/// every device role, whoever implements it.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DeviceError {
-    /// The device did not answer `operation` within `after_s` seconds.
-    #[error("{device}: no answer to {operation} within {after_s} s")]
+    /// No reply to `command` within the configured timeout (a driver then drops the link).
+    #[error("{device}: no reply to `{command}` within {timeout_ms} ms")]
     Timeout {
         device: String,
-        operation: String,
-        after_s: f64,
+        command: String,
+        timeout_ms: u64,
     },
-    /// The connection to the device is gone.
-    #[error("{device}: disconnected: {reason}")]
+    /// The connection is gone (refused, reset, closed by the peer) and could not be restored.
+    #[error("{device}: disconnected ({reason})")]
     Disconnected { device: String, reason: String },
-    /// The controller answered with an error code.
-    #[error("{device}: controller error {code}: {text}")]
+    /// The controller refused a command with an error code (and its text).
+    #[error("{device}: controller error {code} ({text}) on channel {channel} for `{command}`")]
     Controller {
         device: String,
+        command: String,
+        channel: i64,
         code: i64,
         text: String,
     },
-    /// The device refused a value (drive out of range, unknown axis, …).
+    /// The controller answered something the protocol does not allow here.
+    #[error("{device}: protocol error for `{command}`: {reason} (reply `{reply}`)")]
+    Protocol {
+        device: String,
+        command: String,
+        reply: String,
+        reason: String,
+    },
+    /// A request the device cannot represent (e.g. an amplitude above the controller's range).
+    #[error("{device}: {field} = {value} is out of range: allowed {allowed}")]
+    OutOfRange {
+        device: String,
+        field: &'static str,
+        value: f64,
+        allowed: String,
+    },
+    /// The axis has no channel in the device's configuration.
+    #[error("{device}: axis {axis} has no channel (configured: {configured})")]
+    NoSuchAxis {
+        device: String,
+        axis: Axis,
+        configured: String,
+    },
+    /// A simulation refused a value (drive out of range, unknown axis, …).
     #[error("{device}: {reason}")]
     Rejected { device: String, reason: String },
-    /// A hardware driver's error (its own text: timeout, lost link, controller code).
-    #[error("{device}: {reason}")]
-    Driver { device: String, reason: String },
     /// The run was interrupted or asked to stop while the device was in use.
     #[error("stopped: {reason}")]
     Stopped { reason: String },
-}
-
-/// A hardware driver's error in the device layer's terms: timeouts, lost links and controller
-/// codes keep their kind (the watchdog's reasons name them), the rest are rejected calls.
-impl From<crate::instrument::DeviceError> for DeviceError {
-    fn from(e: crate::instrument::DeviceError) -> Self {
-        use crate::instrument::DeviceError as I;
-        match e {
-            I::Timeout {
-                device,
-                command,
-                timeout_ms,
-            } => DeviceError::Timeout {
-                device,
-                operation: format!("`{command}`"),
-                after_s: timeout_ms as f64 / 1000.0,
-            },
-            I::Disconnected { device, reason } => DeviceError::Disconnected { device, reason },
-            I::Controller {
-                device,
-                command,
-                channel,
-                code,
-                text,
-            } => DeviceError::Controller {
-                device,
-                code,
-                text: format!("{text} (channel {channel}, `{command}`)"),
-            },
-            other => {
-                let text = other.to_string();
-                let (device, reason) = match text.split_once(": ") {
-                    Some((d, r)) => (d.to_string(), r.to_string()),
-                    None => (String::new(), text),
-                };
-                DeviceError::Rejected { device, reason }
-            }
-        }
-    }
 }
 
 impl DeviceError {

@@ -241,10 +241,7 @@ impl Platform {
                             reason: e.to_string(),
                         }
                     })?;
-                let name = format!("smaract-mcs {}", cfg.address);
-                let stage =
-                    crate::instrument::SmaractStage::connect(cfg).map_err(DeviceError::from)?;
-                Ok(Box::new(super::WallStage::new(&name, stage)))
+                Ok(Box::new(crate::instrument::SmaractStage::connect(cfg)?))
             }
         }
     }

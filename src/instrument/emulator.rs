@@ -13,6 +13,15 @@
 //! through the scheduled burst ends first, so the trajectory does not depend on when it is
 //! queried. Frames are written atomically: the sidecar `<name>.json` first, then `<name>.png`,
 //! each to a temporary name, fsynced and renamed. Shutdown stops every axis.
+//!
+//! Ground truth: with a truth log ([`TruthLogConfig`], `--truth-log FILE`) the emulator appends
+//! its true stage position to a CSV (`t_s,x_um,y_um,z_um,event`) on a fixed grid of its clock
+//! (`event` = `period`) and at every command it receives (`event` = `command`, the state just
+//! before the command acts). The file is append-only and each line is handed to the OS in one
+//! write as it is produced, so a killed emulator leaves every line up to the last complete one
+//! (a reader drops a last line without `\n`); it is fsynced at shutdown. A temporary file renamed
+//! at the end would lose the whole trajectory when the emulator is killed — the usual way it
+//! ends — and could not be read while it runs. The driver never sees this file.
 
 use super::mcs::{self, Command, Reply};
 use crate::axis::{Axis, Direction};
@@ -52,6 +61,57 @@ pub enum EmulatorError {
     Vision(#[from] VisionError),
     #[error("frames folder {path}: {reason}")]
     Frames { path: String, reason: String },
+    #[error("truth log {path}: {reason}")]
+    TruthLog { path: String, reason: String },
+}
+
+/// Where and how often the emulator logs its true stage position.
+#[derive(Debug, Clone)]
+pub struct TruthLogConfig {
+    /// CSV file (created or truncated at start).
+    pub path: PathBuf,
+    /// Sampling period on the emulator clock [s] (besides a sample at every command).
+    pub period_s: f64,
+}
+
+/// Default sampling period of the truth log [s]: at the speeds of a trial (tens of µm/s) samples
+/// are well under 1 µm of travel apart.
+pub const TRUTH_PERIOD_S: f64 = 0.01;
+
+/// Header of the truth log.
+pub const TRUTH_LOG_HEADER: &str = "t_s,x_um,y_um,z_um,event";
+
+/// The open truth log: the next grid sample k (at k · period) and the file, appended one line
+/// per write.
+struct TruthLog {
+    file: std::fs::File,
+    path: PathBuf,
+    period_s: f64,
+    k: u64,
+}
+
+impl TruthLog {
+    fn next_s(&self) -> f64 {
+        self.k as f64 * self.period_s
+    }
+}
+
+impl TruthLog {
+    fn create(cfg: &TruthLogConfig) -> Result<TruthLog, EmulatorError> {
+        let fail = |reason: String| EmulatorError::TruthLog {
+            path: cfg.path.display().to_string(),
+            reason,
+        };
+        let mut file = std::fs::File::create(&cfg.path).map_err(|e| fail(e.to_string()))?;
+        file.write_all(format!("{TRUTH_LOG_HEADER}\n").as_bytes())
+            .map_err(|e| fail(e.to_string()))?;
+        Ok(TruthLog {
+            file,
+            path: cfg.path.clone(),
+            period_s: cfg.period_s,
+            k: 0,
+        })
+    }
 }
 
 /// Where and how the emulated SEM writes its frames.
@@ -78,6 +138,8 @@ pub struct EmulatorConfig {
     /// Probability that a `:MST` is refused with error 150 instead of executed.
     pub error_rate: f64,
     pub frames: Option<FramesConfig>,
+    /// Log the true stage trajectory (the emulator's ground truth) to a CSV.
+    pub truth_log: Option<TruthLogConfig>,
 }
 
 impl EmulatorConfig {
@@ -90,6 +152,7 @@ impl EmulatorConfig {
             drop_after_s: None,
             error_rate: 0.0,
             frames: None,
+            truth_log: None,
         }
     }
 
@@ -108,6 +171,15 @@ impl EmulatorConfig {
                     field: "drop_after_s",
                     value: d,
                     allowed: "at least 0 s".into(),
+                });
+            }
+        }
+        if let Some(t) = &self.truth_log {
+            if !(t.period_s.is_finite() && t.period_s > 0.0 && t.period_s <= 10.0) {
+                return Err(EmulatorError::OutOfRange {
+                    field: "truth_period_s",
+                    value: t.period_s,
+                    allowed: "above 0 s, at most 10 s".into(),
                 });
             }
         }
@@ -154,13 +226,57 @@ struct World {
     bursts: [Option<Burst>; CHANNELS as usize],
     rng: ChaCha8Rng,
     error_rate: f64,
+    truth: Option<TruthLog>,
 }
 
 impl World {
+    /// Advances the physics to `t_s`, through the truth log's grid times on the way.
     fn advance_to(&mut self, t_s: f64) {
+        while let Some(next) = self
+            .truth
+            .as_ref()
+            .map(|l| l.next_s())
+            .filter(|&n| n <= t_s)
+        {
+            self.advance_stage_to(next);
+            self.log_truth("period");
+            if let Some(l) = &mut self.truth {
+                l.k += 1;
+            }
+        }
+        self.advance_stage_to(t_s);
+    }
+
+    fn advance_stage_to(&mut self, t_s: f64) {
         let dt = t_s - self.stage.time_s();
         if dt > 0.0 {
             self.stage.advance(dt).expect("dt is finite and positive");
+        }
+    }
+
+    /// Appends the true position now to the truth log (one write per line). A failed write is
+    /// reported once and ends the log.
+    fn log_truth(&mut self, event: &str) {
+        let Some(log) = &mut self.truth else {
+            return;
+        };
+        let p = self
+            .stage
+            .true_position_um()
+            .expect("physics stage has truth");
+        let line = format!(
+            "{},{},{},{},{event}\n",
+            self.stage.time_s(),
+            p[0],
+            p[1],
+            p[2]
+        );
+        if let Err(e) = log.file.write_all(line.as_bytes()) {
+            tracing::error!(
+                "emulator: truth log {}: {e}; no more samples",
+                log.path.display()
+            );
+            self.truth = None;
         }
     }
 
@@ -330,6 +446,8 @@ impl Emulator {
             .local_addr()
             .map_err(|e| listen_err(e.to_string()))?;
         let stage = PhysicsStage::new(cfg.platform.clone(), cfg.seed)?;
+        let truth = cfg.truth_log.as_ref().map(TruthLog::create).transpose()?;
+        let truth_period_s = truth.as_ref().map(|l| l.period_s);
         let shared = Arc::new(Shared {
             start: Instant::now(),
             shutdown: AtomicBool::new(false),
@@ -339,6 +457,7 @@ impl Emulator {
                 bursts: [None; CHANNELS as usize],
                 rng: ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x4d43_5345_5252_4f52),
                 error_rate: cfg.error_rate,
+                truth,
             }),
             log: Mutex::new(Log::default()),
             latency: cfg.latency,
@@ -351,6 +470,10 @@ impl Emulator {
         if let Some((sem, fc)) = sem {
             let s = shared.clone();
             threads.push(std::thread::spawn(move || frames_loop(s, sem, fc)));
+        }
+        if let Some(period_s) = truth_period_s {
+            let s = shared.clone();
+            threads.push(std::thread::spawn(move || truth_loop(s, period_s)));
         }
         Ok(Emulator {
             addr,
@@ -409,9 +532,16 @@ impl Emulator {
             let _ = t.join();
         }
         let mut w = self.shared.world();
+        let t = self.shared.time_s().max(w.stage.time_s());
+        w.catch_up(t);
         w.bursts = [None; CHANNELS as usize];
         for a in Axis::ALL {
             let _ = w.stage.stop(a);
+        }
+        if let Some(log) = &w.truth {
+            if let Err(e) = log.file.sync_all() {
+                tracing::error!("emulator: truth log {}: {e}", log.path.display());
+            }
         }
     }
 }
@@ -486,6 +616,10 @@ fn serve_connection(shared: Arc<Shared>, stream: TcpStream, id: u32, accepted_at
                         let mut world = shared.world();
                         // Read the clock under the lock: the stage never runs backwards.
                         let t_s = shared.time_s().max(world.stage.time_s());
+                        if world.truth.is_some() {
+                            world.catch_up(t_s);
+                            world.log_truth("command");
+                        }
                         (t_s, world.execute(cmd, t_s, &mut log))
                     }
                     Err((channel, code)) => (shared.time_s(), Reply::Error { channel, code }),
@@ -557,6 +691,16 @@ impl Stage for WorldView {
     }
     fn max_frequency_hz(&self) -> f64 {
         self.shared.max_frequency_hz
+    }
+}
+
+/// Keeps the truth log up to date while no command or SEM line advances the world.
+fn truth_loop(shared: Arc<Shared>, period_s: f64) {
+    while !shared.stopping() {
+        std::thread::sleep(Duration::from_secs_f64(period_s.min(0.05)));
+        let mut w = shared.world();
+        let t = shared.time_s().max(w.stage.time_s());
+        w.catch_up(t);
     }
 }
 
@@ -682,6 +826,13 @@ pub struct SmaractEmulateArgs {
     /// Keep only the newest N frames (0 = all).
     #[arg(long, default_value_t = 0, value_name = "N")]
     pub frames_keep: usize,
+    /// Append the true stage trajectory (the emulator's ground truth) to this CSV:
+    /// `t_s,x_um,y_um,z_um,event`, every `--truth-period-s` and at every command.
+    #[arg(long, value_name = "FILE")]
+    pub truth_log: Option<PathBuf>,
+    /// Sampling period of the truth log [s].
+    #[arg(long, default_value_t = TRUTH_PERIOD_S, value_name = "S")]
+    pub truth_period_s: f64,
 }
 
 impl SmaractEmulateArgs {
@@ -704,6 +855,10 @@ impl SmaractEmulateArgs {
             },
             scene: SceneConfig::default(),
             keep: self.frames_keep,
+        });
+        cfg.truth_log = self.truth_log.as_ref().map(|path| TruthLogConfig {
+            path: path.clone(),
+            period_s: self.truth_period_s,
         });
         Ok(cfg)
     }
@@ -735,6 +890,7 @@ mod tests {
             bursts: [None; 3],
             rng: ChaCha8Rng::seed_from_u64(1),
             error_rate: 0.0,
+            truth: None,
         }
     }
 
@@ -781,6 +937,63 @@ mod tests {
         assert!(y > 5.0, "moved {y} µm");
         assert!((y - y_ref).abs() < 1e-9, "{y} vs {y_ref}");
         assert_eq!(log.stops, [0, 0, 0]);
+    }
+
+    #[test]
+    fn the_truth_log_samples_the_physics_on_its_grid_and_at_commands() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("truth.csv");
+        let mut w = world();
+        w.truth = Some(
+            TruthLog::create(&TruthLogConfig {
+                path: path.clone(),
+                period_s: 0.05,
+            })
+            .unwrap(),
+        );
+        let mut log = Log::default();
+        w.execute(Command::parse(":MST0,10,3686,20").unwrap(), 0.02, &mut log);
+        w.catch_up(0.3);
+        w.log_truth("command");
+        w.catch_up(0.61);
+        let text = std::fs::read_to_string(&path).unwrap();
+        let mut lines = text.lines();
+        assert_eq!(lines.next(), Some(TRUTH_LOG_HEADER));
+        let rows: Vec<(f64, f64, String)> = lines
+            .map(|l| {
+                let c: Vec<&str> = l.split(',').collect();
+                (
+                    c[0].parse().unwrap(),
+                    c[1].parse().unwrap(),
+                    c[4].to_string(),
+                )
+            })
+            .collect();
+        // Grid 0, 0.05, …, 0.60 (13 samples) and the one command sample at 0.3 s.
+        let grid: Vec<f64> = rows
+            .iter()
+            .filter(|r| r.2 == "period")
+            .map(|r| r.0)
+            .collect();
+        assert_eq!(grid.len(), 13, "{text}");
+        assert!(grid.windows(2).all(|w| (w[1] - w[0] - 0.05).abs() < 1e-12));
+        assert_eq!(rows.iter().filter(|r| r.2 == "command").count(), 1);
+        assert!(rows.windows(2).all(|w| w[1].0 >= w[0].0), "in time order");
+        // Each sample is the physics stage's position at its time, whatever the query times.
+        let mut r = PhysicsStage::default_platform(5);
+        r.advance(0.02).unwrap();
+        let d = Drive::new(3686.0 * 100.0 / 4095.0, 20.0, Direction::Forward, 1000.0).unwrap();
+        r.set_drive(Axis::X, d).unwrap();
+        r.advance(0.5 - 0.025 + 0.02 - r.time_s()).unwrap();
+        r.stop(Axis::X).unwrap();
+        r.advance(0.6 - r.time_s()).unwrap();
+        let (t_last, x_last, _) = rows.iter().rfind(|r| r.2 == "period").unwrap();
+        assert!((t_last - 0.6).abs() < 1e-12);
+        let x_ref = r.true_position_um().unwrap()[0];
+        assert!(
+            *x_last > 5.0 && (x_last - x_ref).abs() < 1e-9,
+            "{x_last} vs {x_ref}"
+        );
     }
 
     #[test]

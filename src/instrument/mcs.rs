@@ -88,6 +88,11 @@ pub enum ChannelStatus {
 }
 
 impl ChannelStatus {
+    /// At rest: stopped (0) or holding (3). Every other code, known or not, counts as motion
+    /// (conservative).
+    pub fn is_idle(self) -> bool {
+        matches!(self, ChannelStatus::Stopped | ChannelStatus::Holding)
+    }
     pub fn from_code(code: i64) -> ChannelStatus {
         match code {
             0 => ChannelStatus::Stopped,

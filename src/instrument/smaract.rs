@@ -1,5 +1,6 @@
 //! The SmarAct MCS driver: open-loop stepping over TCP with the ASCII programming interface
-//! (synchronous mode), as an [`Actuator`] and as a wall-clock [`Stage`].
+//! (synchronous mode), as the device layer's [`Actuator`] on a wall [`Clock`] (so a
+//! [`crate::device::Positioner`]), plus one-burst and controller-status calls of its own.
 //!
 //! Mapping of the paper's sawtooth input (a, f, d, T_h) to one `:MST` burst: amplitude code =
 //! round(a · `amplitude_units_per_v`), frequency = round(f) Hz, steps = max(1, round(f·T_h))
@@ -10,15 +11,17 @@
 //! reply out of sequence the link is dropped (a late reply can never be taken for the answer to a
 //! later command); every error path sends a stop to every configured channel (reconnecting if
 //! needed) before the error is returned; a (re)connection first stops every configured channel;
-//! dropping the driver stops every channel. A drive held through [`Stage::set_drive`] is a
-//! sequence of bursts of `burst_s`, renewed only while [`Stage::advance`] waits, so a host that
-//! stops calling (crash, hang) leaves the axes moving for at most one burst.
+//! dropping the driver stops every channel. A drive held through [`Actuator::set_drive`] is a
+//! sequence of bursts of `burst_s`, renewed only while [`Clock::advance`] waits, so a host that
+//! stops calling (crash, hang) leaves the axes moving for at most one burst. The driver has no
+//! truth: [`Actuator::status`] reports what it commanded, [`SmaractStage::controller_status`]
+//! what the controller says.
 
 use super::config::SmaractConfig;
 use super::mcs::{self, ChannelStatus, Command, Reply};
-use super::{Actuator, AxisStatus, DeviceError};
 use crate::axis::Axis;
-use crate::plant::{Drive, PlantError, Stage};
+use crate::device::{Actuator, AxisStatus, Clock, ClockKind, DeviceError};
+use crate::plant::Drive;
 use std::io::{BufRead, BufReader, ErrorKind, Read, Write};
 use std::net::{TcpStream, ToSocketAddrs};
 use std::time::{Duration, Instant};
@@ -148,11 +151,19 @@ impl McsLink {
     }
 }
 
-/// A drive held through the `Stage` interface: renewed as bursts while `advance` waits.
+/// A drive held through [`Actuator::set_drive`]: renewed as bursts while [`Clock::advance`]
+/// waits.
 #[derive(Debug, Clone, Copy)]
 struct Held {
     drive: Drive,
     renew_at_s: f64,
+}
+
+/// The last burst acknowledged on an axis and when the driver expects it to end.
+#[derive(Debug, Clone, Copy)]
+struct Sent {
+    drive: Drive,
+    end_s: f64,
 }
 
 /// The SmarAct MCS stage driver.
@@ -167,6 +178,7 @@ pub struct SmaractStage {
     clock0: Instant,
     axes: Vec<Axis>,
     held: [Option<Held>; 3],
+    sent: [Option<Sent>; 3],
 }
 
 impl SmaractStage {
@@ -191,6 +203,7 @@ impl SmaractStage {
             channels: 0,
             clock0: Instant::now(),
             held: [None; 3],
+            sent: [None; 3],
         };
         stage.ensure_link()?;
         Ok(stage)
@@ -217,6 +230,32 @@ impl SmaractStage {
     }
     pub fn is_connected(&self) -> bool {
         self.link.is_some()
+    }
+
+    /// Drives `axis` with `drive` for `hold_s` seconds as one burst, rounded to whole sawtooth
+    /// periods, after which the axis stops at a period boundary by itself (the paper's (a, f, d,
+    /// T_h), no renewal). Forgets a drive held on that axis. Returns the burst sent.
+    pub fn burst(
+        &mut self,
+        axis: Axis,
+        drive: &Drive,
+        hold_s: f64,
+    ) -> Result<StepCommand, DeviceError> {
+        self.held[axis.index()] = None;
+        self.send_burst(axis, drive, hold_s)
+    }
+
+    /// The controller's status of `axis` (`:GS`); [`ChannelStatus::is_idle`] tells rest from
+    /// motion.
+    pub fn controller_status(&mut self, axis: Axis) -> Result<ChannelStatus, DeviceError> {
+        let channel = self
+            .channel_of(axis)
+            .inspect_err(|_| self.stop_every_channel_quietly())?
+            .channel;
+        match self.command(&Command::GetStatus { channel })? {
+            Reply::Status { code, .. } => Ok(ChannelStatus::from_code(code)),
+            _ => unreachable!("reply_fits admits only a status"),
+        }
     }
 
     /// The burst that drives `axis` with `drive` for `hold_s` (pure; validates the request).
@@ -324,6 +363,7 @@ impl SmaractStage {
         let timeout = Duration::from_millis(self.cfg.timeout_ms);
         let mut link = McsLink::open(&self.address, timeout)?;
         self.held = [None; 3];
+        self.sent = [None; 3];
         expect_ack(&mut link, &Command::SetCommunicationMode(0))?;
         let cmd = Command::GetInterfaceVersion;
         self.version = match link.transact(&cmd)? {
@@ -402,6 +442,9 @@ impl SmaractStage {
 
     fn stop_every_channel(&mut self) -> Result<(), DeviceError> {
         self.held = [None; 3];
+        for a in Axis::ALL {
+            self.end_within_a_period(a);
+        }
         let channels: Vec<u32> = self.cfg.axes.values().map(|c| c.channel).collect();
         let mut first = None;
         for channel in channels {
@@ -412,16 +455,34 @@ impl SmaractStage {
         first.map_or(Ok(()), Err)
     }
 
-    fn send_burst(&mut self, axis: Axis, drive: &Drive, hold_s: f64) -> Result<f64, DeviceError> {
+    fn send_burst(
+        &mut self,
+        axis: Axis,
+        drive: &Drive,
+        hold_s: f64,
+    ) -> Result<StepCommand, DeviceError> {
         let burst = self
             .step_command(axis, drive, hold_s)
             .inspect_err(|_| self.stop_every_channel_quietly())?;
         self.command(&burst.command())?;
-        Ok(burst.duration_s())
+        // A running burst is replaced at its next period boundary: at most one period later.
+        let now = self.now_s();
+        let late = self.sent[axis.index()]
+            .filter(|s| s.end_s > now)
+            .map_or(0.0, |s| s.drive.period_s());
+        self.sent[axis.index()] = Some(Sent {
+            drive: *drive,
+            end_s: now + late + burst.duration_s(),
+        });
+        Ok(burst)
     }
 
-    fn plant(e: DeviceError) -> PlantError {
-        PlantError::Device(e)
+    /// After a stop the controller ends the period being executed.
+    fn end_within_a_period(&mut self, axis: Axis) {
+        let now = self.now_s();
+        if let Some(s) = &mut self.sent[axis.index()] {
+            s.end_s = s.end_s.min(now + s.drive.period_s());
+        }
     }
 }
 
@@ -461,97 +522,84 @@ fn expect_ack(link: &mut McsLink, cmd: &Command) -> Result<(), DeviceError> {
 }
 
 impl Actuator for SmaractStage {
-    fn actuated_axes(&self) -> Vec<Axis> {
-        self.axes.clone()
-    }
-
-    fn set_drive(
-        &mut self,
-        axis: Axis,
-        drive: Option<Drive>,
-        hold_s: f64,
-    ) -> Result<(), DeviceError> {
-        self.held[axis.index()] = None;
-        match drive {
-            Some(d) => self.send_burst(axis, &d, hold_s).map(|_| ()),
-            None => {
-                let channel = self
-                    .channel_of(axis)
-                    .inspect_err(|_| self.stop_every_channel_quietly())?
-                    .channel;
-                self.command(&Command::Stop { channel }).map(|_| ())
-            }
-        }
-    }
-
-    fn stop_all(&mut self) -> Result<(), DeviceError> {
-        self.stop_every_channel()
-    }
-
-    fn status(&mut self, axis: Axis) -> Result<AxisStatus, DeviceError> {
-        let channel = self
-            .channel_of(axis)
-            .inspect_err(|_| self.stop_every_channel_quietly())?
-            .channel;
-        match self.command(&Command::GetStatus { channel })? {
-            Reply::Status { code, .. } => Ok(match ChannelStatus::from_code(code) {
-                ChannelStatus::Stopped | ChannelStatus::Holding => AxisStatus::Idle,
-                ChannelStatus::Locked => AxisStatus::Locked,
-                // Every other code, known or not, is treated as motion (conservative).
-                _ => AxisStatus::Moving,
-            }),
-            _ => unreachable!("reply_fits admits only a status"),
-        }
-    }
-}
-
-impl Stage for SmaractStage {
     fn axes(&self) -> &[Axis] {
         &self.axes
     }
 
-    /// Sends a burst of `burst_s` and holds the drive: [`Stage::advance`] renews it.
-    fn set_drive(&mut self, axis: Axis, drive: Drive) -> Result<(), PlantError> {
+    /// Sends a burst of `burst_s` and holds the drive: [`Clock::advance`] renews it.
+    fn set_drive(&mut self, axis: Axis, drive: Drive) -> Result<(), DeviceError> {
         self.held[axis.index()] = None;
         let burst_s = self.cfg.burst_s;
-        let d = self
-            .send_burst(axis, &drive, burst_s)
-            .map_err(Self::plant)?;
+        let d = self.send_burst(axis, &drive, burst_s)?.duration_s();
         self.held[axis.index()] = Some(Held {
             drive,
-            renew_at_s: self.time_s() + 0.5 * d,
+            renew_at_s: self.now_s() + 0.5 * d,
         });
         Ok(())
     }
 
-    fn stop(&mut self, axis: Axis) -> Result<(), PlantError> {
-        Actuator::set_drive(self, axis, None, 0.0).map_err(Self::plant)
+    /// `:S` on the axis' channel (the controller ends the current period).
+    fn stop(&mut self, axis: Axis) -> Result<(), DeviceError> {
+        self.held[axis.index()] = None;
+        let channel = self
+            .channel_of(axis)
+            .inspect_err(|_| self.stop_every_channel_quietly())?
+            .channel;
+        self.command(&Command::Stop { channel })?;
+        self.end_within_a_period(axis);
+        Ok(())
     }
 
-    fn drive(&self, axis: Axis) -> Option<Drive> {
-        self.held[axis.index()].map(|h| h.drive)
+    /// What the driver commanded: the held drive, and the drive of the last burst until the
+    /// driver expects it to end (no controller query: see [`SmaractStage::controller_status`]).
+    fn status(&self, axis: Axis) -> Result<AxisStatus, DeviceError> {
+        self.channel_of(axis)?;
+        let now = self.now_s();
+        Ok(AxisStatus {
+            requested: self.held[axis.index()].map(|h| h.drive),
+            active: self.sent[axis.index()]
+                .filter(|s| s.end_s > now)
+                .map(|s| s.drive),
+        })
+    }
+
+    fn max_frequency_hz(&self) -> f64 {
+        self.cfg.max_frequency_hz
+    }
+
+    /// `:S` to every configured channel, even when one fails (reconnecting if needed).
+    fn stop_all(&mut self) -> Result<(), DeviceError> {
+        self.stop_every_channel()
+    }
+}
+
+impl Clock for SmaractStage {
+    /// Seconds since the driver connected (wall clock).
+    fn now_s(&self) -> f64 {
+        self.clock0.elapsed().as_secs_f64()
     }
 
     /// Waits in real time, renewing held drives half a burst before their burst ends.
-    fn advance(&mut self, dt_s: f64) -> Result<(), PlantError> {
+    fn advance(&mut self, dt_s: f64) -> Result<(), DeviceError> {
         if !dt_s.is_finite() || dt_s < 0.0 {
-            return Err(PlantError::OutOfRange {
+            return Err(DeviceError::OutOfRange {
+                device: self.device.clone(),
                 field: "dt_s",
                 value: dt_s,
                 allowed: "finite and at least 0 s".to_string(),
             });
         }
-        let target = self.time_s() + dt_s;
+        let target = self.now_s() + dt_s;
         loop {
-            let now = self.time_s();
+            let now = self.now_s();
             for axis in Axis::ALL {
                 if let Some(h) = self.held[axis.index()] {
                     if h.renew_at_s <= now {
-                        Stage::set_drive(self, axis, h.drive)?;
+                        Actuator::set_drive(self, axis, h.drive)?;
                     }
                 }
             }
-            let now = self.time_s();
+            let now = self.now_s();
             if now >= target {
                 return Ok(());
             }
@@ -565,17 +613,8 @@ impl Stage for SmaractStage {
         }
     }
 
-    /// Seconds since the driver connected (wall clock).
-    fn time_s(&self) -> f64 {
-        self.clock0.elapsed().as_secs_f64()
-    }
-
-    fn true_position_um(&self) -> Option<[f64; 3]> {
-        None
-    }
-
-    fn max_frequency_hz(&self) -> f64 {
-        self.cfg.max_frequency_hz
+    fn kind(&self) -> ClockKind {
+        ClockKind::Wall
     }
 }
 
@@ -605,6 +644,7 @@ mod tests {
             channels: 3,
             clock0: Instant::now(),
             held: [None; 3],
+            sent: [None; 3],
         }
     }
 

@@ -837,6 +837,11 @@ fn closed_loop(
         }
         s_last = s;
         estimate = step.estimate_um;
+        if truth.is_none() && estimate.iter().all(|v| v.is_finite()) {
+            // Without truth the continued projection and the checkpoints follow the estimate
+            // at every control step (not only at the end: the path must be traversed).
+            ev.track(estimate);
+        }
         // The end criterion (controller information only): projection at the end and the
         // estimate inside the end radius.
         let completed = s >= l - cfg.end_tolerance_um
@@ -1082,10 +1087,6 @@ fn closed_loop(
     };
     let end_distance_um = norm(sub(tip, end_pt));
     if outcome == TrialOutcome::Completed {
-        if truth.is_none() {
-            // Without truth the continued projection follows the estimate.
-            ev.track(estimate);
-        }
         let s_true = ev.s_true_um.unwrap_or(f64::NAN);
         (outcome, reason) = end_outcome(cfg, l, end_distance_um, s_true, ev.missed());
     }

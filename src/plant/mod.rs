@@ -40,9 +40,6 @@ pub enum PlantError {
     ParameterFile { path: String, reason: String },
     #[error("axis {0} is not available on this stage")]
     NoSuchAxis(Axis),
-    /// A hardware stage failed (timeout, lost link, controller error code with its text).
-    #[error(transparent)]
-    Device(#[from] crate::instrument::DeviceError),
     /// A device call failed while a simulation-side consumer (a frame source) used the run's
     /// device through [`crate::device::World`].
     #[error("{0}")]

@@ -124,4 +124,9 @@ pub struct Manifest {
     /// Set for shard I/N of a sharded run (`nanompc run --shard`): only its units ran.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shard: Option<super::shard::ShardSpec>,
+    /// The platform file the run was started with (`nanompc run --platform`: absolute path,
+    /// SHA-256 and text); `None`: the embedded platform. A resume and a merge run on the same
+    /// file, unchanged, or refuse.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub platform: Option<ScriptRecord>,
 }

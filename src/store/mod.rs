@@ -21,7 +21,7 @@ pub use manifest::{
     ErrorRecord, Manifest, ResumeRecord, RunStatus, ScriptRecord, TableColumn, TableLayout,
     TableRecord,
 };
-pub use run::{sha256_hex, Run, RunSpec, DEFAULT_RUNS_DIR};
+pub use run::{sha256_hex, verify_platform, Run, RunSpec, DEFAULT_RUNS_DIR};
 pub use table::{unit_of, units_of, validate_name, TableBuf, Value};
 pub use unit::{committed_units, UnitChecksums, UnitRecord, UnitReuse};
 
@@ -70,6 +70,20 @@ pub enum StoreError {
     NoSuchTable(String),
     #[error("unit of work `{key}`: {reason}")]
     Unit { key: String, reason: String },
+    #[error(
+        "platform file {path} {reason}; the run was started with it (sha256 {sha256}): restore \
+         it, or start a new run"
+    )]
+    PlatformChanged {
+        path: String,
+        reason: String,
+        sha256: String,
+    },
+    #[error(
+        "--platform {given} is not the platform the run was started with ({recorded}); resume \
+         without --platform to use the recorded one"
+    )]
+    PlatformMismatch { given: String, recorded: String },
 }
 
 impl StoreError {

@@ -157,6 +157,7 @@ impl Run {
             resumes: Vec::new(),
             units_completed: 0,
             shard: None,
+            platform: None,
             tables: BTreeMap::new(),
         };
         let run = Run {
@@ -258,6 +259,45 @@ impl Run {
     pub fn set_shard(&mut self, shard: super::shard::ShardSpec) -> Result<(), StoreError> {
         self.manifest.shard = Some(shard);
         self.save_manifest()
+    }
+
+    /// Records the platform file the run is started with (`--platform`).
+    pub fn set_platform(&mut self, path: &Path, text: &str) -> Result<(), StoreError> {
+        self.manifest.platform = Some(ScriptRecord {
+            path: std::path::absolute(path)
+                .unwrap_or_else(|_| path.to_path_buf())
+                .display()
+                .to_string(),
+            sha256: sha256_hex(text.as_bytes()),
+            text: text.to_string(),
+        });
+        self.save_manifest()
+    }
+
+    /// The platform file a resumed run continues on: the recorded one (checked unchanged) when
+    /// `given` is `None`; else `given`, which must have the recorded contents. A run started on
+    /// the embedded platform resumes only without `--platform`.
+    pub fn platform_for_resume(&self, given: Option<&Path>) -> Result<Option<PathBuf>, StoreError> {
+        let recorded = self.manifest.platform.as_ref();
+        match (recorded, given) {
+            (None, None) => Ok(None),
+            (Some(r), None) => {
+                verify_platform(r)?;
+                Ok(Some(PathBuf::from(&r.path)))
+            }
+            (r, Some(g)) => {
+                let same =
+                    r.is_some_and(|r| std::fs::read(g).is_ok_and(|t| sha256_hex(&t) == r.sha256));
+                if !same {
+                    return Err(StoreError::PlatformMismatch {
+                        given: g.display().to_string(),
+                        recorded: r
+                            .map_or("none: the embedded platform".into(), |r| r.path.clone()),
+                    });
+                }
+                Ok(Some(g.to_path_buf()))
+            }
+        }
     }
 
     pub fn manifest(&self) -> &Manifest {
@@ -784,4 +824,21 @@ mod tests {
         assert!(matches!(e, StoreError::AlreadyCompleted { .. }), "{e}");
         assert_eq!(read_manifest(&dir).unwrap().status, RunStatus::Completed);
     }
+}
+
+/// Checks that the recorded platform file `r` is still there with the recorded contents.
+pub fn verify_platform(r: &ScriptRecord) -> Result<(), StoreError> {
+    let changed = |reason: String| StoreError::PlatformChanged {
+        path: r.path.clone(),
+        reason,
+        sha256: r.sha256.clone(),
+    };
+    let text = std::fs::read(&r.path).map_err(|e| changed(format!("cannot be read ({e})")))?;
+    if sha256_hex(&text) != r.sha256 {
+        return Err(changed(format!(
+            "changed since (sha256 now {})",
+            sha256_hex(&text)
+        )));
+    }
+    Ok(())
 }

@@ -5,8 +5,9 @@
 //! identical, row for row, to an unsharded run of the same script, seed and params.
 //!
 //! Invariants: a key belongs to exactly one shard; a merge refuses shards of different scripts,
-//! seeds, params or shard counts, a missing or duplicated shard index, and a shard that did not
-//! complete; nothing is written under the merged folder's final names except through
+//! seeds, params, shard counts or platform files (`--platform`, recorded in the manifest; the
+//! merge replays the script on that file and refuses when it is gone or changed), a missing or
+//! duplicated shard index, and a shard that did not complete; nothing is written under the merged folder's final names except through
 //! temporary-then-rename (the manifest) or a fresh folder (the unit records).
 
 use super::{parquet, Manifest, RunStatus, StoreError};
@@ -156,7 +157,14 @@ pub fn prepare_merge(target: &Path, shards: &[PathBuf]) -> Result<MergePlan, Sha
         }
         let f = first.get_or_insert_with(|| m.clone());
         let first_spec = f.shard.expect("checked");
-        let checks: [(&'static str, bool, String); 4] = [
+        let platform_of = |m: &Manifest| {
+            m.platform
+                .as_ref()
+                .map_or("none: the embedded platform".to_string(), |p| {
+                    p.path.clone()
+                })
+        };
+        let checks: [(&'static str, bool, String); 5] = [
             (
                 "the script",
                 f.script.sha256 == m.script.sha256,
@@ -172,6 +180,11 @@ pub fn prepare_merge(target: &Path, shards: &[PathBuf]) -> Result<MergePlan, Sha
                 "the shard count",
                 first_spec.count == spec.count,
                 first_spec.count.to_string(),
+            ),
+            (
+                "the platform file",
+                f.platform.as_ref().map(|p| &p.sha256) == m.platform.as_ref().map(|p| &p.sha256),
+                platform_of(f),
             ),
         ];
         if let Some((what, _, first)) = checks.into_iter().find(|c| !c.1) {
@@ -199,6 +212,10 @@ pub fn prepare_merge(target: &Path, shards: &[PathBuf]) -> Result<MergePlan, Sha
             missing: missing.join(", "),
             count,
         });
+    }
+    // The merge replays the script on the shards' platform: check it before creating anything.
+    if let Some(p) = &first.platform {
+        super::verify_platform(p)?;
     }
     let units_dir = target.join("units");
     fs::create_dir_all(&units_dir).map_err(|e| StoreError::io(&units_dir, e))?;

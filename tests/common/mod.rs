@@ -83,3 +83,36 @@ pub fn assert_plan_reruns_to_same_tables(run: &Path, out: &Path) -> PathBuf {
     }
     rerun
 }
+
+/// The emulator's truth log (`nanompc emulate smaract --truth-log`, header
+/// `t_s,x_um,y_um,z_um,event`) as (t_s, [x_um, y_um]) in file order; a last line without `\n`
+/// (an emulator killed while writing) is dropped.
+pub fn truth_log(path: &Path) -> Vec<(f64, [f64; 2])> {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let complete = &text[..text.rfind('\n').map_or(0, |i| i + 1)];
+    let mut lines = complete.lines();
+    assert_eq!(
+        lines.next(),
+        Some(nanompc::instrument::emulator::TRUTH_LOG_HEADER)
+    );
+    lines
+        .map(|l| {
+            let c: Vec<f64> = l.split(',').take(3).map(|v| v.parse().unwrap()).collect();
+            (c[0], [c[1], c[2]])
+        })
+        .collect()
+}
+
+/// Position at `t_s` on the polyline through time-ordered samples (clamped at the ends).
+pub fn position_at(samples: &[(f64, [f64; 2])], t_s: f64) -> [f64; 2] {
+    let i = samples.partition_point(|s| s.0 <= t_s);
+    if i == 0 {
+        return samples[0].1;
+    }
+    if i == samples.len() {
+        return samples[i - 1].1;
+    }
+    let ((t0, a), (t1, b)) = (samples[i - 1], samples[i]);
+    let w = if t1 > t0 { (t_s - t0) / (t1 - t0) } else { 0.0 };
+    [a[0] + w * (b[0] - a[0]), a[1] + w * (b[1] - a[1])]
+}
