@@ -583,6 +583,45 @@ mod tests {
     }
 
     #[test]
+    fn a_resume_continues_on_the_recorded_platform_file_or_refuses() {
+        let root = tempfile::tempdir().unwrap();
+        let plat = root.path().join("p.toml");
+        let other = root.path().join("q.toml");
+        std::fs::write(&plat, "name = \"p\"\n").unwrap();
+        std::fs::write(&other, "name = \"q\"\n").unwrap();
+        let mut run = Run::create(&root.path().join("runs"), spec()).unwrap();
+        assert_eq!(run.platform_for_resume(None).unwrap(), None);
+        let e = run
+            .platform_for_resume(Some(&plat))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("none: the embedded platform"), "{e}");
+        run.set_platform(&plat, "name = \"p\"\n").unwrap();
+        assert_eq!(run.platform_for_resume(None).unwrap(), Some(plat.clone()));
+        assert_eq!(
+            run.platform_for_resume(Some(&plat)).unwrap(),
+            Some(plat.clone())
+        );
+        let e = run
+            .platform_for_resume(Some(&other))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains(&format!(
+                "--platform {} is not the platform",
+                other.display()
+            )),
+            "{e}"
+        );
+        std::fs::write(&plat, "name = \"changed\"\n").unwrap();
+        let e = run.platform_for_resume(None).unwrap_err().to_string();
+        assert!(
+            e.contains(&format!("platform file {} changed since", plat.display())),
+            "{e}"
+        );
+    }
+
+    #[test]
     fn create_write_finish_and_list() {
         let root = tempfile::tempdir().unwrap();
         let mut run = Run::create(root.path(), spec()).unwrap();
