@@ -1,74 +1,14 @@
 //! Randomized campaigns (`campaign()`), the shipped robustness script, re-running one trial
 //! alone, and sharded runs merged into the tables of an unsharded run.
 
-use nanompc::store::parquet;
+mod common;
+
+use common::{floats, root, run_ok, table_without_timings as table};
 use polars::prelude::*;
 use std::path::{Path, PathBuf};
-use std::process::Command;
-
-fn root() -> &'static Path {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-}
 
 fn robustness_script() -> PathBuf {
     root().join("scripts/robustness/obstacles.rhai")
-}
-
-/// Runs `nanompc run SCRIPT --out OUT --quiet ARGS…`, asserts success, returns the run folder.
-fn run(script: &Path, out: &Path, args: &[&str], threads: Option<usize>) -> PathBuf {
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_nanompc"));
-    if let Some(n) = threads {
-        cmd.env("RAYON_NUM_THREADS", n.to_string());
-    }
-    let o = cmd
-        .arg("run")
-        .arg(script)
-        .arg("--out")
-        .arg(out)
-        .arg("--quiet")
-        .args(args)
-        .output()
-        .unwrap();
-    assert_eq!(
-        o.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    let mut runs: Vec<PathBuf> = std::fs::read_dir(out)
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .collect();
-    assert_eq!(runs.len(), 1, "one run folder under {}", out.display());
-    runs.pop().unwrap()
-}
-
-/// Table `name` of a run without the solver wall-time columns (measurements of the machine, the
-/// only columns that differ between runs of the same scenario).
-fn table(run: &Path, name: &str) -> DataFrame {
-    let p = run.join(format!("{name}.parquet"));
-    let p = if p.exists() { p } else { run.join(name) };
-    let wall = ["solve_us", "step_us", "mean_solve_us", "max_solve_us"];
-    let df = parquet::read_table(&p).unwrap();
-    let keep: Vec<String> = df
-        .get_column_names()
-        .iter()
-        .map(|c| c.to_string())
-        .filter(|c| !wall.contains(&c.as_str()))
-        .collect();
-    df.select(keep).unwrap()
-}
-
-fn f64s(df: &DataFrame, col: &str) -> Vec<f64> {
-    df.column(col)
-        .unwrap()
-        .cast(&DataType::Float64)
-        .unwrap()
-        .f64()
-        .unwrap()
-        .iter()
-        .map(|v| v.unwrap_or(f64::NAN))
-        .collect()
 }
 
 fn keys(df: &DataFrame) -> Vec<(String, i64)> {
@@ -81,7 +21,7 @@ fn keys(df: &DataFrame) -> Vec<(String, i64)> {
 }
 
 fn in_range(df: &DataFrame, col: &str, lo: f64, hi: f64) {
-    for v in f64s(df, col) {
+    for v in floats(df, col) {
         assert!((lo..=hi).contains(&v), "{col} = {v} outside [{lo}, {hi}]");
     }
 }
@@ -89,7 +29,7 @@ fn in_range(df: &DataFrame, col: &str, lo: f64, hi: f64) {
 #[test]
 fn robustness_script_writes_scenarios_joinable_with_trials() {
     let d = tempfile::tempdir().unwrap();
-    let run = run(&robustness_script(), d.path(), &["--set", "n=6"], None);
+    let run = run_ok(&robustness_script(), d.path(), &["--set", "n=6"], None);
     let trials = table(&run, "trials");
     let scenarios = table(&run, "scenarios");
     let clearance = table(&run, "clearance");
@@ -116,9 +56,9 @@ fn robustness_script_writes_scenarios_joinable_with_trials() {
     in_range(&scenarios, "n_obstacles", 1.0, 3.0);
     // Arclength: 100–250 µm, a sinusoid's 100–250 µm are along x.
     in_range(&scenarios, "path_length_um", 100.0, 400.0);
-    for (l, f) in f64s(&scenarios, "extra_latency_s")
+    for (l, f) in floats(&scenarios, "extra_latency_s")
         .iter()
-        .zip(f64s(&scenarios, "frame_s"))
+        .zip(floats(&scenarios, "frame_s"))
     {
         assert!(
             *l <= 0.5 * f + 1e-12,
@@ -127,15 +67,15 @@ fn robustness_script_writes_scenarios_joinable_with_trials() {
     }
     let sensors = scenarios.column("sensor").unwrap().str().unwrap().clone();
     assert!(sensors.iter().all(|s| s == Some("sem")));
-    let n_obs: f64 = f64s(&scenarios, "n_obstacles").iter().sum();
+    let n_obs: f64 = floats(&scenarios, "n_obstacles").iter().sum();
     assert_eq!(table(&run, "scenario_obstacles").height() as f64, n_obs);
     // Scenarios differ from trial to trial (drawn per trial, not once).
-    let v = f64s(&scenarios, "desired_speed_um_s");
+    let v = floats(&scenarios, "desired_speed_um_s");
     assert!(v.windows(2).all(|w| w[0] != w[1]));
     // The exact clearance is never above the clearance at the samples.
-    for (exact, sampled) in f64s(&clearance, "min_margin_um")
+    for (exact, sampled) in floats(&clearance, "min_margin_um")
         .iter()
-        .zip(f64s(&clearance, "min_margin_samples_um"))
+        .zip(floats(&clearance, "min_margin_samples_um"))
     {
         assert!(
             *exact <= sampled + 1e-12,
@@ -152,7 +92,7 @@ fn robustness_script_writes_scenarios_joinable_with_trials() {
 #[test]
 fn a_seeded_campaign_slice_completes_with_the_clearance() {
     let d = tempfile::tempdir().unwrap();
-    let run = run(&robustness_script(), d.path(), &["--set", "n=12"], None);
+    let run = run_ok(&robustness_script(), d.path(), &["--set", "n=12"], None);
     let trials = table(&run, "trials");
     let clearance = table(&run, "clearance");
     assert_eq!(trials.height(), 12);
@@ -161,7 +101,7 @@ fn a_seeded_campaign_slice_completes_with_the_clearance() {
     for (i, (o, r)) in outcome.iter().zip(reason.iter()).enumerate() {
         assert_eq!(o, Some("completed"), "trial {i}: {r:?}");
     }
-    for (i, m) in f64s(&clearance, "min_margin_um").iter().enumerate() {
+    for (i, m) in floats(&clearance, "min_margin_um").iter().enumerate() {
         assert!(*m >= 0.0, "trial {i}: exact min ρ − r_s = {m} µm");
     }
     let coll = clearance
@@ -179,8 +119,8 @@ const FAST: &[&str] = &["--set", "sensor=ideal", "--set", "n=4"];
 #[test]
 fn a_trial_rerun_alone_or_on_one_thread_gives_the_same_rows() {
     let d = tempfile::tempdir().unwrap();
-    let full = run(&robustness_script(), &d.path().join("full"), FAST, None);
-    let one_thread = run(&robustness_script(), &d.path().join("seq"), FAST, Some(1));
+    let full = run_ok(&robustness_script(), &d.path().join("full"), FAST, None);
+    let one_thread = run_ok(&robustness_script(), &d.path().join("seq"), FAST, Some(1));
     for name in [
         "trials",
         "scenarios",
@@ -195,7 +135,7 @@ fn a_trial_rerun_alone_or_on_one_thread_gives_the_same_rows() {
     }
     let mut args = FAST.to_vec();
     args.extend(["--set", "only=2"]);
-    let alone = run(&robustness_script(), &d.path().join("alone"), &args, None);
+    let alone = run_ok(&robustness_script(), &d.path().join("alone"), &args, None);
     for name in ["trials", "scenarios", "clearance"] {
         let all = table(&full, name);
         let mask = all.column("trial").unwrap().i64().unwrap().equal(2);
@@ -209,7 +149,7 @@ fn a_trial_rerun_alone_or_on_one_thread_gives_the_same_rows() {
 }
 
 fn merge(target: &Path, shards: &[PathBuf]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_nanompc"))
+    common::bin()
         .arg("merge")
         .arg(target)
         .args(shards)
@@ -218,17 +158,30 @@ fn merge(target: &Path, shards: &[PathBuf]) -> std::process::Output {
         .unwrap()
 }
 
+/// [`merge`], asserting that it was refused as a usage error (exit code 2); returns stderr.
+fn merge_refused(target: &Path, shards: &[PathBuf]) -> String {
+    let o = merge(target, shards);
+    assert_eq!(o.status.code(), Some(2), "{}", common::stderr(&o));
+    common::stderr(&o)
+}
+
+/// [`merge`], asserting that it succeeded.
+fn merge_ok(target: &Path, shards: &[PathBuf]) {
+    let o = merge(target, shards);
+    assert_eq!(o.status.code(), Some(0), "{}", common::stderr(&o));
+}
+
 #[test]
 fn shards_merge_into_the_tables_of_the_unsharded_run() {
     let d = tempfile::tempdir().unwrap();
-    let whole = run(&robustness_script(), &d.path().join("whole"), FAST, None);
+    let whole = run_ok(&robustness_script(), &d.path().join("whole"), FAST, None);
     let mut shards = Vec::new();
     let mut rows = 0;
     for i in 0..3 {
         let mut args = FAST.to_vec();
         let spec = format!("{i}/3");
         args.extend(["--shard", spec.as_str()]);
-        let s = run(
+        let s = run_ok(
             &robustness_script(),
             &d.path().join(format!("s{i}")),
             &args,
@@ -245,17 +198,10 @@ fn shards_merge_into_the_tables_of_the_unsharded_run() {
         shards.push(s);
     }
     assert_eq!(rows, 4, "the shards ran every trial exactly once");
-    let o = merge(&d.path().join("partial"), &shards[..2]);
-    assert_eq!(o.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("shards missing from the merge: 2/3"));
+    let err = merge_refused(&d.path().join("partial"), &shards[..2]);
+    assert!(err.contains("shards missing from the merge: 2/3"), "{err}");
     let merged = d.path().join("merged");
-    let o = merge(&merged, &shards);
-    assert_eq!(
-        o.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    merge_ok(&merged, &shards);
     for name in [
         "trials",
         "scenarios",
@@ -317,13 +263,13 @@ fn a_merge_runs_on_the_shards_platform_file_or_refuses_naming_it() {
     )
     .unwrap();
     let on_plat = ["--platform", plat.to_str().unwrap()];
-    let whole = run(&script, &d.path().join("whole"), &on_plat, None);
+    let whole = run_ok(&script, &d.path().join("whole"), &on_plat, None);
     let shards: Vec<PathBuf> = (0..2)
         .map(|i| {
             let spec = format!("{i}/2");
             let mut args = on_plat.to_vec();
             args.extend(["--shard", spec.as_str()]);
-            run(&script, &d.path().join(format!("s{i}")), &args, None)
+            run_ok(&script, &d.path().join(format!("s{i}")), &args, None)
         })
         .collect();
     for s in &shards {
@@ -337,13 +283,7 @@ fn a_merge_runs_on_the_shards_platform_file_or_refuses_naming_it() {
         assert_eq!(rec.sha256, nanompc::store::sha256_hex(plat_text.as_bytes()));
     }
     let merged = d.path().join("merged");
-    let o = merge(&merged, &shards);
-    assert_eq!(
-        o.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    merge_ok(&merged, &shards);
     let names = table(&merged, "where");
     assert_eq!(
         names.column("platform").unwrap().str().unwrap().get(0),
@@ -358,33 +298,27 @@ fn a_merge_runs_on_the_shards_platform_file_or_refuses_naming_it() {
     }
 
     // Shards of different platforms (here: one on the embedded platform) do not merge.
-    let other = run(
+    let other = run_ok(
         &script,
         &d.path().join("s1-embedded"),
         &["--shard", "1/2"],
         None,
     );
-    let o = merge(&d.path().join("mixed"), &[shards[0].clone(), other]);
-    assert_eq!(o.status.code(), Some(2));
-    let err = String::from_utf8_lossy(&o.stderr);
+    let err = merge_refused(&d.path().join("mixed"), &[shards[0].clone(), other]);
     assert!(err.contains("the platform file differs"), "{err}");
 
     // A changed or missing platform file is refused, naming it; nothing is created.
     let shown = std::path::absolute(&plat).unwrap().display().to_string();
     std::fs::write(&plat, format!("{plat_text}# edited\n")).unwrap();
     let again = d.path().join("again");
-    let o = merge(&again, &shards);
-    assert_eq!(o.status.code(), Some(2));
-    let err = String::from_utf8_lossy(&o.stderr);
+    let err = merge_refused(&again, &shards);
     assert!(
         err.contains(&format!("platform file {shown} changed since")),
         "{err}"
     );
     assert!(!again.exists(), "a refused merge creates no folder");
     std::fs::remove_file(&plat).unwrap();
-    let o = merge(&again, &shards);
-    assert_eq!(o.status.code(), Some(2));
-    let err = String::from_utf8_lossy(&o.stderr);
+    let err = merge_refused(&again, &shards);
     assert!(
         err.contains(&format!("platform file {shown} cannot be read")),
         "{err}"

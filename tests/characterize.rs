@@ -2,40 +2,16 @@
 //! from Parquet with `nanompc fit`, accuracy against the simulator's true velocities, resume of a
 //! killed sweep, and the shipped default maps regenerated from their script.
 
+mod common;
+
+use common::{bin, root, run_ok, stderr};
 use nanompc::axis::{Axis, Direction, VelocityModel};
 use nanompc::plant::{calibrate, Integrator, PlatformParams};
 use nanompc::store::parquet;
 use nanompc::velocity_map::MapFile;
 use std::fs;
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
+use std::process::Stdio;
 use std::time::{Duration, Instant};
-
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_nanompc"))
-}
-
-fn root() -> &'static Path {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-fn run(script: &Path, out: &Path, extra: &[&str]) -> PathBuf {
-    let o = bin()
-        .arg("run")
-        .arg(script)
-        .arg("--out")
-        .arg(out)
-        .arg("--quiet")
-        .args(extra)
-        .output()
-        .unwrap();
-    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
-    fs::read_dir(out).unwrap().next().unwrap().unwrap().path()
-}
 
 const SHIPPED: &str = "characterization/maps/isir-robotex-sim.json";
 
@@ -47,10 +23,11 @@ const REGEN_REL_TOL: f64 = 1e-9;
 fn shipped_default_maps_regenerate_from_their_script() {
     let d = tempfile::tempdir().unwrap();
     let out = d.path().join("maps.json");
-    run(
+    run_ok(
         &root().join("scripts/characterize_default_maps.rhai"),
         &d.path().join("runs"),
         &["--seed", "1", "--set", &format!("out={}", out.display())],
+        None,
     );
     let shipped = MapFile::load(root().join(SHIPPED)).unwrap();
     let regenerated = MapFile::load(&out).unwrap();
@@ -132,7 +109,7 @@ fn nanompc_fit_refits_a_sweep_table() {
          settle_s: 0.5, window_s: 2 }, #{ rate_hz: 20 });\n",
     )
     .unwrap();
-    let run_dir = run(&script, &d.path().join("runs"), &[]);
+    let run_dir = run_ok(&script, &d.path().join("runs"), &[], None);
     let sweep = run_dir.join("sweep.parquet");
     let out = d.path().join("m.json");
     let o = bin()
@@ -185,7 +162,7 @@ fn a_killed_sweep_resumes_to_the_uninterrupted_table() {
         "sweep(#{ settle_s: 1, window_s: 4 }, #{ rate_hz: 50, noise_um: 0.05 });\n",
     )
     .unwrap();
-    let reference = run(&script, &d.path().join("ref"), &["--seed", "3"]);
+    let reference = run_ok(&script, &d.path().join("ref"), &["--seed", "3"], None);
     let out = d.path().join("killed");
     let mut child = bin()
         .arg("run")
@@ -282,7 +259,7 @@ fn sem_measured_maps_are_accurate_at_held_out_points() {
          #{ source: \"sem\" });\nlet m = fit_map(\"sweep\", #{ degree: [2, 1] });\nm.save();\n",
     )
     .unwrap();
-    let run_dir = run(&script, &d.path().join("runs"), &[]);
+    let run_dir = run_ok(&script, &d.path().join("runs"), &[], None);
     let sweep = parquet::read_file(&run_dir.join("sweep.parquet")).unwrap();
     let source = sweep
         .column("source")

@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::table;
+use common::{root, table};
 use nanompc::axis::Axis;
 use nanompc::device::testing::{
     sim_device, AnalyticVelocityModel, FailingStage, FaultySensor, KinematicStage, SensorFault,
@@ -241,10 +241,6 @@ fn interruptible_positioner_stops_native_loops() {
 }
 
 // ---- CLI: platform files -------------------------------------------------------------------
-
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
 
 /// Runs `script` (text) with extra arguments; returns (exit code, stderr, run folder).
 fn run_script(text: &str, extra: &[&str]) -> (Option<i32>, String, tempfile::TempDir, PathBuf) {

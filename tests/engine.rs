@@ -1,16 +1,15 @@
 //! End-to-end tests of the engine, the run store and the CLI: scripts run through the real
 //! `nanompc` binary (or the library engine), and their tables are read back from Parquet.
 
+mod common;
+
+use common::{bin, stderr, table};
 use nanompc::store::{self, parquet, RunStatus};
 use polars::prelude::*;
 use std::fs;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
-
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_nanompc"))
-}
 
 fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
     let p = dir.join(name);
@@ -31,10 +30,6 @@ fn run_script(dir: &Path, script: &Path, extra: &[&str]) -> Output {
         .args(extra)
         .output()
         .unwrap()
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
 fn only_run(dir: &Path) -> PathBuf {
@@ -382,10 +377,6 @@ let summary = table("summary");
 summary.append(#{ total_um: total, units: n });
 "#;
 
-fn frame(run: &Path, name: &str) -> DataFrame {
-    parquet::read_file(&run.join(format!("{name}.parquet"))).unwrap()
-}
-
 fn wait_for_units(run_root: &Path, n: usize, child: &mut std::process::Child) -> PathBuf {
     let deadline = Instant::now() + Duration::from_secs(120);
     loop {
@@ -459,9 +450,9 @@ fn kill_9_then_resume_gives_the_tables_of_an_uninterrupted_run() {
     assert_eq!(m["status"], "completed");
     let reused = m["resumes"][0]["reused_units"].as_u64().unwrap();
     assert!(reused >= 8 && reused < 40, "reused {reused}");
-    assert_eq!(frame(&run, "samples"), frame(&reference, "samples"));
-    assert_eq!(frame(&run, "summary"), frame(&reference, "summary"));
-    assert_eq!(frame(&run, "samples").height(), 200);
+    assert_eq!(table(&run, "samples"), table(&reference, "samples"));
+    assert_eq!(table(&run, "summary"), table(&reference, "summary"));
+    assert_eq!(table(&run, "samples").height(), 200);
 
     // A completed run cannot be resumed.
     let o = bin()
@@ -498,7 +489,7 @@ fn sigint_marks_the_run_interrupted_and_keeps_tables() {
     let m = manifest(&run);
     assert_eq!(m["status"], "interrupted");
     // Tables hold exactly the completed units' rows (5 per unit), saved under final names.
-    let samples = frame(&run, "samples");
+    let samples = table(&run, "samples");
     let units = m["units_completed"].as_u64().unwrap() as usize;
     assert!(units >= 5);
     assert_eq!(samples.height(), units * 5);
@@ -558,7 +549,7 @@ fn same_seed_same_tables() {
             .unwrap();
         assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
         let run = fs::read_dir(&out).unwrap().next().unwrap().unwrap().path();
-        frames.push(frame(&run, "samples"));
+        frames.push(table(&run, "samples"));
     }
     assert_eq!(frames[0], frames[1]);
     assert_ne!(frames[0], frames[2]);
@@ -590,7 +581,7 @@ fn example_script_drives_each_axis_both_ways() {
     let o = run_script(d.path(), &root.join("scripts/example.rhai"), &[]);
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     let run = only_run(d.path());
-    let v = frame(&run, "velocities");
+    let v = table(&run, "velocities");
     assert_eq!(v.height(), 4);
     let vel: Vec<f64> = v
         .column("velocity_um_s")
@@ -604,7 +595,7 @@ fn example_script_drives_each_axis_both_ways() {
     assert!(vel[0] > 10.0 && vel[1] < -10.0, "{vel:?}");
     assert!((vel[2] - 17.2).abs() < 0.5, "{vel:?}");
     assert!((vel[3] + 23.0).abs() < 0.5, "{vel:?}");
-    let traj = frame(&run, "trajectory");
+    let traj = table(&run, "trajectory");
     let names: Vec<String> = traj
         .get_column_names()
         .iter()
@@ -771,7 +762,7 @@ table("after").append(#{ x_um: 1.0 });
     // The completed points are saved, exactly one row each.
     let units = units_committed(&m);
     assert!((4..160).contains(&units), "{units} units");
-    assert_eq!(frame(&run, "sweep").height(), units);
+    assert_eq!(table(&run, "sweep").height(), units);
     // One progress line per batch in the run log, even without a terminal and with --quiet.
     let log = fs::read_to_string(run.join("run.log")).unwrap();
     assert!(
@@ -794,7 +785,7 @@ trials(400, #{ experiment: "term", path: p });
     let (run, m) = interrupt_run(d.path(), &s, 2, "TERM", 143);
     let units = units_committed(&m);
     assert!((2..400).contains(&units), "{units} units");
-    assert_eq!(frame(&run, "trials").height(), units);
+    assert_eq!(table(&run, "trials").height(), units);
     assert!(all_parquet_files_open(&run) >= 2);
 }
 

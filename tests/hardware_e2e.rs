@@ -11,7 +11,7 @@
 
 mod common;
 
-use common::{floats, position_at, strings, table, truth_log};
+use common::{floats, position_at, root, strings, table, truth_log};
 use nanompc::geometry::{Obstacle, Path as RefPath};
 use nanompc::instrument::emulator::{EmulatorConfig, FramesConfig, TruthLogConfig};
 use nanompc::instrument::Emulator;
@@ -20,10 +20,6 @@ use nanompc::vision::{SceneConfig, SemConfig};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
-
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
 
 /// An emulator on a free loopback port writing SEM frames into `frames`.
 fn emulator(frames: &Path, seed: u64) -> Emulator {

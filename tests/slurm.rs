@@ -3,8 +3,9 @@
 //! Slurm (`sbatch` on PATH and a cluster answering `sinfo`; `.ci/slurm-up.sh` starts a one-node
 //! cluster); without it the test prints `skipped: …`, unless NANOMPC_REQUIRE_EXTERNAL=1.
 
-use nanompc::store::parquet;
-use polars::prelude::*;
+mod common;
+
+use common::table_without_timings as table;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -54,22 +55,6 @@ fn script() -> PathBuf {
 }
 
 const ARGS: &[&str] = &["--seed", "11", "--set", "sensor=ideal", "--set", "n=6"];
-
-/// Table `name` of a run without the solver wall-time columns (measurements of the machine, the
-/// only columns that differ between runs of the same scenario).
-fn table(run: &Path, name: &str) -> DataFrame {
-    let p = run.join(format!("{name}.parquet"));
-    let p = if p.exists() { p } else { run.join(name) };
-    let wall = ["solve_us", "step_us", "mean_solve_us", "max_solve_us"];
-    let df = parquet::read_table(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
-    let keep: Vec<String> = df
-        .get_column_names()
-        .iter()
-        .map(|c| c.to_string())
-        .filter(|c| !wall.contains(&c.as_str()))
-        .collect();
-    df.select(keep).unwrap()
-}
 
 fn status(run: &Path) -> String {
     std::fs::read_to_string(run.join("manifest.json"))

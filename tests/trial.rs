@@ -1,14 +1,11 @@
 //! Closed-loop acceptance on the simulated platform (physics stage, fitted maps, position
 //! sensor at the SEM's scan-mode-1 rate), through the paper's scripts and their tables.
 
-use nanompc::store::parquet;
+mod common;
+
+use common::{floats, root, run_ok, strings};
 use polars::prelude::*;
 use std::path::{Path, PathBuf};
-use std::process::Command;
-
-fn root() -> &'static Path {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-}
 
 /// Runs a paper script into a temporary folder and returns the run folder.
 fn run_paper(script: &str, extra: &[&str]) -> (tempfile::TempDir, PathBuf) {
@@ -21,58 +18,17 @@ fn run_paper_threads(
     threads: Option<usize>,
 ) -> (tempfile::TempDir, PathBuf) {
     let d = tempfile::tempdir().unwrap();
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_nanompc"));
-    if let Some(n) = threads {
-        cmd.env("RAYON_NUM_THREADS", n.to_string());
-    }
-    let o = cmd
-        .arg("run")
-        .arg(root().join("scripts/paper").join(script))
-        .arg("--out")
-        .arg(d.path())
-        .arg("--quiet")
-        .args(extra)
-        .output()
-        .unwrap();
-    assert_eq!(
-        o.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
+    let run = run_ok(
+        &root().join("scripts/paper").join(script),
+        d.path(),
+        extra,
+        threads,
     );
-    let run = std::fs::read_dir(d.path())
-        .unwrap()
-        .next()
-        .unwrap()
-        .unwrap()
-        .path();
     (d, run)
 }
 
-fn f64s(df: &DataFrame, col: &str) -> Vec<f64> {
-    df.column(col)
-        .unwrap()
-        .cast(&DataType::Float64)
-        .unwrap()
-        .f64()
-        .unwrap()
-        .iter()
-        .map(|v| v.unwrap_or(f64::NAN))
-        .collect()
-}
-
-fn strs(df: &DataFrame, col: &str) -> Vec<String> {
-    df.column(col)
-        .unwrap()
-        .str()
-        .unwrap()
-        .iter()
-        .map(|v| v.unwrap_or_default().to_string())
-        .collect()
-}
-
 fn trials(run: &Path) -> DataFrame {
-    parquet::read_file(&run.join("trials.parquet")).unwrap()
+    common::table(run, "trials")
 }
 
 /// Input bounds (15) with the tolerance the controller uses when checking them.
@@ -81,8 +37,7 @@ const LIMIT_TOL: f64 = 1e-6;
 /// Every applied (non-stopped) input inside (15): a_x ∈ [34, 80] V, a_y ∈ [30, 80] V,
 /// f ∈ [5, 20] Hz; and |Δa| ≤ 1 V, |Δf| ≤ 5 Hz between consecutive control steps (13).
 fn assert_inputs_within_bounds(run: &Path, experiment: &str) {
-    let steps = parquet::read_table(&run.join("steps"))
-        .unwrap()
+    let steps = common::table(&run, "steps")
         .lazy()
         .filter(col("experiment").eq(lit(experiment)))
         .sort(["trial", "k"], Default::default())
@@ -99,14 +54,14 @@ fn assert_inputs_within_bounds(run: &Path, experiment: &str) {
             .map(|v| v.unwrap_or(false))
             .collect()
     };
-    let trial = f64s(&steps, "trial");
+    let trial = floats(&steps, "trial");
     // An axis that is stopped (safe stop, path end, or switched off) is not driven: exempt.
     for (col_a, col_f, a_min, stopped) in [
         ("amplitude_x_v", "frequency_x_hz", 34.0, flags("stopped_x")),
         ("amplitude_y_v", "frequency_y_hz", 30.0, flags("stopped_y")),
     ] {
-        let a = f64s(&steps, col_a);
-        let f = f64s(&steps, col_f);
+        let a = floats(&steps, col_a);
+        let f = floats(&steps, col_f);
         for i in 0..a.len() {
             if stopped[i] {
                 continue;
@@ -140,18 +95,18 @@ fn eight_shape_tracks_the_path_like_the_paper() {
     let (_d, run) = run_paper("eight.rhai", &["--set", "trials=10"]);
     let t = trials(&run);
     assert_eq!(t.height(), 10);
-    assert!(strs(&t, "outcome").iter().all(|o| o == "completed"));
-    let mean_err = f64s(&t, "mean_err_um");
-    let max_err = f64s(&t, "max_err_um");
+    assert!(strings(&t, "outcome").iter().all(|o| o == "completed"));
+    let mean_err = floats(&t, "mean_err_um");
+    let max_err = floats(&t, "max_err_um");
     let mean = mean_err.iter().sum::<f64>() / 10.0;
     let worst = max_err.iter().cloned().fold(0.0, f64::max);
     // Paper: mean tracking error 2.5 px (1 px = 1 µm), worst case below 10 µm.
     assert!(mean <= 2.5, "mean tracking error {mean} µm");
     assert!(worst < 10.0, "worst tracking error {worst} µm");
     // Paper Fig. 6b: the speed ‖v‖ fluctuates around V_d = 3 µm/s; accepted 3 ± 0.3 µm/s.
-    let speed = f64s(&t, "mean_speed_um_s").iter().sum::<f64>() / 10.0;
+    let speed = floats(&t, "mean_speed_um_s").iter().sum::<f64>() / 10.0;
     assert!((speed - 3.0).abs() <= 0.3, "mean speed {speed} µm/s");
-    assert_eq!(f64s(&t, "violations").iter().sum::<f64>(), 0.0);
+    assert_eq!(floats(&t, "violations").iter().sum::<f64>(), 0.0);
     assert_inputs_within_bounds(&run, "eight");
 }
 
@@ -166,29 +121,29 @@ fn obstacles_are_bypassed_with_the_safety_distance() {
         let t = trials(&run);
         assert_eq!(t.height(), 10, "{experiment}");
         assert!(
-            strs(&t, "outcome").iter().all(|o| o == "completed"),
+            strings(&t, "outcome").iter().all(|o| o == "completed"),
             "{experiment}: {:?}",
-            strs(&t, "outcome")
+            strings(&t, "outcome")
         );
         // True ρ at every logged instant: the 0.1 s trace and the control steps.
-        let trace = parquet::read_table(&run.join("trace")).unwrap();
-        let rho = f64s(&trace, "rho_true_um");
+        let trace = common::table(&run, "trace");
+        let rho = floats(&trace, "rho_true_um");
         let min_trace = rho.iter().cloned().fold(f64::INFINITY, f64::min);
         assert!(min_trace >= 20.0, "{experiment}: min true ρ {min_trace} µm");
-        let steps = parquet::read_table(&run.join("steps")).unwrap();
-        let min_steps = f64s(&steps, "rho_true_um")
+        let steps = common::table(&run, "steps");
+        let min_steps = floats(&steps, "rho_true_um")
             .into_iter()
             .fold(f64::INFINITY, f64::min);
         assert!(
             min_steps >= 20.0,
             "{experiment}: min ρ at steps {min_steps} µm"
         );
-        assert_eq!(f64s(&t, "clearance_violations").iter().sum::<f64>(), 0.0);
+        assert_eq!(floats(&t, "clearance_violations").iter().sum::<f64>(), 0.0);
         assert_inputs_within_bounds(&run, experiment);
         // Obstacles and paths are recorded for the figures.
-        let ob = parquet::read_file(&run.join("obstacles.parquet")).unwrap();
+        let ob = common::table(&run, "obstacles");
         assert!(ob.height() >= 1);
-        assert_eq!(f64s(&ob, "r_s_um")[0], 20.0);
+        assert_eq!(floats(&ob, "r_s_um")[0], 20.0);
     }
 }
 
@@ -196,8 +151,8 @@ fn obstacles_are_bypassed_with_the_safety_distance() {
 fn a_100_um_step_at_3_um_s_takes_about_33_s() {
     let (_d, run) = run_paper("step.rhai", &[]);
     let t = trials(&run);
-    assert_eq!(strs(&t, "outcome"), ["completed"]);
-    let dur = f64s(&t, "duration_s")[0];
+    assert_eq!(strings(&t, "outcome"), ["completed"]);
+    let dur = floats(&t, "duration_s")[0];
     // Paper: 100 µm / 3 µm/s ≈ 33 s; accepted 33 ± 5 s.
     assert!((dur - 33.0).abs() <= 5.0, "step took {dur} s");
 }
@@ -207,11 +162,7 @@ fn trials_are_deterministic_and_independent_of_parallelism() {
     let args = ["--seed", "11", "--set", "step_trials=3"];
     let (_a, run_a) = run_paper_threads("step.rhai", &args, Some(2));
     let (_b, run_b) = run_paper_threads("step.rhai", &args, Some(1)); // sequential
-    let steps = |r: &Path| {
-        parquet::read_table(&r.join("steps"))
-            .unwrap()
-            .drop_many(["step_us", "solve_us"])
-    };
+    let steps = |r: &Path| common::table(&r, "steps").drop_many(["step_us", "solve_us"]);
     // Solver wall times differ between runs; every other column is identical.
     assert_eq!(steps(&run_a), steps(&run_b));
     let ta = trials(&run_a).drop_many(["mean_solve_us", "max_solve_us"]);
@@ -227,13 +178,13 @@ const MOVING_PROBE_RMS_UM: f64 = 0.5;
 #[test]
 fn sem_trials_record_every_frame_localization() {
     let (_d, run) = run_paper("step.rhai", &[]);
-    let loc = parquet::read_table(&run.join("trial_localization")).unwrap();
+    let loc = common::table(&run, "trial_localization");
     // 34 s of scan mode 1 (1.3 s per frame) gives 26 frames or so.
     assert!(loc.height() >= 20, "{} frames", loc.height());
-    let status = strs(&loc, "status");
+    let status = strings(&loc, "status");
     assert!(status.iter().all(|s| s != "lost"), "{status:?}");
-    let (x, xt) = (f64s(&loc, "x_um"), f64s(&loc, "x_true_um"));
-    let (y, yt) = (f64s(&loc, "y_um"), f64s(&loc, "y_true_um"));
+    let (x, xt) = (floats(&loc, "x_um"), floats(&loc, "x_true_um"));
+    let (y, yt) = (floats(&loc, "y_um"), floats(&loc, "y_true_um"));
     let n = x.len() as f64;
     let rms = (x
         .iter()
@@ -244,7 +195,7 @@ fn sem_trials_record_every_frame_localization() {
         / n)
         .sqrt();
     assert!(rms < MOVING_PROBE_RMS_UM, "localization RMS {rms} µm");
-    assert_eq!(strs(&loc, "experiment")[0], "step");
+    assert_eq!(strings(&loc, "experiment")[0], "step");
 }
 
 #[test]
@@ -257,7 +208,7 @@ fn chosen_qps_are_exported_as_clarabel_json() {
          trial(#{ experiment: \"qp\", path: p, sensor: \"ideal\", export_qp_steps: [0, 2] });\n",
     )
     .unwrap();
-    let o = Command::new(env!("CARGO_BIN_EXE_nanompc"))
+    let o = common::bin()
         .arg("run")
         .arg(&script)
         .arg("--out")
@@ -295,7 +246,7 @@ fn run_script(text: &str) -> (tempfile::TempDir, i32, String, String, PathBuf) {
     let d = tempfile::tempdir().unwrap();
     let script = d.path().join("s.rhai");
     std::fs::write(&script, text).unwrap();
-    let o = Command::new(env!("CARGO_BIN_EXE_nanompc"))
+    let o = common::bin()
         .arg("run")
         .arg(&script)
         .arg("--out")
@@ -332,17 +283,16 @@ fn zigzag_with_obstacles_completes_only_at_the_end_point() {
     );
     assert_eq!(code, 0, "{err}");
     let t = trials(&run);
-    let outcome = strs(&t, "outcome");
-    let end = f64s(&t, "end_distance_um");
-    let reason = strs(&t, "reason");
-    let steps = parquet::read_table(&run.join("steps"))
-        .unwrap()
+    let outcome = strings(&t, "outcome");
+    let end = floats(&t, "end_distance_um");
+    let reason = strings(&t, "reason");
+    let steps = common::table(&run, "steps")
         .sort(["trial", "k"], Default::default())
         .unwrap();
     let (tr, x, y) = (
-        f64s(&steps, "trial"),
-        f64s(&steps, "x_true_um"),
-        f64s(&steps, "y_true_um"),
+        floats(&steps, "trial"),
+        floats(&steps, "x_true_um"),
+        floats(&steps, "y_true_um"),
     );
     let mut completed = 0;
     for i in 0..t.height() {
@@ -373,11 +323,11 @@ fn zigzag_with_obstacles_completes_only_at_the_end_point() {
     // The controller rejoins the path after each bypass (issue 10 item 1): every trial
     // completes in order, and the true tip never comes inside r_s = 20 µm (trace and steps).
     assert_eq!(completed, 4, "outcomes {outcome:?}, reasons {reason:?}");
-    let trace = parquet::read_table(&run.join("trace")).unwrap();
-    let rho = f64s(&trace, "rho_true_um");
+    let trace = common::table(&run, "trace");
+    let rho = floats(&trace, "rho_true_um");
     let min_trace = rho.iter().cloned().fold(f64::INFINITY, f64::min);
     assert!(min_trace >= 20.0, "min true ρ {min_trace} µm");
-    let min_steps = f64s(&steps, "rho_true_um")
+    let min_steps = floats(&steps, "rho_true_um")
         .into_iter()
         .fold(f64::INFINITY, f64::min);
     assert!(min_steps >= 20.0, "min ρ at steps {min_steps} µm");
@@ -442,17 +392,17 @@ fn fit_bounds_to_map_shrinks_the_controller_bounds() {
     assert!(log.contains("shrunk to the maps' box"), "{log}");
     let t = trials(&run);
     assert_eq!(
-        strs(&t, "outcome"),
+        strings(&t, "outcome"),
         ["completed"; 3],
         "{:?}",
-        strs(&t, "reason")
+        strings(&t, "reason")
     );
-    let steps = parquet::read_table(&run.join("steps")).unwrap();
+    let steps = common::table(&run, "steps");
     for (a, f, stopped) in [
         ("amplitude_x_v", "frequency_x_hz", "stopped_x"),
         ("amplitude_y_v", "frequency_y_hz", "stopped_y"),
     ] {
-        let (a, f) = (f64s(&steps, a), f64s(&steps, f));
+        let (a, f) = (floats(&steps, a), floats(&steps, f));
         let st: Vec<bool> = steps
             .column(stopped)
             .unwrap()
@@ -492,8 +442,8 @@ fn stalls_are_warned_and_counted_and_summaries_are_rounded() {
     );
     assert_eq!(code, 0, "{err}");
     let t = trials(&run);
-    assert_eq!(strs(&t, "outcome"), ["stalled", "completed"]);
-    let reason = &strs(&t, "reason")[0];
+    assert_eq!(strings(&t, "outcome"), ["stalled", "completed"]);
+    let reason = &strings(&t, "reason")[0];
     assert!(reason.starts_with("no progress"), "{reason}");
     let log = std::fs::read_to_string(run.join("run.log")).unwrap();
     for text in [&err, &log] {

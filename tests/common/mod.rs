@@ -1,9 +1,66 @@
-//! Helpers shared by the integration tests: run-folder tables and their columns, and the re-run
-//! of a served plan from the command line (`serve_api`, `serve_browser`).
+//! Helpers shared by the integration tests: the `nanompc` binary and runs through it, run-folder
+//! tables and their columns, the re-run of a served plan from the command line (`serve_api`,
+//! `serve_browser`), and the emulator's truth log.
 #![allow(dead_code)]
 
 use polars::prelude::DataFrame;
 use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+/// The repository root.
+pub fn root() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// The `nanompc` binary under test.
+pub fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_nanompc"))
+}
+
+pub fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Runs `nanompc run SCRIPT --out OUT --quiet ARGS…` (on `threads` rayon threads if given),
+/// asserts exit code 0 and returns the one run folder under OUT.
+pub fn run_ok(script: &Path, out: &Path, args: &[&str], threads: Option<usize>) -> PathBuf {
+    let mut cmd = bin();
+    if let Some(n) = threads {
+        cmd.env("RAYON_NUM_THREADS", n.to_string());
+    }
+    let o = cmd
+        .arg("run")
+        .arg(script)
+        .arg("--out")
+        .arg(out)
+        .arg("--quiet")
+        .args(args)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let mut runs: Vec<PathBuf> = std::fs::read_dir(out)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(runs.len(), 1, "one run folder under {}", out.display());
+    runs.pop().unwrap()
+}
+
+/// Columns that measure the machine (solver wall times), the only ones that differ between runs
+/// of the same units.
+pub const TIMING_COLUMNS: &[&str] = &["solve_us", "step_us", "mean_solve_us", "max_solve_us"];
+
+/// [`table`] without the [`TIMING_COLUMNS`].
+pub fn table_without_timings(dir: &Path, name: &str) -> DataFrame {
+    let df = table(dir, name);
+    let keep: Vec<String> = df
+        .get_column_names()
+        .iter()
+        .map(|c| c.to_string())
+        .filter(|c| !TIMING_COLUMNS.contains(&c.as_str()))
+        .collect();
+    df.select(keep).unwrap()
+}
 
 /// A table of a run folder (single file or partitioned folder).
 pub fn table(dir: &Path, name: &str) -> DataFrame {
@@ -44,11 +101,10 @@ pub fn bools(df: &DataFrame, col: &str) -> Vec<bool> {
 
 /// Every value of every column except wall-clock timings, as text (NaN-safe comparison).
 fn signature(df: &DataFrame) -> Vec<(String, Vec<String>)> {
-    const TIMING: &[&str] = &["solve_us", "step_us", "mean_solve_us", "max_solve_us"];
     let mut cols: Vec<_> = df
         .columns()
         .iter()
-        .filter(|c| !TIMING.contains(&c.name().as_str()))
+        .filter(|c| !TIMING_COLUMNS.contains(&c.name().as_str()))
         .map(|c| {
             let v = (0..df.height())
                 .map(|i| format!("{:?}", c.get(i).unwrap()))
@@ -63,7 +119,7 @@ fn signature(df: &DataFrame) -> Vec<(String, Vec<String>)> {
 /// Runs `<run>/plan.rhai` with `nanompc run` into a fresh folder and asserts that the trial
 /// tables equal the served run's (timings aside). Returns the re-run's folder.
 pub fn assert_plan_reruns_to_same_tables(run: &Path, out: &Path) -> PathBuf {
-    let status = std::process::Command::new(env!("CARGO_BIN_EXE_nanompc"))
+    let status = bin()
         .args(["run", "-q", "--out"])
         .arg(out)
         .arg(run.join("plan.rhai"))
