@@ -437,9 +437,10 @@ fn frames_show_the_probe_where_the_emulated_stage_is() {
 }
 
 #[test]
-fn binary_emulator_serves_the_protocol_and_writes_frames() {
+fn binary_emulator_serves_the_protocol_writes_frames_and_its_truth_log() {
     let dir = tempfile::tempdir().unwrap();
     let frames = dir.path().join("frames");
+    let truth = dir.path().join("truth.csv");
     let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_nanompc"))
         .args([
             "emulate",
@@ -452,6 +453,9 @@ fn binary_emulator_serves_the_protocol_and_writes_frames() {
         .arg("--frames-dir")
         .arg(&frames)
         .args(["--frame-time-s", "0.3", "--frames-keep", "50"])
+        .arg("--truth-log")
+        .arg(&truth)
+        .args(["--truth-period-s", "0.02"])
         .stdout(std::process::Stdio::piped())
         .spawn()
         .unwrap();
@@ -513,6 +517,25 @@ fn binary_emulator_serves_the_protocol_and_writes_frames() {
     assert!(status.success());
     let code = child.wait().unwrap().code();
     assert_eq!(code, Some(130));
+    // The truth log: the grid every 0.02 s and a sample at every command, complete lines; the
+    // burst moved x forward (≈ 6 steps at 80 V).
+    let text = std::fs::read_to_string(&truth).unwrap();
+    assert!(text.ends_with('\n'));
+    let mut lines = text.lines();
+    assert_eq!(
+        lines.next(),
+        Some(nanompc::instrument::emulator::TRUTH_LOG_HEADER)
+    );
+    let rows: Vec<Vec<String>> = lines
+        .map(|l| l.split(',').map(str::to_string).collect())
+        .collect();
+    let t: Vec<f64> = rows.iter().map(|r| r[0].parse().unwrap()).collect();
+    assert!(t.windows(2).all(|w| w[1] >= w[0]), "in time order");
+    let grid = rows.iter().filter(|r| r[4] == "period").count();
+    assert!(grid as f64 >= t[t.len() - 1] / 0.02, "{grid} grid samples");
+    assert!(rows.iter().filter(|r| r[4] == "command").count() >= 6);
+    let x_end: f64 = rows[rows.len() - 1][1].parse().unwrap();
+    assert!(x_end > 2.0, "x = {x_end} µm");
     // No temporary file is left under a final name; every image has its sidecar.
     for entry in std::fs::read_dir(&frames).unwrap() {
         let name = entry.unwrap().file_name().to_string_lossy().into_owned();
