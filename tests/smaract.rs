@@ -1,7 +1,8 @@
 //! The SmarAct MCS driver against the emulator, through real TCP on loopback: step bursts move
 //! the emulated physics stage as the physics stage predicts, error replies surface as
 //! `Controller` errors, latency and timeouts, the link drop and the reconnect policy, stops on
-//! every error path and on drop, and the `nanompc emulate smaract` binary with its frames folder.
+//! every error path and on drop, the driver's `device::Actuator` role on the wall clock, and the
+//! `nanompc emulate smaract` binary with its frames folder and truth log.
 
 use nanompc::axis::{Axis, Direction};
 use nanompc::device::{Actuator, Clock, ClockKind, DeviceError};
