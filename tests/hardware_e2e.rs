@@ -11,59 +11,14 @@
 
 mod common;
 
+use common::emulated::{emulator, emulator_with_truth, platform_file, stops, wait_for_frames};
 use common::{floats, position_at, root, strings, table, truth_log};
 use nanompc::geometry::{Obstacle, Path as RefPath};
-use nanompc::instrument::emulator::{EmulatorConfig, FramesConfig, TruthLogConfig};
 use nanompc::instrument::Emulator;
 use nanompc::script::campaign::exact_clearance;
-use nanompc::vision::{SceneConfig, SemConfig};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
-
-/// An emulator on a free loopback port writing SEM frames into `frames`.
-fn emulator(frames: &Path, seed: u64) -> Emulator {
-    emulator_with_truth(frames, seed, None)
-}
-
-/// [`emulator`], logging its true trajectory to `truth` (every 10 ms and at every command).
-fn emulator_with_truth(frames: &Path, seed: u64, truth: Option<&Path>) -> Emulator {
-    let mut cfg = EmulatorConfig::new(seed);
-    cfg.truth_log = truth.map(|path| TruthLogConfig {
-        path: path.to_path_buf(),
-        period_s: 0.01,
-    });
-    cfg.frames = Some(FramesConfig {
-        dir: frames.to_path_buf(),
-        sem: SemConfig::default(),
-        scene: SceneConfig::default(),
-        keep: 50,
-    });
-    Emulator::start("127.0.0.1:0", cfg).expect("emulator starts on loopback")
-}
-
-/// The shipped `emulated-smaract.toml` with the emulator's address and the frames folder.
-fn platform_file(dir: &Path, emu: &Emulator, frames: &Path) -> PathBuf {
-    let shipped =
-        std::fs::read_to_string(root().join("characterization/platforms/emulated-smaract.toml"))
-            .unwrap();
-    let text = shipped
-        .replace(
-            "address = \"127.0.0.1:5000\"",
-            &format!("address = \"{}\"", emu.local_addr()),
-        )
-        .replace(
-            "path = \"../../target/emulated-sem\"",
-            &format!("path = {:?}", frames.display().to_string()),
-        );
-    assert_ne!(
-        text, shipped,
-        "the shipped file has the keys the test rewrites"
-    );
-    let p = dir.join("platform.toml");
-    std::fs::write(&p, text).unwrap();
-    p
-}
 
 /// Starts `nanompc run SCRIPT --platform P --out DIR/runs --quiet`.
 fn spawn_run(dir: &Path, script: &str, platform: &Path) -> Child {
@@ -105,19 +60,6 @@ fn run_dir(dir: &Path) -> PathBuf {
         .expect("a run folder")
         .unwrap()
         .path()
-}
-
-/// Stop commands (`:S<ch>`) the emulator received on channels 0 and 1.
-fn stops(emu: &Emulator) -> u64 {
-    emu.stop_count(0) + emu.stop_count(1)
-}
-
-fn wait_for_frames(emu: &Emulator, n: u64) {
-    let t0 = Instant::now();
-    while emu.frames_written() < n {
-        assert!(t0.elapsed() < Duration::from_secs(20), "no SEM frames");
-        std::thread::sleep(Duration::from_millis(20));
-    }
 }
 
 /// Waits until the controller received a few step bursts (the trial is moving).

@@ -14,6 +14,8 @@ mod common;
 use common::{assert_plan_reruns_to_same_tables, floats, strings, table};
 use fantoccini::actions::{InputSource, MouseActions, PointerAction, MOUSE_BUTTON_LEFT};
 use fantoccini::{Client, ClientBuilder, Locator};
+use nanompc::geometry::Obstacle;
+use nanompc::script::campaign::exact_clearance;
 use nanompc::serve::{Config, Server};
 use serde_json::{json, Value};
 use std::path::{Path, PathBuf};
@@ -368,27 +370,9 @@ const HW_POINTS: [[f64; 2]; 4] = [[0.0, 0.0], [20.0, 0.0], [40.0, 0.0], [60.0, 0
 const HW_ZONE_CENTER: [f64; 2] = [30.0, 0.0];
 const HW_ZONE_RC: f64 = 6.0;
 
-/// The true tip positions of the emulator, sampled every 10 ms until `done` is set.
-fn sample_truth(
-    emu: std::sync::Arc<nanompc::instrument::Emulator>,
-    done: std::sync::Arc<std::sync::atomic::AtomicBool>,
-) -> std::thread::JoinHandle<Vec<[f64; 2]>> {
-    std::thread::spawn(move || {
-        let mut out = Vec::new();
-        while !done.load(std::sync::atomic::Ordering::Relaxed) {
-            let p = emu.true_position_um();
-            out.push([p[0], p[1]]);
-            std::thread::sleep(Duration::from_millis(10));
-        }
-        out
-    })
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn on_the_emulated_smaract_platform_folder_frames_show_and_a_clicked_trial_avoids_the_zone() {
     use common::emulated;
-    use std::sync::atomic::{AtomicBool, Ordering};
-    use std::sync::Arc;
     if tools_missing() {
         return;
     }
@@ -398,7 +382,9 @@ async fn on_the_emulated_smaract_platform_folder_frames_show_and_a_clicked_trial
     let d = tempfile::tempdir().unwrap();
     let frames = d.path().join("frames");
     std::fs::create_dir_all(&frames).unwrap();
-    let emu = Arc::new(emulated::emulator(&frames, 21));
+    // Its ground truth goes to a log (every 10 ms and at every command) the run never sees.
+    let truth_path = d.path().join("truth.csv");
+    let emu = emulated::emulator_with_truth(&frames, 21, Some(&truth_path));
     emulated::wait_for_frames(&emu, 1);
     let plat = emulated::platform_file(d.path(), &emu, &frames);
     let data = d.path().join("data");
@@ -439,16 +425,13 @@ async fn on_the_emulated_smaract_platform_folder_frames_show_and_a_clicked_trial
     screenshot(&c, "emulated_drawn.png").await;
 
     // Start: the trial runs on the wall clock through the driver and the folder source.
-    let done = Arc::new(AtomicBool::new(false));
-    let sampler = sample_truth(emu.clone(), done.clone());
     let stops_before = emulated::stops(&emu);
     click_id(&c, "start").await;
     wait_for(&c, "runState", "the run starts", |v| v != "idle").await;
     wait_for(&c, "steps", "three control steps", |v| count(v) >= 3).await;
     screenshot(&c, "emulated_running.png").await;
     wait_for(&c, "runState", "the run ends", |v| v == "finished").await;
-    done.store(true, Ordering::Relaxed);
-    let truth = sampler.join().unwrap();
+    let truth = common::truth_log(&truth_path);
     screenshot(&c, "emulated_finished.png").await;
     let id = dataset(&c, "runId").await.as_str().unwrap().to_string();
     let dir = data.join(&id);
@@ -467,16 +450,17 @@ async fn on_the_emulated_smaract_platform_folder_frames_show_and_a_clicked_trial
         zone["center_um"][1].as_f64().unwrap(),
     ];
     let r_s = zone["r_s_um"].as_f64().unwrap();
-    // The emulator's ground truth (never seen by the run) stayed outside the safety disc.
+    let disc = Obstacle::new(center, zone["r_c_um"].as_f64().unwrap(), r_s).unwrap();
+    // The emulator's ground truth stayed outside the safety disc (exact between samples).
     assert!(truth.len() > 100, "{} truth samples", truth.len());
-    let rho = emulated::min_distance_um(&truth, center);
+    let rho = exact_clearance(&truth, &[disc]).min_rho_um;
     let late = floats(&table(&dir, "steps"), "late_s");
     println!(
         "emulated platform: true min ρ {rho:.2} µm, r_s {r_s:.2} µm, latest step {:.3} s late",
         late.iter().cloned().fold(0.0, f64::max)
     );
     assert!(rho >= r_s, "true ρ {rho} < r_s {r_s}");
-    let end = truth[truth.len() - 1];
+    let end = truth[truth.len() - 1].1;
     assert!(
         (end[0] - 60.0).hypot(end[1]) < 6.0,
         "the tip ended at {end:?}, not at the last clicked point"

@@ -885,12 +885,8 @@ fn closed_loop(
                     .save_last_qp(&dir.join(format!("qp_trial{}_k{}.json", cfg.trial, step.k)))?;
             }
         }
-        // Evaluation at the control instant. Without truth (hardware) the path checkpoints
-        // and the continued projection follow the measured trajectory.
+        // Evaluation at the control instant.
         let (err, rho_true, q) = ev.eval(truth, false);
-        if truth.is_none() && estimate[0].is_finite() {
-            ev.track(estimate);
-        }
         if let Some(lp) = last_true {
             if q[0].is_finite() {
                 true_len += norm(sub(q, lp));
