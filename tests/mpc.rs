@@ -812,9 +812,15 @@ fn an_infeasible_qp_is_replanned_instead_of_parking_the_tip() {
     let (path, obs) = zigzag();
     let path = Arc::new(path);
     let step_at = |recovery: bool| {
+        // The second-pass additions off too: with the frame from the path this approach is
+        // no longer infeasible, and the test is about the re-plan.
         let cfg = MpcConfig {
             rejoin_outside_safety_disc: false,
             infeasible_recovery: recovery,
+            avoidance_frame_from_path: false,
+            clearance_margin_plan_speed: false,
+            bypass_axis_off_max_angle_deg: 90.0,
+            return_toward_path_offset_um: 0.0,
             ..MpcConfig::default()
         };
         let model = Arc::new(AnalyticVelocityModel::paper_like());
@@ -870,6 +876,12 @@ fn the_paper_literal_controller_stays_available() {
     assert!(!w.projection_window_from_motion);
     assert_eq!(w.deadlock_window_s, 0.0);
     assert_eq!(w.goal_radius_um, 5.0);
+    assert!(!w.avoidance_frame_from_path && !w.clearance_margin_plan_speed);
+    assert_eq!(w.bypass_axis_off_max_angle_deg, 90.0);
+    assert_eq!(w.return_toward_path_offset_um, 0.0);
+    let p = MpcConfig::paper_literal();
+    assert!(!p.avoidance_frame_from_path && !p.clearance_margin_plan_speed);
+    assert_eq!(p.return_toward_path_offset_um, 0.0);
     // On the line with an on-path obstacle the literal controller never collides.
     let path = Path::line([0.0, 0.0], [300.0, 0.0]).unwrap();
     let obs = [Obstacle::new([150.0, 0.0], 18.0, 20.0).unwrap()];

@@ -232,6 +232,38 @@ pub struct MpcConfig {
     /// previous step, instead of `projection_forward_um` + 3·V_d·T_h^max (≈ 92 µm at 3 µm/s),
     /// so that a tip beside the path cannot project onto a later segment it has not reached.
     pub projection_window_from_motion: bool,
+    /// Avoidance frame from the path (an addition to §VI): in cases 2–3 the frame (v, j) of the
+    /// direction v + δ j, of the circle tangent, of the progress axis and of l_border is the
+    /// chord from the tip's projection P_s to the point where the path next leaves every
+    /// safety disc after P_c (v its unit vector, j = v turned left), instead of the Frenet
+    /// frame at P_c. On a straight path the chord is v_c, so this is the paper's frame there;
+    /// on a curved path (a sinusoid's steep flank, an obstacle beyond a crest) the frame at
+    /// P_c points along another part of the path, and the tip was sent away from it (cases
+    /// 1 and 2 alternating until the stall). Past that exit point the tangent at P_s is used.
+    /// `false`: the frame at P_c (the paper).
+    pub avoidance_frame_from_path: bool,
+    /// Model-error margin from the planned speed (an addition): the term
+    /// `clearance_model_error` · V · T_h of the planning radius uses, per predicted interval,
+    /// V = max(speed near obstacles, ‖v̄‖ of the nominal plan in that interval) instead of the
+    /// desired speed alone. The speed cap near obstacles is only the QP's desired speed, and
+    /// the position terms can pull the tip faster (5.5 µm/s flown against a 3 µm/s cap in a
+    /// case-3 period of 8 s): the margin for a relative velocity error then covers the distance
+    /// actually flown. `false`: the desired speed near obstacles (before).
+    pub clearance_margin_plan_speed: bool,
+    /// Largest angle [°] between the progress axis and the obstacle frame's v for which
+    /// `bypass_axis_off` may switch the avoiding axis off (an addition). Moving along one axis
+    /// alone runs at this angle to the path: on a diagonal path (45°) the tip left the path by
+    /// 40–50 µm along the axis before case 1 brought it back, and missed checkpoints. 90: any
+    /// angle (before).
+    pub bypass_axis_off_max_angle_deg: f64,
+    /// Return towards the path in case 1 (an addition to §VI): with the tip at least this far
+    /// [µm] from the path (|PP_s·j_s|) after a bypass (an obstacle passed along the path, P_s
+    /// beyond P_b, and every other one passed or beyond r_h1 + N·T_h^min·V_d), an axis whose component of v_s + δ j_s is below a
+    /// quarter of the vector's length takes the sign of δ j_s on that axis (towards the path).
+    /// With δ = ±1 the paper's vector lies 45° off the tangent: on a path heading ±45° (or
+    /// ±135°) one component is ≈ 0, its sign is noise, and d = (+, −) along a −45° path sends
+    /// the tip parallel to the path, 20–50 µm beside it after a bypass. 0: the paper's signs.
+    pub return_toward_path_offset_um: f64,
     /// Clarabel iteration limit and tolerances.
     pub solver_max_iter: u32,
     pub solver_tol: f64,
@@ -286,6 +318,10 @@ impl Default for MpcConfig {
             deadlock_window_s: 30.0,
             goal_radius_um: 3.0,
             projection_window_from_motion: true,
+            avoidance_frame_from_path: true,
+            clearance_margin_plan_speed: true,
+            bypass_axis_off_max_angle_deg: 26.0,
+            return_toward_path_offset_um: 5.0,
             solver_max_iter: 100,
             solver_tol: 1e-7,
             solver_iterative_refinement: false,
@@ -539,6 +575,18 @@ impl MpcConfig {
             "0 (off) to below the 60 s stall window".into(),
         )?;
         range(
+            "bypass_axis_off_max_angle_deg",
+            c.bypass_axis_off_max_angle_deg,
+            (0.0..=90.0).contains(&c.bypass_axis_off_max_angle_deg),
+            "0 to 90°".into(),
+        )?;
+        range(
+            "return_toward_path_offset_um",
+            c.return_toward_path_offset_um,
+            c.return_toward_path_offset_um >= 0.0,
+            "≥ 0 µm (0: off)".into(),
+        )?;
+        range(
             "goal_radius_um",
             c.goal_radius_um,
             c.goal_radius_um > 0.0 && c.goal_radius_um <= 100.0,
@@ -682,8 +730,9 @@ impl MpcConfig {
 
     /// The paper's literal controller: every addition of this implementation off (sign rule in
     /// case 1, δ towards the path, direction held until l_border, both axes always driven, no
-    /// speed cap, fixed margin, no rejoin rule, no re-plan, pure map, wide projection window).
-    /// The goal radius stays at the loop's 5 µm.
+    /// speed cap, fixed margin, no rejoin rule, no re-plan, pure map, wide projection window,
+    /// the obstacle frame at P_c, the paper's signs in case 1). The goal radius stays at the
+    /// loop's 5 µm.
     pub fn paper_literal() -> MpcConfig {
         MpcConfig {
             avoidance_side: AvoidanceSide::PaperTowardPath,
@@ -698,7 +747,8 @@ impl MpcConfig {
 
     /// These defaults without the robustness additions of issue 13 (speed cap, innovation
     /// margin, rejoin rule, re-plan on infeasibility, deadlock re-plan, goal radius, projection
-    /// window from the motion): the controller as it was before them.
+    /// window from the motion, avoidance frame from the path, margin from the planned speed,
+    /// axis-off angle limit, return towards the path): the controller as it was before them.
     pub fn without_robustness(self) -> MpcConfig {
         MpcConfig {
             obstacle_speed_um_s: 0.0,
@@ -709,6 +759,10 @@ impl MpcConfig {
             deadlock_window_s: 0.0,
             goal_radius_um: 5.0,
             projection_window_from_motion: false,
+            avoidance_frame_from_path: false,
+            clearance_margin_plan_speed: false,
+            bypass_axis_off_max_angle_deg: 90.0,
+            return_toward_path_offset_um: 0.0,
             ..self
         }
     }

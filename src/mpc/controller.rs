@@ -158,6 +158,11 @@ pub struct Controller {
     progress_mark: Option<(f64, f64)>,
     /// Path tangent of the current step's frame (re-plan candidates keep progress along it).
     tangent_now: Vec2,
+    /// Per obstacle: arclength and point where the path leaves every safety disc after P_c
+    /// ([`MpcConfig::avoidance_frame_from_path`]).
+    exits: Vec<(f64, Vec2)>,
+    /// The obstacles with the frame the upper layer uses at this step (reused buffer).
+    upper_frames: Vec<ObstacleFrame>,
 }
 
 /// Shortest period of the end approach [s].
@@ -279,6 +284,12 @@ impl Controller {
         for k in 0..no * n * m_pts {
             data.clear_c[k] = frames[k / (n * m_pts)].obstacle.center_um();
         }
+        let exits = (0..no)
+            .map(|i| {
+                let s = upper::safety_exit_arclength_um(&path, &frames, i);
+                (s, path.point_at(s))
+            })
+            .collect();
         Ok(Controller {
             qp: LtvQp::new(
                 n,
@@ -327,6 +338,8 @@ impl Controller {
             p_prev_um: None,
             progress_mark: None,
             tangent_now: [1.0, 0.0],
+            exits,
+            upper_frames: frames.clone(),
             cfg,
             path,
             obstacles: frames,
@@ -542,6 +555,13 @@ impl Controller {
             let active = rho0[o] - r_plan <= n as f64 * th * self.v_reach_um_s;
             let mut p = p0;
             for j in 0..n {
+                // One interval's relative velocity error at the speed planned for it.
+                let r_plan = if self.cfg.clearance_margin_plan_speed {
+                    let extra = norm(self.nom_vel[j]) - self.cfg.near_obstacle_speed_um_s();
+                    r_plan + self.cfg.clearance_model_error * extra.max(0.0) * th
+                } else {
+                    r_plan
+                };
                 for t in 0..m_pts {
                     let theta = (t + 1) as f64 / m_pts as f64;
                     let q = add(p, scale(self.nom_vel[j], theta * th));
@@ -648,7 +668,20 @@ impl Controller {
             ..self.cfg.clone()
         };
         let deadlock = self.check_deadlock(now_s, proj.s_um, p0);
-        let mut dec = upper::decide(&cfg, p0, &frame, &self.obstacles, &mut self.memory);
+        // The obstacles' frames for the upper layer: at P_c (the paper), or from the path at
+        // the tip's projection (the path's own frame there, not the end approach's, whose
+        // tangent points from the tip back to the end point).
+        let mut frames = std::mem::take(&mut self.upper_frames);
+        frames.clear();
+        let path_frame = self.path.frame_at(proj.s_um);
+        for (o, &(s_exit, p_exit)) in self.obstacles.iter().zip(&self.exits) {
+            frames.push(if self.cfg.avoidance_frame_from_path {
+                upper::path_obstacle_frame(o, &path_frame, s_exit, p_exit)
+            } else {
+                *o
+            });
+        }
+        let mut dec = upper::decide(&cfg, p0, &frame, &frames, &mut self.memory);
         let n = self.cfg.horizon_steps;
         // Minor-axis switch-off against each axis' slowest driven speed (map at the floor).
         let mut v_min = [[0.0; 2]; 2];
@@ -671,7 +704,7 @@ impl Controller {
             &mut dec,
             p0,
             &frame,
-            &self.obstacles,
+            &frames,
             v_min,
             &mut self.switch_memory,
         );
@@ -685,11 +718,12 @@ impl Controller {
             &mut dec,
             p0,
             &frame,
-            &self.obstacles,
+            &frames,
             v_min,
             v_now,
             &mut self.bypass_memory,
         );
+        self.upper_frames = frames;
         if end_target.is_some() && self.cfg.goal_radius_um < 5.0 {
             // End approach: a last period no longer than the slowest driven motion needs to
             // cover the distance to the end point (not below 0.5 s), so the tip settles on it
@@ -1331,6 +1365,50 @@ mod tests {
             assert!(cmd.amplitude_v >= 35.0 && cmd.amplitude_v <= 80.0);
             assert!(cmd.frequency_hz >= 5.0 && cmd.frequency_hz <= 20.0);
         }
+    }
+
+    #[test]
+    fn clearance_margin_covers_the_planned_speed() {
+        // Near the obstacle the desired speed is capped at 1.5 µm/s, below the analytic
+        // model's both-axes floor (≈ 1.9 µm/s): the plan flies faster than the cap, and with
+        // `clearance_margin_plan_speed` each interval's radius grows by e·(‖v̄‖ − 1.5)·T_h.
+        let obs = [Obstacle::new([100.0, 30.0], 18.0, 20.0).unwrap()];
+        let rows = |on: bool| {
+            let cfg = MpcConfig {
+                obstacle_speed_um_s: 1.5,
+                clearance_margin_plan_speed: on,
+                ..MpcConfig::default()
+            };
+            let mut c = controller_with(&obs, cfg);
+            for (k, x) in [40.0, 44.0].into_iter().enumerate() {
+                let t = 2.0 * k as f64;
+                c.observe(SensorReading::Measured {
+                    position_um: [x, 0.0],
+                    timestamp_s: t,
+                });
+                c.step(t);
+            }
+            (c.data.clear_r_um.clone(), c.nom_vel.clone(), c.data.th_s)
+        };
+        let (on, vel, th) = rows(true);
+        let (off, _, _) = rows(false);
+        let cfg = MpcConfig::default();
+        let m = cfg.constraint_points_per_interval;
+        let mut wider = 0;
+        for (j, v) in vel.iter().enumerate() {
+            let extra = cfg.clearance_model_error * (norm(*v) - 1.5).max(0.0) * th;
+            for t in 0..m {
+                let k = j * m + t;
+                assert!(
+                    (on[k] - off[k] - extra).abs() < 1e-9,
+                    "row {k}: {on:?} {off:?}"
+                );
+                if extra > 0.0 {
+                    wider += 1;
+                }
+            }
+        }
+        assert!(wider > 0, "{vel:?}");
     }
 
     #[test]

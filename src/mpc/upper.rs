@@ -17,8 +17,8 @@
 
 use super::config::{AvoidanceDirection, AvoidanceSide, MpcConfig};
 use crate::axis::Direction;
-use crate::geometry::path::{add, dot, norm, scale, sub, Frame, Vec2};
-use crate::geometry::ObstacleFrame;
+use crate::geometry::path::{add, dot, left_normal, norm, scale, sub, Frame, Vec2};
+use crate::geometry::{ObstacleFrame, Path};
 
 /// Which of the paper's three cases applied.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -83,6 +83,10 @@ impl AvoidanceMemory {
     }
 }
 
+/// Component of v_s + δ j_s, relative to its length, below which an axis returns towards the
+/// path ([`MpcConfig::return_toward_path_offset_um`]).
+const RETURN_COMPONENT_RATIO: f64 = 0.25;
+
 /// sign with sign(0) = +1 (the paper's sign is only used to pick a side).
 fn sgn(v: f64) -> f64 {
     if v < 0.0 {
@@ -130,11 +134,35 @@ pub fn decide(
         // Case 1: δ = sign(PP_s·j_s) (paper), here blended over `direction_blend_um` so that
         // v_s + δ j_s is continuous in the normal offset; d from it, T_h = T_h^min.
         memory.side = None;
-        let delta = case_one_delta(cfg, dot(pp_s, frame_s.normal));
+        let e = dot(pp_s, frame_s.normal);
+        let delta = case_one_delta(cfg, e);
         let dv = add(frame_s.tangent, scale(frame_s.normal, delta));
+        let mut directions = [Direction::from_sign(dv[0]), Direction::from_sign(dv[1])];
+        // After a bypass: an obstacle passed along the path (P_s beyond P_b) and every other
+        // one passed or beyond r_h1 plus the horizon's preview (a return across the path
+        // before an obstacle re-enters case 2 at the same place, and the two alternate; on a
+        // path without obstacles the paper's signs are kept).
+        let preview_um = cfg.horizon_steps as f64 * cfg.th_min_s * cfg.desired_speed_um_s;
+        let passed = |o: &ObstacleFrame| o.s_b_um.is_some_and(|s_b| frame_s.s_um >= s_b);
+        let clear = obstacles.iter().any(passed)
+            && obstacles
+                .iter()
+                .all(|o| passed(o) || o.obstacle.rho_um(p_um) > o.obstacle.r_h1_um() + preview_um);
+        if cfg.return_toward_path_offset_um > 0.0
+            && e.abs() >= cfg.return_toward_path_offset_um
+            && clear
+        {
+            // Far from the path after the obstacles: an axis that v_s + δ j_s barely uses
+            // moves towards the path.
+            for h in 0..2 {
+                if dv[h].abs() < RETURN_COMPONENT_RATIO * norm(dv) {
+                    directions[h] = Direction::from_sign(delta * frame_s.normal[h]);
+                }
+            }
+        }
         return UpperDecision {
             case: Case::One,
-            directions: [Direction::from_sign(dv[0]), Direction::from_sign(dv[1])],
+            directions,
             axis_on: [true; 2],
             direction_vector: dv,
             delta,
@@ -150,7 +178,14 @@ pub fn decide(
         AvoidanceSide::PaperTowardPath => sgn(dot(pp_s, j_c)),
         AvoidanceSide::AwayFromObstacle => match memory.side {
             // Keep the side chosen at the start of this avoidance (re-expressed in this j_c).
-            Some((d, j_prev)) => d * sgn(dot(j_prev, j_c)),
+            Some((d, j_prev)) => {
+                let d = d * sgn(dot(j_prev, j_c));
+                if cfg.avoidance_frame_from_path {
+                    // The frame turns with P_s: keep the side relative to the latest j.
+                    memory.side = Some((d, j_c));
+                }
+                d
+            }
             None => {
                 let c = o.obstacle.center_um();
                 let lateral = dot(sub(p_um, c), j_c);
@@ -255,6 +290,59 @@ fn circle_tangent(
         }
     }
     best.map(|(_, t)| t)
+}
+
+/// Shortest chord of the avoidance frame from the path [µm]; below it the tangent at P_s.
+const CHORD_MIN_UM: f64 = 1.0;
+
+/// Arclength [µm] of the first path point at or after P_c of obstacle `i` that lies outside
+/// every safety disc (the exit of the cluster of discs the path runs through there), or L
+/// ([`MpcConfig::avoidance_frame_from_path`]).
+pub fn safety_exit_arclength_um(path: &Path, obstacles: &[ObstacleFrame], i: usize) -> f64 {
+    let l = path.length_um();
+    let mut s = obstacles[i].frame_c.s_um;
+    while s < l {
+        let p = path.point_at(s);
+        if obstacles
+            .iter()
+            .all(|o| o.obstacle.rho_um(p) >= o.obstacle.r_s_um())
+        {
+            return s;
+        }
+        s += path.step_um();
+    }
+    l
+}
+
+/// The obstacle with its frame taken from the path at the tip's projection
+/// ([`MpcConfig::avoidance_frame_from_path`]): v is the unit chord from P_s to the exit point
+/// `exit_um` at arclength `exit_s_um` ([`safety_exit_arclength_um`]), or the tangent at P_s once
+/// P_s is within 1 µm of it or past it; j = v turned left. l_border keeps its meaning,
+/// {q : (q − C)·v = r_s}; P_c and its arclength (the gate) are unchanged. On a straight path
+/// v = v_c.
+pub fn path_obstacle_frame(
+    o: &ObstacleFrame,
+    frame_s: &Frame,
+    exit_s_um: f64,
+    exit_um: Vec2,
+) -> ObstacleFrame {
+    let chord = sub(exit_um, frame_s.origin_um);
+    let len = norm(chord);
+    let v = if exit_s_um - frame_s.s_um >= CHORD_MIN_UM && len >= CHORD_MIN_UM {
+        scale(chord, 1.0 / len)
+    } else {
+        frame_s.tangent
+    };
+    let c = o.obstacle.center_um();
+    ObstacleFrame {
+        frame_c: Frame {
+            tangent: v,
+            normal: left_normal(v),
+            ..o.frame_c
+        },
+        border_offset_um: o.obstacle.r_s_um() + dot(sub(c, o.frame_c.origin_um), v),
+        ..*o
+    }
 }
 
 /// Per-axis on/off state of the minor-axis switch-off, kept across control steps for the
@@ -363,8 +451,10 @@ pub fn bypass_axes(
     let g = if v_c[0].abs() >= v_c[1].abs() { 0 } else { 1 };
     let h = 1 - g;
     let dv = dec.direction_vector;
-    if dv[g] * v_c[g] <= 0.0 {
-        // The direction does not progress along g: both axes driven.
+    let aligned = v_c[g].abs() >= cfg.bypass_axis_off_max_angle_deg.to_radians().cos() - 1e-12;
+    if dv[g] * v_c[g] <= 0.0 || !aligned {
+        // The direction does not progress along g, or g is too far from the path's direction
+        // (one axis alone would leave the path): both axes driven.
         memory.off = None;
         return;
     }
@@ -460,6 +550,125 @@ mod tests {
         let d = decide(&cfg, p, &fr, &obs, &mut mem);
         assert_eq!(d.case, Case::One);
         assert_eq!(d.directions, [Direction::Forward, Direction::Backward]);
+    }
+
+    /// The obstacle frames the controller gives the upper layer at a tip position.
+    fn frames_at(
+        cfg: &MpcConfig,
+        path: &Path,
+        obs: &[ObstacleFrame],
+        p: Vec2,
+    ) -> (Frame, Vec<ObstacleFrame>) {
+        let fr = path.frame_at(path.project(p).s_um);
+        let frames = (0..obs.len())
+            .map(|i| {
+                if cfg.avoidance_frame_from_path {
+                    let s = safety_exit_arclength_um(path, obs, i);
+                    path_obstacle_frame(&obs[i], &fr, s, path.point_at(s))
+                } else {
+                    obs[i]
+                }
+            })
+            .collect();
+        (fr, frames)
+    }
+
+    #[test]
+    fn path_frame_is_the_papers_on_a_line_and_follows_a_curved_path() {
+        // Line: the chord from P_s to the disc's exit is v_c, so every decision is the paper's.
+        let (path, obs) = setup();
+        let cfg = MpcConfig::default();
+        for p in [[155.0, 1.0], [175.0, -0.5], [195.0, 22.0], [221.0, 25.0]] {
+            let (fr, frames) = frames_at(&cfg, &path, &obs, p);
+            let t = frames[0].frame_c.tangent;
+            assert!((t[0] - 1.0).abs() < 1e-12 && t[1].abs() < 1e-12, "{t:?}");
+            let a = decide(&cfg, p, &fr, &frames, &mut AvoidanceMemory::default());
+            let b = decide(&cfg, p, &fr, &obs, &mut AvoidanceMemory::default());
+            assert_eq!(a.directions, b.directions);
+            assert_eq!(a.case, b.case);
+        }
+        // Sinusoid (campaign trial 71): the tip descends a flank 41 µm from an obstacle beside
+        // the next, rising flank. The frame at P_c points up that flank, and v_c + δ j_c sends
+        // the tip backwards along x; the chord to where the path leaves the disc keeps it
+        // moving forward, round the obstacle.
+        let path = Path::sinusoid([0.0, 0.0], 202.35, 23.9, 119.72).unwrap();
+        let obs = vec![Obstacle::new([107.67, 5.82], 16.57, 19.74)
+            .unwrap()
+            .relative_to(&path)];
+        let p = [68.3, -7.24];
+        let cfg = MpcConfig {
+            avoidance_arclength_gate: false,
+            ..MpcConfig::default()
+        };
+        let old = MpcConfig {
+            avoidance_frame_from_path: false,
+            ..cfg.clone()
+        };
+        let (fr, frames) = frames_at(&old, &path, &obs, p);
+        let d = decide(&old, p, &fr, &frames, &mut AvoidanceMemory::default());
+        assert_eq!(d.case, Case::Two);
+        assert_eq!(d.directions[0], Direction::Backward, "{d:?}");
+        let (fr, frames) = frames_at(&cfg, &path, &obs, p);
+        let d = decide(&cfg, p, &fr, &frames, &mut AvoidanceMemory::default());
+        assert_eq!(d.case, Case::Two);
+        assert_eq!(d.directions[0], Direction::Forward, "{d:?}");
+    }
+
+    #[test]
+    fn far_from_a_diagonal_path_case_one_returns_towards_it() {
+        // Path heading −50°, tip 20 µm to its right: δ = 1 puts v_s + j_s 5° below the x axis,
+        // so the paper's d = (+, −) runs nearly parallel to the path. Returning after a bypass,
+        // y turns towards the path: d = (+, +).
+        let a = (-50.0f64).to_radians();
+        let path = Path::line([0.0, 0.0], [300.0 * a.cos(), 300.0 * a.sin()]).unwrap();
+        let on = path.point_at(100.0);
+        let j = [-a.sin(), a.cos()];
+        let p = [on[0] - 20.0 * j[0], on[1] - 20.0 * j[1]];
+        let fr = path.frame_at(path.project(p).s_um);
+        // After a bypass: an obstacle on the path at s = 40 µm, passed.
+        let obs = vec![Obstacle::new(path.point_at(40.0), 10.0, 12.0)
+            .unwrap()
+            .relative_to(&path)];
+        let cfg = MpcConfig::default();
+        let d = decide(&cfg, p, &fr, &obs, &mut AvoidanceMemory::default());
+        assert_eq!(d.case, Case::One);
+        assert_eq!(d.directions, [Direction::Forward, Direction::Forward]);
+        let old = MpcConfig {
+            return_toward_path_offset_um: 0.0,
+            ..cfg.clone()
+        };
+        let d = decide(&old, p, &fr, &obs, &mut AvoidanceMemory::default());
+        assert_eq!(d.directions, [Direction::Forward, Direction::Backward]);
+        // Without a bypass (no obstacle) the paper's signs are kept.
+        let d = decide(&cfg, p, &fr, &[], &mut AvoidanceMemory::default());
+        assert_eq!(d.directions, [Direction::Forward, Direction::Backward]);
+    }
+
+    #[test]
+    fn the_avoiding_axis_stays_on_along_a_diagonal_path() {
+        // Path at −45° with an obstacle on it; the tip in case 2 before abeam, where moving
+        // along x alone clears the planning circle. That motion leaves the path at 45°: the
+        // axis-off rule now keeps both axes driven; at 90° (before) y is switched off.
+        let path = Path::line([0.0, 0.0], [300.0, -300.0]).unwrap();
+        let obs = vec![Obstacle::new([150.0, -150.0], 18.0, 20.0)
+            .unwrap()
+            .relative_to(&path)];
+        let p = [120.0, -110.0];
+        let fr = path.frame_at(path.project(p).s_um);
+        let run = |cfg: &MpcConfig| {
+            let mut d = decide(cfg, p, &fr, &obs, &mut AvoidanceMemory::default());
+            assert_eq!(d.case, Case::Two);
+            let mut mem = BypassMemory::default();
+            bypass_axes(cfg, &mut d, p, &fr, &obs, [[1.5; 2]; 2], [2.0; 2], &mut mem);
+            d.axis_on
+        };
+        let cfg = MpcConfig::default();
+        assert_eq!(run(&cfg), [true, true]);
+        let old = MpcConfig {
+            bypass_axis_off_max_angle_deg: 90.0,
+            ..cfg
+        };
+        assert_eq!(run(&old), [true, false]);
     }
 
     #[test]
