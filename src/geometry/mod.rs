@@ -5,7 +5,7 @@ pub mod obstacle;
 pub mod path;
 
 pub use obstacle::{Obstacle, ObstacleFrame};
-pub use path::{Frame, Path, PathSpec, Projection, Vec2};
+pub use path::{FrenetFrame, Path, PathSpec, Projection, Vec2};
 
 /// Invalid path or obstacle parameters.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

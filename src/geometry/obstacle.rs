@@ -5,7 +5,7 @@
 //! along v_c), its intersection P_b with Γ, and γ, the vector from the tip P to its orthogonal
 //! projection on l_border.
 
-use super::path::{add, dot, norm, scale, sub, Frame, Path, Vec2};
+use super::path::{add, dot, norm, scale, sub, FrenetFrame, Path, Vec2};
 use super::GeometryError;
 use serde::{Deserialize, Serialize};
 
@@ -122,7 +122,7 @@ impl Obstacle {
 pub struct ObstacleFrame {
     pub obstacle: Obstacle,
     /// Frenet frame {P_c, v_c, j_c} at the projection of C on Γ.
-    pub frame_c: Frame,
+    pub frame_c: FrenetFrame,
     /// Abscissa of l_border along v_c measured from P_c [µm] (= r_s for an interior P_c).
     pub border_offset_um: f64,
     /// Arclength of P_b (None when Γ ends before crossing l_border).

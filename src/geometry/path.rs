@@ -103,7 +103,7 @@ pub struct Projection {
 
 /// Frenet frame of the path at one arclength: origin, unit tangent v_s, unit (left) normal j_s.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Frame {
+pub struct FrenetFrame {
     pub s_um: f64,
     pub origin_um: Vec2,
     pub tangent: Vec2,
@@ -482,7 +482,7 @@ impl Path {
 
     /// Frenet frame at arclength s (s clamped to [0, L]); tangent and curvature are
     /// interpolated between samples.
-    pub fn frame_at(&self, s_um: f64) -> Frame {
+    pub fn frame_at(&self, s_um: f64) -> FrenetFrame {
         let (i, u) = self.segment_at(s_um);
         let t = add(
             scale(self.tangents[i], 1.0 - u),
@@ -495,7 +495,7 @@ impl Path {
             let d = sub(self.pts[i + 1], self.pts[i]);
             scale(d, 1.0 / norm(d))
         };
-        Frame {
+        FrenetFrame {
             s_um: s_um.clamp(0.0, self.length_um()),
             origin_um: add(scale(self.pts[i], 1.0 - u), scale(self.pts[i + 1], u)),
             tangent,

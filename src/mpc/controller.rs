@@ -21,7 +21,7 @@ use super::qp::{LtvQp, QpData, QpStatus, SolveInfo};
 use super::upper::{self, AvoidanceMemory, AxisSwitchMemory, BypassMemory, UpperDecision};
 use super::MpcError;
 use crate::axis::{Axis, Direction, VelocityModel};
-use crate::geometry::path::{add, norm, scale, sub, Frame, Projection, Vec2};
+use crate::geometry::path::{add, norm, scale, sub, FrenetFrame, Projection, Vec2};
 use crate::geometry::{Obstacle, ObstacleFrame, Path};
 
 /// Tolerance on constraint rows when accepting a candidate plan [row units: V, Hz, µm].
@@ -210,7 +210,7 @@ const END_POINT_EPS_UM: f64 = 1e-6;
 /// The frame of the end approach ([`Controller::step`]): when the projection is clamped to the
 /// path's end (s = L, the tip beside or beyond the last point) and the tip is off the end
 /// point, the frame at the end point whose tangent points from the tip to it. `None` otherwise.
-fn end_approach_frame(path: &Path, proj: &Projection, p_um: Vec2) -> Option<Frame> {
+fn end_approach_frame(path: &Path, proj: &Projection, p_um: Vec2) -> Option<FrenetFrame> {
     let l = path.length_um();
     let end = path.end_um();
     let to_end = sub(end, p_um);
@@ -219,7 +219,7 @@ fn end_approach_frame(path: &Path, proj: &Projection, p_um: Vec2) -> Option<Fram
         return None;
     }
     let t = scale(to_end, 1.0 / d);
-    Some(Frame {
+    Some(FrenetFrame {
         s_um: l,
         origin_um: end,
         tangent: t,

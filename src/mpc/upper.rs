@@ -17,7 +17,7 @@
 
 use super::config::{AvoidanceDirection, AvoidanceSide, MpcConfig};
 use crate::axis::Direction;
-use crate::geometry::path::{add, dot, left_normal, norm, scale, sub, Frame, Vec2};
+use crate::geometry::path::{add, dot, left_normal, norm, scale, sub, FrenetFrame, Vec2};
 use crate::geometry::{ObstacleFrame, Path};
 
 /// Which of the paper's three cases applied.
@@ -112,7 +112,7 @@ fn case_one_delta(cfg: &MpcConfig, e_um: f64) -> f64 {
 pub fn decide(
     cfg: &MpcConfig,
     p_um: Vec2,
-    frame_s: &Frame,
+    frame_s: &FrenetFrame,
     obstacles: &[ObstacleFrame],
     memory: &mut AvoidanceMemory,
 ) -> UpperDecision {
@@ -236,7 +236,7 @@ pub fn decide(
 /// and P_s still inside the safety disc (the path has not left it yet, so case 1 would steer
 /// into it). With [`MpcConfig::avoidance_arclength_gate`] an obstacle whose P_c lies more than
 /// r_h1 + 10 µm ahead of P_s along the path is not in case 2/3 yet.
-fn in_avoidance(cfg: &MpcConfig, o: &ObstacleFrame, p_um: Vec2, frame_s: &Frame) -> bool {
+fn in_avoidance(cfg: &MpcConfig, o: &ObstacleFrame, p_um: Vec2, frame_s: &FrenetFrame) -> bool {
     let r_h1 = o.obstacle.r_h1_um();
     o.obstacle.rho_um(p_um) <= r_h1
         && (!cfg.avoidance_arclength_gate
@@ -262,7 +262,7 @@ const ARCLENGTH_GATE_SLACK_UM: f64 = 10.0;
 fn circle_tangent(
     cfg: &MpcConfig,
     p_um: Vec2,
-    frame_s: &Frame,
+    frame_s: &FrenetFrame,
     obstacles: &[ObstacleFrame],
     delta: f64,
     j_gov: Vec2,
@@ -322,7 +322,7 @@ pub fn safety_exit_arclength_um(path: &Path, obstacles: &[ObstacleFrame], i: usi
 /// v = v_c.
 pub fn path_obstacle_frame(
     o: &ObstacleFrame,
-    frame_s: &Frame,
+    frame_s: &FrenetFrame,
     exit_s_um: f64,
     exit_um: Vec2,
 ) -> ObstacleFrame {
@@ -335,7 +335,7 @@ pub fn path_obstacle_frame(
     };
     let c = o.obstacle.center_um();
     ObstacleFrame {
-        frame_c: Frame {
+        frame_c: FrenetFrame {
             tangent: v,
             normal: left_normal(v),
             ..o.frame_c
@@ -362,7 +362,7 @@ pub fn switch_axes(
     cfg: &MpcConfig,
     dec: &mut UpperDecision,
     p_um: Vec2,
-    frame_s: &Frame,
+    frame_s: &FrenetFrame,
     obstacles: &[ObstacleFrame],
     v_min_um_s: [[f64; 2]; 2],
     memory: &mut AxisSwitchMemory,
@@ -432,7 +432,7 @@ pub fn bypass_axes(
     cfg: &MpcConfig,
     dec: &mut UpperDecision,
     p_um: Vec2,
-    frame_s: &Frame,
+    frame_s: &FrenetFrame,
     obstacles: &[ObstacleFrame],
     v_min_um_s: [[f64; 2]; 2],
     v_now_um_s: [f64; 2],
@@ -558,7 +558,7 @@ mod tests {
         path: &Path,
         obs: &[ObstacleFrame],
         p: Vec2,
-    ) -> (Frame, Vec<ObstacleFrame>) {
+    ) -> (FrenetFrame, Vec<ObstacleFrame>) {
         let fr = path.frame_at(path.project(p).s_um);
         let frames = (0..obs.len())
             .map(|i| {
