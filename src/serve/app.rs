@@ -202,7 +202,7 @@ pub struct App {
     idle_scan_mode: u8,
     /// The microscope of the idle view (`sim`, `replay`, `folder`, `capture`) and its last
     /// error (cleared by the next frame).
-    idle_source: &'static str,
+    idle_source: String,
     idle_error: Mutex<Option<String>>,
     shutting_down: AtomicBool,
 }
@@ -294,12 +294,8 @@ impl App {
             }
         };
         let idle_source = match &idle {
-            IdleMicroscope::Sim(..) => "sim",
-            IdleMicroscope::Live { config, .. } => match config.source() {
-                "replay" => "replay",
-                "capture" => "capture",
-                _ => "folder",
-            },
+            IdleMicroscope::Sim(..) => "sim".to_string(),
+            IdleMicroscope::Live { config, .. } => config.source().to_string(),
         };
         let (frames, _) = watch::channel(None);
         let (events, _) = broadcast::channel(EVENT_BUFFER);
