@@ -1,6 +1,7 @@
 //! Integration tests of the stick-slip stage simulator (issue 3): drive semantics, dead zone,
 //! calibration targets, agreement of the default integrator with the RK4 reference,
 //! determinism, error reporting, the ideal kinematic stage and trajectory logging.
+mod common;
 
 use nanompc::axis::{Axis, Direction, VelocityModel, VelocitySample};
 use nanompc::plant::calibrate::*;
@@ -484,7 +485,7 @@ fn trajectory_rows_follow_the_drive() {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(24))]
+    #![proptest_config(common::proptest_config(24))]
 
     /// Below 8 V no drive moves any axis, whatever the frequency and direction.
     #[test]

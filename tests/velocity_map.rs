@@ -1,5 +1,6 @@
 //! Integration tests of sweeps and velocity maps: sweep on a test-only kinematic stage → fit →
 //! accuracy at held-out points; map files; property tests of derivatives and inverses.
+mod common;
 
 use nanompc::axis::{Axis, Direction, VelocityModel};
 use nanompc::characterize::{run_sweep, SweepOrder, SweepPlan, TruthProbe};
@@ -422,8 +423,7 @@ const INVERSE_INPUT_TOL: f64 = 1e-6;
 const INVERSE_SPEED_TOL_UM_S: f64 = 1e-9;
 
 proptest! {
-    // Regressions are kept as explicit tests, not in a persistence file.
-    #![proptest_config(ProptestConfig { failure_persistence: None, ..ProptestConfig::default() })]
+    #![proptest_config(common::proptest_config(256))]
 
     #[test]
     fn derivatives_match_finite_differences(

@@ -1,6 +1,7 @@
 //! Integration tests of the simulated SEM, the frame sources, the localizer and obstacle
 //! detection, plus the reproducible accuracy report of docs/vision.md (ignored test
 //! `accuracy_report`).
+mod common;
 
 use nanompc::axis::Axis;
 use nanompc::plant::{Drive, PlantError, Stage};
@@ -724,12 +725,13 @@ fn near_obstacle_report() {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(24))]
-    /// Noise-free frames: sub-pixel localization of the clean template is within 0.1 px anywhere
-    /// in ±50 µm (bound on pixel locking of the 3 × 3 paraboloid plus the pull of the substrate
-    /// texture around the probe, ≈ 0.05 px each at worst on the default scene).
+    #![proptest_config(common::proptest_config(24))]
+    /// Noise-free frames: sub-pixel localization of the clean template is within 0.15 px anywhere
+    /// in ±50 µm. Pixel locking of the 3 × 3 paraboloid plus the pull of the substrate texture
+    /// around the probe: median 0.035 px, max 0.106 px (near (2, 29) µm) over the 6 561 positions
+    /// of `clean_frame_error_grid`, docs/vision.md.
     #[test]
-    fn clean_frames_localize_within_01_px(x in -50.0f64..50.0, y in -50.0f64..50.0) {
+    fn clean_frames_localize_within_015_px(x in -50.0f64..50.0, y in -50.0f64..50.0) {
         let cfg = SemConfig { noise_sigma: Some(0.0), line_jitter_px: 0.0, ..SemConfig::default() };
         let mut sem = Sem::new(cfg, SceneConfig::default()).unwrap();
         let t = sem.probe_template(TEMPLATE_PX, TEMPLATE_PX).unwrap();
@@ -737,7 +739,7 @@ proptest! {
         let m = Localizer::new(t, LocalizerConfig::default()).unwrap().localize(&f, None).unwrap();
         let truth = sem.tip_px([x, y]);
         prop_assert!(m.score > 0.9);
-        prop_assert!((m.x_px - truth[0]).abs() < 0.1 && (m.y_px - truth[1]).abs() < 0.1,
+        prop_assert!((m.x_px - truth[0]).abs() < 0.15 && (m.y_px - truth[1]).abs() < 0.15,
             "({}, {}) vs {:?}", m.x_px, m.y_px, truth);
     }
 }
@@ -895,4 +897,46 @@ fn default_template_mask_fraction_and_save_round_trip() {
         max_diff <= 0.5 / 65535.0 + 1e-7,
         "16-bit round trip: {max_diff}"
     );
+}
+
+/// Clean-frame localization error over an 81 × 81 grid of ±50 µm (the measured basis of the bound
+/// of `clean_frames_localize_within_015_px`, quoted in docs/vision.md):
+/// `cargo test --release --test vision -- --ignored --nocapture clean_frame_error_grid`
+#[test]
+#[ignore]
+fn clean_frame_error_grid() {
+    let cfg = SemConfig { noise_sigma: Some(0.0), line_jitter_px: 0.0, ..SemConfig::default() };
+    let mut sem = Sem::new(cfg, SceneConfig::default()).unwrap();
+    let t = sem.probe_template(TEMPLATE_PX, TEMPLATE_PX).unwrap();
+    let n = 81;
+    let mut errs = Vec::with_capacity(n * n);
+    for i in 0..n {
+        for j in 0..n {
+            // Off-lattice offsets so the sub-pixel phase varies along both axes.
+            let x = -50.0 + 100.0 * i as f64 / (n - 1) as f64 + 0.0137 * j as f64;
+            let y = -50.0 + 100.0 * j as f64 / (n - 1) as f64 + 0.0173 * i as f64;
+            let f = sem.render_clean([x, y]).unwrap();
+            // A fresh localizer per frame: no tracking window from the previous position.
+            let m = Localizer::new(t.clone(), LocalizerConfig::default())
+                .unwrap()
+                .localize(&f, None)
+                .unwrap();
+            let truth = sem.tip_px([x, y]);
+            let e = (m.x_px - truth[0]).abs().max((m.y_px - truth[1]).abs());
+            errs.push((e, x, y, m.score));
+        }
+    }
+    errs.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let q = |p: f64| errs[((errs.len() - 1) as f64 * p) as usize].0;
+    println!(
+        "clean frames, {} positions: median {:.3} px, p99 {:.3} px, max {:.3} px, min score {:.3}",
+        errs.len(),
+        q(0.5),
+        q(0.99),
+        q(1.0),
+        errs.iter().map(|e| e.3).fold(f64::INFINITY, f64::min)
+    );
+    for (e, x, y, score) in errs.iter().rev().take(5) {
+        println!("  ({x:.2}, {y:.2}) µm: {e:.3} px, score {score:.3}");
+    }
 }

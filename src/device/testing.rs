@@ -433,3 +433,15 @@ mod tests {
         assert!(st.set_drive(Axis::Z, d1).is_err());
     }
 }
+
+/// The configuration of every property test in the crate's unit tests: `cases` cases drawn from
+/// a fixed seed (the same draws on every run and machine), no persistence file.
+#[cfg(test)]
+pub(crate) fn proptest_config(cases: u32) -> proptest::test_runner::Config {
+    proptest::test_runner::Config {
+        cases,
+        rng_seed: proptest::test_runner::RngSeed::Fixed(0x6e61_6e6f_6d70_63),
+        failure_persistence: None,
+        ..proptest::test_runner::Config::default()
+    }
+}

@@ -190,7 +190,7 @@ mod tests {
     }
 
     proptest::proptest! {
-        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(48))]
+        #![proptest_config(crate::device::testing::proptest_config(48))]
         #[test]
         fn border_elements_are_consistent_on_a_sinusoid(
             cx in 60.0f64..300.0, cy in -40.0f64..40.0, px in 0.0f64..400.0, py in -60.0f64..60.0

@@ -662,7 +662,7 @@ mod tests {
     }
 
     proptest! {
-        #![proptest_config(ProptestConfig::with_cases(64))]
+        #![proptest_config(crate::device::testing::proptest_config(64))]
         #[test]
         fn projection_is_closest_point(x in -200.0f64..200.0, y in -120.0f64..120.0, which in 0usize..3) {
             let p = match which {

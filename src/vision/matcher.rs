@@ -1027,7 +1027,7 @@ mod tests {
     }
 
     proptest::proptest! {
-        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+        #![proptest_config(crate::device::testing::proptest_config(64))]
         /// Scores are correlations: within [−1, 1] for any image and template, and 1 where the
         /// template was cut (an exact copy).
         #[test]

@@ -174,3 +174,18 @@ pub fn position_at(samples: &[(f64, [f64; 2])], t_s: f64) -> [f64; 2] {
     let w = if t1 > t0 { (t_s - t0) / (t1 - t0) } else { 0.0 };
     [a[0] + w * (b[0] - a[0]), a[1] + w * (b[1] - a[1])]
 }
+
+/// The configuration of every property test in `tests/`: `cases` cases drawn from a fixed seed
+/// (the draws, and so the result, are the same on every run and machine), no persistence file
+/// (regressions are kept as explicit tests).
+pub fn proptest_config(cases: u32) -> proptest::test_runner::Config {
+    proptest::test_runner::Config {
+        cases,
+        rng_seed: proptest::test_runner::RngSeed::Fixed(PROPTEST_SEED),
+        failure_persistence: None,
+        ..proptest::test_runner::Config::default()
+    }
+}
+
+/// Seed of the property tests' draws.
+pub const PROPTEST_SEED: u64 = 0x6e61_6e6f_6d70_63;
