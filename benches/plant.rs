@@ -67,5 +67,33 @@ fn bench_stage_sem(c: &mut Criterion) {
     });
 }
 
-criterion_group!(benches, bench_axis, bench_stage_sem);
+/// The sliding-contact RK4 kernel side by side with the plain RK4 of the documented
+/// right-hand side (the scheme the default integrator used before issue 13's kernel): one 1 µs
+/// grid step (4 sub-steps of 0.25 µs) from a state sliding in the Coulomb range just after a
+/// 90 V flyback, Y forward.
+fn bench_slide_kernel(c: &mut Criterion) {
+    use nanompc::plant::dynamics::Dynamics;
+    let p = PlatformParams::default_platform();
+    let ap = p.axis(Axis::Y);
+    let d = Dynamics::new(ap, ap.direction(Direction::Forward), 1.0);
+    let zss = d.fc_n / d.sigma0_n_per_m * 1e6;
+    let x0 = [0.6, -0.15, 0.95, -0.002, -0.9999 * zss];
+    let (u0, r) = (0.4, -0.19);
+    let mut g = c.benchmark_group("plant_slide_step_1us");
+    g.bench_function("plain_rk4", |b| {
+        b.iter(|| {
+            let mut x = black_box(x0);
+            for i in 0..4 {
+                x = d.rk4_step(&x, u0 + r * 0.25 * i as f64, r, 0.25);
+            }
+            black_box(x)
+        })
+    });
+    g.bench_function("slide_kernel", |b| {
+        b.iter(|| black_box(d.rk4_steps(&black_box(x0), u0, r, 0.25, 4)))
+    });
+    g.finish();
+}
+
+criterion_group!(benches, bench_axis, bench_stage_sem, bench_slide_kernel);
 criterion_main!(benches);

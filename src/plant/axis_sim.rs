@@ -500,14 +500,9 @@ impl AxisSimulator {
     fn rk4_span(&self, x0: &State, tau0: f64, h: f64) -> State {
         let seg = &self.seg;
         let d = self.current_dyn();
-        let n = ceil_count(h / SLIDE_SUBSTEP_US - 1e-9);
-        let hs = h / n as f64;
-        let mut x = *x0;
-        for i in 0..n {
-            let u0 = seg.input.u0_um + seg.input.r_um_us * (tau0 + i as f64 * hs);
-            x = d.rk4_step(&x, u0, seg.input.r_um_us, hs);
-        }
-        x
+        let (n, hs) = substeps(h);
+        let u0 = seg.input.u0_um + seg.input.r_um_us * tau0;
+        d.rk4_steps(x0, u0, seg.input.r_um_us, hs, n)
     }
 
     /// State at τ (µs into the current segment), τ at or after the committed point and before
@@ -551,6 +546,13 @@ impl AxisSimulator {
     pub fn position_um(&self, t_s: f64) -> f64 {
         self.state_at(t_s)[2] + self.drift.at(t_s)
     }
+}
+
+/// The equal RK4 sub-steps of at most [`SLIDE_SUBSTEP_US`] that cover `h` µs: (count, length).
+#[inline]
+fn substeps(h: f64) -> (usize, f64) {
+    let n = ceil_count(h / SLIDE_SUBSTEP_US - 1e-9);
+    (n, h / n as f64)
 }
 
 /// ⌈q⌉ as a count, at least 1 (`f64::ceil` is a libm call on baseline x86-64).

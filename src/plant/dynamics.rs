@@ -291,6 +291,106 @@ impl Dynamics {
         out
     }
 
+    /// ż of [`Self::rhs`] (same function, to rounding) with w = (π/2)(z_ss − |z|)/(z_ss − z_ba)
+    /// at the Coulomb z_ss formed by the caller ([`Self::stage_z`]); |v| z / z_ss is computed
+    /// as v (|z|/z_ss) (z·v > 0 on the sliding side), so |z|/z_ss does not wait for v.
+    #[inline(always)]
+    fn zdot_fast(&self, z: f64, v: f64, w_coulomb: f64) -> f64 {
+        let k = &self.rhs_k;
+        let az = z.abs();
+        if z * v <= 0.0 || az <= self.z_ba_um {
+            return v;
+        }
+        let r = v * k.inv_stribeck;
+        if r * r > STRIBECK_NEGLIGIBLE_R2 {
+            let q = v * (az * k.inv_zss_coulomb);
+            if az >= k.zss_coulomb_um {
+                return v - q;
+            }
+            return (v - q) + sin_squared(w_coulomb) * q;
+        }
+        let (inv_zss, one_minus_alpha) = self.alpha_parts(az, v);
+        let q = v * (az * inv_zss);
+        (v - q) + one_minus_alpha * q
+    }
+
+    /// Stage deflection z = base + c·ż and its Coulomb-case w for [`Self::zdot_fast`].
+    #[inline(always)]
+    fn stage_z(&self, base: f64, c: f64, zdot: f64) -> (f64, f64) {
+        let k = &self.rhs_k;
+        let z = base + c * zdot;
+        (
+            z,
+            k.half_pi_over_width_coulomb * (k.zss_coulomb_um - z.abs()),
+        )
+    }
+
+    /// One RK4 stage at relative velocity v: (ż, F [N], P [N]) with F = σ0 z + σ1 ż + σ2 v and
+    /// P = k_p (u − x_p) − c_p v_p the piezo's own spring and damper force, so
+    /// v̇_p = (P − F)/m_p and v̇_s = F/m_s.
+    #[inline(always)]
+    fn stage(&self, xp: f64, vp: f64, (z, w): (f64, f64), v: f64, u: f64) -> (f64, f64, f64) {
+        let k = &self.rhs_k;
+        let zdot = self.zdot_fast(z, v, w);
+        let f = (k.sigma0_n_per_um * z + self.sigma2_n_s_per_m * v) + self.sigma1_n_s_per_m * zdot;
+        let p = k.kp_n_per_um * (u - xp) - self.cp_n_s_per_m * vp;
+        (zdot, f, p)
+    }
+
+    /// `n` classical RK4 steps of length h [µs] from x for the affine input u(τ) = u0 + r τ
+    /// (τ from the start of the first step): the scheme of [`Self::rk4_step`] on scalars,
+    /// arranged for the sliding contact (issue 13). x_s does not enter the right-hand side, so
+    /// its stage values are not formed; the next stage's v = v_p − v_s is formed from F in one
+    /// step, v + c (P/m_p − F (1/m_p + 1/m_s)), and carried from step to step; the first three
+    /// stages are summed while the fourth is evaluated. Equal to `rk4_step` to rounding (unit
+    /// test `fast_rk4_equals_the_plain_rk4`).
+    #[inline]
+    pub fn rk4_steps(&self, x: &State, u0_um: f64, r_um_us: f64, h: f64, n: usize) -> State {
+        let k = &self.rhs_k;
+        let (pa, sa) = (k.piezo_acc_per_n, k.slider_acc_per_n);
+        let half = 0.5 * h;
+        let h6 = h / 6.0;
+        let (pa_half, pa_full, pa_6) = (half * pa, h * pa, h6 * pa);
+        let (kv_half, kv_full, kv_6) = (half * (pa + sa), h * (pa + sa), h6 * (pa + sa));
+        let [mut xp, mut vp, mut xs, mut vs, z0] = *x;
+        let mut v = vp - vs;
+        let mut zw = self.stage_z(z0, 0.0, 0.0);
+        for i in 0..n {
+            let z = zw.0;
+            let ua = u0_um + r_um_us * (i as f64 * h);
+            let um = ua + r_um_us * half;
+            let ub = ua + r_um_us * h;
+            let (zd1, f1, p1) = self.stage(xp, vp, zw, v, ua);
+            let (ap1, as1) = ((p1 - f1) * pa, f1 * sa);
+
+            let (xp2, vp2, vs2) = (xp + half * vp, vp + half * ap1, vs + half * as1);
+            let v2 = (v + pa_half * p1) - kv_half * f1;
+            let (zd2, f2, p2) = self.stage(xp2, vp2, self.stage_z(z, half, zd1), v2, um);
+            let (ap2, as2) = ((p2 - f2) * pa, f2 * sa);
+
+            let (xp3, vp3, vs3) = (xp + half * vp2, vp + half * ap2, vs + half * as2);
+            let v3 = (v + pa_half * p2) - kv_half * f2;
+            let (zd3, f3, p3) = self.stage(xp3, vp3, self.stage_z(z, half, zd2), v3, um);
+            let (ap3, as3) = ((p3 - f3) * pa, f3 * sa);
+
+            let (xp4, vp4, vs4) = (xp + h * vp3, vp + h * ap3, vs + h * as3);
+            let v4 = (v + pa_full * p3) - kv_full * f3;
+            let (zd4, f4, p4) = self.stage(xp4, vp4, self.stage_z(z, h, zd3), v4, ub);
+            let (ap4, as4) = ((p4 - f4) * pa, f4 * sa);
+
+            let zacc = z + h6 * ((zd1 + 2.0 * zd2) + 2.0 * zd3);
+            let dv123 = ((ap1 - as1) + 2.0 * (ap2 - as2)) + 2.0 * (ap3 - as3);
+            let vacc = v + h6 * dv123;
+            xp += h6 * (((vp + 2.0 * vp2) + 2.0 * vp3) + vp4);
+            xs += h6 * (((vs + 2.0 * vs2) + 2.0 * vs3) + vs4);
+            vp += h6 * (((ap1 + 2.0 * ap2) + 2.0 * ap3) + ap4);
+            vs += h6 * (((as1 + 2.0 * as2) + 2.0 * as3) + as4);
+            zw = self.stage_z(zacc, h6, zd4);
+            v = (vacc + pa_6 * p4) - kv_6 * f4;
+        }
+        [xp, vp, xs, vs, zw.0]
+    }
+
     /// The affine input u0 + r τ of one drive segment, with the lag of the steady piezo motion
     /// behind it (computed once per segment).
     #[inline]
@@ -465,6 +565,58 @@ mod tests {
             }
         }
         assert!(worst <= 2e-15, "largest |Δα| = {worst:e}");
+    }
+
+    /// The latency-arranged RK4 kernel is the plain RK4 of the documented right-hand side, to
+    /// rounding, over a 90 V flyback and its ringing (stick, stick → slip, Coulomb and Stribeck
+    /// sliding, slip reversals) and over seeded random states of both signs.
+    #[test]
+    fn fast_rk4_equals_the_plain_rk4() {
+        use rand::{RngExt, SeedableRng};
+        let d = dynamics();
+        let u_top = d.gain_um_per_v * 90.0;
+        let (h, n) = (0.25, 4);
+        let mut worst = 0.0f64;
+        let mut check = |x: &State, u0: f64, r: f64| {
+            let fast = d.rk4_steps(x, u0, r, h, n);
+            let mut plain = *x;
+            for i in 0..n {
+                plain = d.rk4_step(&plain, u0 + r * i as f64 * h, r, h);
+            }
+            // Scale of each component: positions to the stroke, velocities and ż to 1 m/s.
+            let scale = [u_top, 1.0, u_top, 1.0, d.z_ba_um];
+            for i in 0..5 {
+                let dx = (fast[i] - plain[i]).abs() - 1e-15 * plain[i].abs();
+                worst = worst.max(dx / scale[i]);
+            }
+            plain
+        };
+        // Flyback (5 µs from u_top to 0) from the steady stuck state, then 60 µs of ringing.
+        let mut x: State = [u_top, 0.0, u_top, 0.0, 0.0];
+        let mut slid = 0;
+        for us in 0..65 {
+            let (u0, r) = if us < 5 {
+                (u_top - u_top / 5.0 * us as f64, -u_top / 5.0)
+            } else {
+                (0.0, 0.0)
+            };
+            slid += (!d.is_elastic(&x)) as usize;
+            x = check(&x, u0, r);
+        }
+        assert!(slid >= 8, "the flyback slides ({slid} sliding steps)");
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(13);
+        for _ in 0..20_000 {
+            let zss = d.fc_n / d.sigma0_n_per_m * 1e6;
+            let x: State = [
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-0.3..0.3) * [1.0, 0.01][rng.random_range(0..2)],
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-0.05..0.05),
+                rng.random_range(-1.1..1.1) * zss * 1.2,
+            ];
+            check(&x, rng.random_range(-1.0..1.0), rng.random_range(-0.2..0.2));
+        }
+        assert!(worst <= 1e-13, "largest scaled difference {worst:e}");
     }
 
     #[test]
