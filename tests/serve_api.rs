@@ -690,7 +690,8 @@ async fn the_idle_view_shows_the_platform_microscope() {
         tips.windows(2).any(|w| w[0] != w[1]),
         "both recorded frames shown: {tips:?}"
     );
-    assert!(get(s.addr(), "/api/status").json()["microscope"]["error"].is_null());
+    let status = get(s.addr(), "/api/status").json();
+    assert!(status["microscope"]["error"].is_null(), "{status}");
     // A platform whose microscope cannot open is refused at start, naming the problem.
     let bad = dir.path().join("bad.toml");
     std::fs::write(

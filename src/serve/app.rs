@@ -413,6 +413,8 @@ impl App {
                     }
                 }
                 Ok(None) => {}
+                // A recording at its end starts again from its first frame: not a failure.
+                Err(crate::vision::VisionError::EndOfReplay(_)) => opened = None,
                 Err(e) => {
                     self.idle_failed(format!("microscope: {e}"));
                     opened = None;
