@@ -113,6 +113,27 @@ fn a_seeded_campaign_slice_completes_with_the_clearance() {
     assert!(coll.iter().all(|c| c == Some(false)), "{coll:?}");
 }
 
+/// Issue 13, violations fixed: trials 698, 918 and 537 of the shipped campaign (SEM scan mode 2,
+/// a frame every 2.4 s) came 2.12, 2.10 and 0.49 µm inside r_s with the second-pass controller
+/// (case 3 entered inside the planning radius of a small obstacle, then an 8 s period flown
+/// blind; a 3 µm estimate error at 6 µm/s). With the switching radii from the planning radius,
+/// the period cap and the margin over the measurement's age they keep ρ ≥ r_s, exactly between
+/// samples, and complete.
+#[test]
+fn former_clearance_violations_of_the_campaign_keep_r_s() {
+    for k in [698, 918, 537] {
+        let d = tempfile::tempdir().unwrap();
+        let only = format!("only={k}");
+        let run = run_ok(&robustness_script(), d.path(), &["--set", &only], None);
+        let trials = table(&run, "trials");
+        let clearance = table(&run, "clearance");
+        let outcome = trials.column("outcome").unwrap().str().unwrap().clone();
+        assert_eq!(outcome.get(0), Some("completed"), "trial {k}");
+        let m = floats(&clearance, "min_margin_um")[0];
+        assert!(m >= 0.0, "trial {k}: exact min ρ − r_s = {m} µm");
+    }
+}
+
 /// The ideal sensor keeps these tests fast; `only=K` re-runs trial K alone.
 const FAST: &[&str] = &["--set", "sensor=ideal", "--set", "n=4"];
 

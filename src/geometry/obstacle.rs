@@ -113,6 +113,8 @@ impl Obstacle {
             border_offset_um,
             s_b_um: s_b,
             p_b_um: s_b.map(|s| path.point_at(s)),
+            r_h1_um: self.r_h1_um(),
+            r_h2_um: self.r_h2_um(),
         }
     }
 }
@@ -129,6 +131,11 @@ pub struct ObstacleFrame {
     pub s_b_um: Option<f64>,
     /// P_b = l_border ∩ Γ.
     pub p_b_um: Option<Vec2>,
+    /// Switching radii in effect [µm]: [`Obstacle::relative_to`] sets the paper's r_h1 = 3 r_c
+    /// and r_h2 = 2 r_c; the controller may widen them per step
+    /// (`MpcConfig::avoidance_lead_periods`).
+    pub r_h1_um: f64,
+    pub r_h2_um: f64,
 }
 
 impl ObstacleFrame {

@@ -224,6 +224,33 @@ struct Guard<'a> {
 }
 
 impl Guard<'_> {
+    /// Lets `dt_s` pass on the run's clock (paced, on a simulation shown live), polls the
+    /// sensor at the new time and gives a new reading to the guard and the controller. Returns
+    /// whether it was a measurement; a device or sensor fault is the [`Break`] that ends the loop.
+    fn advance(
+        &mut self,
+        stage: &mut dyn Positioner,
+        sensor: &mut dyn PositionSensor,
+        pacer: &crate::live::Pacer,
+        controller: &mut Controller,
+        dt_s: f64,
+    ) -> Result<bool, Break> {
+        let polled = stage.advance(dt_s).map_err(MpcError::from).and_then(|()| {
+            pacer.wait(stage.now_s(), self.live);
+            sensor.poll(stage.now_s()).map_err(MpcError::from)
+        });
+        match polled {
+            Ok(Some(r)) => {
+                self.observe(&r);
+                let measured = matches!(r, SensorReading::Measured { .. });
+                controller.observe(r);
+                Ok(measured)
+            }
+            Ok(None) => Ok(false),
+            Err(e) => Err(classify(e)),
+        }
+    }
+
     fn observe(&mut self, r: &SensorReading) {
         match *r {
             SensorReading::Measured { timestamp_s, .. } => {
@@ -699,20 +726,6 @@ enum Break {
     Error(MpcError),
 }
 
-/// Lets `dt_s` pass on the run's clock (paced, on a simulation shown live), then polls the
-/// sensor at the new time.
-fn advance_and_poll(
-    stage: &mut dyn Positioner,
-    sensor: &mut dyn PositionSensor,
-    pacer: &crate::live::Pacer,
-    cfg: &ClosedLoopConfig,
-    dt_s: f64,
-) -> Result<Option<SensorReading>, MpcError> {
-    stage.advance(dt_s)?;
-    pacer.wait(stage.now_s(), &cfg.live);
-    Ok(sensor.poll(stage.now_s())?)
-}
-
 fn classify(e: MpcError) -> Break {
     match e {
         MpcError::Device(d) => Break::Abort(format!("device error: {d}"), Instant::now()),
@@ -761,24 +774,17 @@ fn closed_loop(
             .min(deadline)
             .min(now + max_chunk_s)
             .max(now + TIME_EPS_S);
-        match advance_and_poll(stage, sensor, &pacer, cfg, t_next - now) {
-            Ok(Some(r)) => {
-                guard.observe(&r);
-                let measured = matches!(r, SensorReading::Measured { .. });
-                controller.observe(r);
-                if measured {
-                    got = true;
-                    break;
-                }
+        match guard.advance(stage, sensor, &pacer, controller, t_next - now) {
+            Ok(true) => {
+                got = true;
+                break;
             }
-            Ok(None) => {}
-            Err(e) => match classify(e) {
-                Break::Abort(r, at) => {
-                    abort = Some((r, at));
-                    break;
-                }
-                Break::Error(e) => return Err(e),
-            },
+            Ok(false) => {}
+            Err(Break::Abort(r, at)) => {
+                abort = Some((r, at));
+                break;
+            }
+            Err(Break::Error(e)) => return Err(e),
         }
     }
     if !got && abort.is_none() {
@@ -1031,19 +1037,13 @@ fn closed_loop(
                 .min(sensor.next_event_s())
                 .min(t + max_chunk_s)
                 .max(t + TIME_EPS_S);
-            match advance_and_poll(stage, sensor, &pacer, cfg, t_next - t) {
-                Ok(Some(r)) => {
-                    guard.observe(&r);
-                    controller.observe(r);
+            match guard.advance(stage, sensor, &pacer, controller, t_next - t) {
+                Ok(_) => {}
+                Err(Break::Abort(r, at)) => {
+                    abort = Some((r, at));
+                    break 'outer;
                 }
-                Ok(None) => {}
-                Err(e) => match classify(e) {
-                    Break::Abort(r, at) => {
-                        abort = Some((r, at));
-                        break 'outer;
-                    }
-                    Break::Error(e) => return Err(e),
-                },
+                Err(Break::Error(e)) => return Err(e),
             }
             let t = stage.now_s();
             if t >= next_sample_s - TIME_EPS_S {

@@ -254,7 +254,9 @@ pub struct MpcConfig {
     /// `bypass_axis_off` may switch the avoiding axis off (an addition). Moving along one axis
     /// alone runs at this angle to the path: on a diagonal path (45°) the tip left the path by
     /// 40–50 µm along the axis before case 1 brought it back, and missed checkpoints. 90: any
-    /// angle (before).
+    /// angle (the default since the third pass of issue 13, whose switching radii, period cap
+    /// and margin over the age made the limit unnecessary: 985 of 1000 campaign trials complete
+    /// at 90°, 972 at the second pass's 26°; docs/mpc.md).
     pub bypass_axis_off_max_angle_deg: f64,
     /// Return towards the path in case 1 (an addition to §VI): with the tip at least this far
     /// [µm] from the path (|PP_s·j_s|) after a bypass (an obstacle passed along the path, P_s
@@ -264,6 +266,33 @@ pub struct MpcConfig {
     /// ±135°) one component is ≈ 0, its sign is noise, and d = (+, −) along a −45° path sends
     /// the tip parallel to the path, 20–50 µm beside it after a bypass. 0: the paper's signs.
     pub return_toward_path_offset_um: f64,
+    /// Switching radii from the planning radius (an addition to §VI): r_h1 = 3 r_c and
+    /// r_h2 = 2 r_c are both moved out by max(0, R(T_h^max) + k·T_h^min·V − 2 r_c), with R the
+    /// upper layer's planning radius (uncertainty margin included), V the larger of the speed
+    /// near obstacles and the speed of the drive in effect and k this value. Case 3 then starts
+    /// at least k control periods of travel before the planning circle; with the paper's radii
+    /// a small obstacle (r_c = 10 µm, r_s = 14 µm) has r_h2 = 20 µm at or inside the planning
+    /// radius, and the tip reached case 3 already inside it (campaign trial 698). 0: the
+    /// paper's radii.
+    pub avoidance_lead_periods: f64,
+    /// Short period inside the planning radius (an addition): while the estimate is inside an
+    /// obstacle's planning radius at T_h^min, T_h = T_h^min in every case. The margin for one
+    /// period of model error is then spent, and case 3's T_h^max = 8 s flew up to 40 µm on
+    /// the recovery rule alone (trial 698). `false`: the paper's T_h.
+    pub short_period_inside_planning_radius: bool,
+    /// Longest period of cases 2–3 in measurement intervals (an addition to §VI): T_h ≤
+    /// max(T_h^min, k·Δt_meas) with Δt_meas the mean interval between measurements (T_h^min
+    /// before two measurements). With SEM scan mode 2 (a frame every 2.4 s) case 3's
+    /// T_h^max = 8 s flew three frames blind on a map whose gain error the estimator had not
+    /// learnt yet (trial 537: 4 µm off the plan in one period). 0: the paper's T_h.
+    pub avoidance_period_max_intervals: f64,
+    /// Model-error margin over the measurement's age (an addition): the planning radius of the
+    /// QP and of the upper layer grows by `clearance_model_error` · V · age, V the larger of
+    /// the speed near obstacles and the speed of the drive in effect. The estimate is the
+    /// measurement propagated over its age with the same map as the plan, so a relative map
+    /// error acts over age + T_h, not T_h alone (trial 918: 3 µm of estimate error at
+    /// 6 µm/s with a 2.7 s old frame). `false`: the term covers T_h only (the paper's margin).
+    pub clearance_margin_over_age: bool,
     /// Clarabel iteration limit and tolerances.
     pub solver_max_iter: u32,
     pub solver_tol: f64,
@@ -320,8 +349,12 @@ impl Default for MpcConfig {
             projection_window_from_motion: true,
             avoidance_frame_from_path: true,
             clearance_margin_plan_speed: true,
-            bypass_axis_off_max_angle_deg: 26.0,
+            bypass_axis_off_max_angle_deg: 90.0,
             return_toward_path_offset_um: 5.0,
+            avoidance_lead_periods: 1.0,
+            short_period_inside_planning_radius: true,
+            avoidance_period_max_intervals: 2.0,
+            clearance_margin_over_age: true,
             solver_max_iter: 100,
             solver_tol: 1e-7,
             solver_iterative_refinement: false,
@@ -587,6 +620,18 @@ impl MpcConfig {
             "≥ 0 µm (0: off)".into(),
         )?;
         range(
+            "avoidance_lead_periods",
+            c.avoidance_lead_periods,
+            (0.0..=20.0).contains(&c.avoidance_lead_periods),
+            "0 (the paper's radii) to 20".into(),
+        )?;
+        range(
+            "avoidance_period_max_intervals",
+            c.avoidance_period_max_intervals,
+            (0.0..=100.0).contains(&c.avoidance_period_max_intervals),
+            "0 (the paper's T_h) to 100".into(),
+        )?;
+        range(
             "goal_radius_um",
             c.goal_radius_um,
             c.goal_radius_um > 0.0 && c.goal_radius_um <= 100.0,
@@ -719,6 +764,20 @@ impl MpcConfig {
             + self.clearance_model_error * self.near_obstacle_speed_um_s() * th_s
     }
 
+    /// Switching radii (r_h1, r_h2) of obstacle `o` [µm] at the flown speed `speed_um_s`
+    /// ([`MpcConfig::avoidance_lead_periods`]).
+    pub fn switching_radii_um(&self, o: &crate::geometry::Obstacle, speed_um_s: f64) -> (f64, f64) {
+        let (r1, r2) = (o.r_h1_um(), o.r_h2_um());
+        if self.avoidance_lead_periods <= 0.0 {
+            return (r1, r2);
+        }
+        // §VI r_h1 = 3 r_c, r_h2 = 2 r_c, shifted so that r_h2 ≥ R(T_h^max) + k·T_h^min·V.
+        let v = speed_um_s.max(self.near_obstacle_speed_um_s());
+        let lead = self.avoidance_lead_periods * self.th_min_s * v;
+        let shift = (self.planning_radius_um(o.r_s_um(), self.th_max_s) + lead - r2).max(0.0);
+        (r1 + shift, r2 + shift)
+    }
+
     /// The desired speed near obstacles: min(V_d, `obstacle_speed_um_s`), or V_d without a cap.
     pub fn near_obstacle_speed_um_s(&self) -> f64 {
         if self.obstacle_speed_um_s > 0.0 {
@@ -748,7 +807,9 @@ impl MpcConfig {
     /// These defaults without the robustness additions of issue 13 (speed cap, innovation
     /// margin, rejoin rule, re-plan on infeasibility, deadlock re-plan, goal radius, projection
     /// window from the motion, avoidance frame from the path, margin from the planned speed,
-    /// axis-off angle limit, return towards the path): the controller as it was before them.
+    /// axis-off angle limit, return towards the path, switching radii from the planning radius,
+    /// short period inside the planning radius, period cap in measurement intervals, margin over the measurement's age): the
+    /// controller as it was before them.
     pub fn without_robustness(self) -> MpcConfig {
         MpcConfig {
             obstacle_speed_um_s: 0.0,
@@ -763,6 +824,10 @@ impl MpcConfig {
             clearance_margin_plan_speed: false,
             bypass_axis_off_max_angle_deg: 90.0,
             return_toward_path_offset_um: 0.0,
+            avoidance_lead_periods: 0.0,
+            short_period_inside_planning_radius: false,
+            avoidance_period_max_intervals: 0.0,
+            clearance_margin_over_age: false,
             ..self
         }
     }
@@ -771,6 +836,28 @@ impl MpcConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn switching_radii_move_out_with_the_planning_radius_and_speed() {
+        let cfg = MpcConfig::default();
+        // The paper's obstacle (r_c 18, r_s 20 µm): R(8 s) + 1·2 s·3 µm/s = 28.9 < 2 r_c = 36,
+        // so the paper's radii are kept.
+        let paper = crate::geometry::Obstacle::new([0.0, 0.0], 18.0, 20.0).unwrap();
+        assert_eq!(cfg.switching_radii_um(&paper, 3.0), (54.0, 36.0));
+        // A small obstacle (r_c 10, r_s 14 µm) flown at 5 µm/s: R = 14 + 0.5 + 0.1·3·8 = 16.9,
+        // lead 1·2·5 = 10, so r_h2 = 26.9 (not 20) and r_h1 = r_h2 + r_c.
+        let small = crate::geometry::Obstacle::new([0.0, 0.0], 10.0, 14.0).unwrap();
+        let (r1, r2) = cfg.switching_radii_um(&small, 5.0);
+        assert!(
+            (r2 - 26.9).abs() < 1e-9 && (r1 - 36.9).abs() < 1e-9,
+            "{r1} {r2}"
+        );
+        // Below the near-obstacle speed the lead uses that speed (3 µm/s).
+        let (_, r2) = cfg.switching_radii_um(&small, 1.0);
+        assert!((r2 - 22.9).abs() < 1e-9, "{r2}");
+        let old = MpcConfig::default().without_robustness();
+        assert_eq!(old.switching_radii_um(&small, 5.0), (30.0, 20.0));
+    }
 
     #[test]
     fn default_is_valid_and_errors_name_fields() {

@@ -152,6 +152,9 @@ pub struct Controller {
     meas_interval_s: f64,
     /// Age of the measurement behind the current step's estimate [s].
     age_now_s: f64,
+    /// Model-error margin over the measurement's age at this step [µm]
+    /// ([`MpcConfig::clearance_margin_over_age`]).
+    age_margin_um: f64,
     /// Estimate at the previous step (projection window from the motion).
     p_prev_um: Option<Vec2>,
     /// (time, projection) when the projection last advanced by 2 µm (deadlock re-plan).
@@ -335,6 +338,7 @@ impl Controller {
             innovation_var_um2: cfg.clearance_innovation_init_um.powi(2),
             meas_interval_s: f64::NAN,
             age_now_s: 0.0,
+            age_margin_um: 0.0,
             p_prev_um: None,
             progress_mark: None,
             tangent_now: [1.0, 0.0],
@@ -489,6 +493,18 @@ impl Controller {
         Some((p, now_s - tm))
     }
 
+    /// Map velocity of the drive in effect (gain-scaled; 0 on a stopped axis) [µm/s].
+    fn velocity_now_um_s(&self) -> Vec2 {
+        let mut v = [0.0; 2];
+        for (h, vh) in v.iter_mut().enumerate() {
+            if !self.axis_stopped[h] {
+                let (a, f) = (self.applied[2 * h], self.applied[2 * h + 1]);
+                *vh = self.sample(h, self.directions[h], a, f).velocity_um_s;
+            }
+        }
+        v
+    }
+
     /// Map sample scaled by the online gain of axis `h`.
     fn sample(&self, h: usize, d: Direction, a: f64, f: f64) -> crate::axis::VelocitySample {
         scaled_sample(&*self.model, self.gain[h], h, d, a, f)
@@ -551,7 +567,7 @@ impl Controller {
         for o in 0..no {
             let ob = &self.obstacles[o];
             let c = ob.obstacle.center_um();
-            let r_plan = self.cfg.planning_radius_um(ob.obstacle.r_s_um(), th);
+            let r_plan = self.cfg.planning_radius_um(ob.obstacle.r_s_um(), th) + self.age_margin_um;
             let active = rho0[o] - r_plan <= n as f64 * th * self.v_reach_um_s;
             let mut p = p0;
             for j in 0..n {
@@ -643,23 +659,21 @@ impl Controller {
         // tip converges to the end point instead of following the final tangent away from it.
         let end_target = end_approach_frame(&self.path, &proj, p0);
         let frame = end_target.unwrap_or_else(|| self.path.frame_at(proj.s_um));
-        // Speed near obstacles: V_d capped within r_h1 + N·T_h^min·V_d of any obstacle.
-        let preview_um =
-            self.cfg.horizon_steps as f64 * self.cfg.th_min_s * self.cfg.desired_speed_um_s;
-        let near = self
-            .obstacles
-            .iter()
-            .any(|o| o.obstacle.rho_um(p0) <= o.obstacle.r_h1_um() + preview_um);
-        let vd = if near {
-            self.cfg.near_obstacle_speed_um_s()
-        } else {
-            self.cfg.desired_speed_um_s
-        };
         // The upper layer plans with the same radius as the QP: the uncertainty margin at
         // T_h^max is added to the fixed margin.
-        let cfg = MpcConfig {
-            desired_speed_um_s: vd,
+        let speed_um_s = norm(self.velocity_now_um_s());
+        // The estimate is propagated over its age with the same model as the plan: the
+        // model-error term e·V·T_h of the planning radius also covers e·V·age.
+        self.age_margin_um = if self.cfg.clearance_margin_over_age {
+            self.cfg.clearance_model_error
+                * speed_um_s.max(self.cfg.near_obstacle_speed_um_s())
+                * age.max(0.0)
+        } else {
+            0.0
+        };
+        let mut cfg = MpcConfig {
             clearance_margin_um: self.cfg.clearance_margin_um
+                + self.age_margin_um
                 + uncertainty_margin_um(
                     self.uncertainty(self.cfg.th_max_s),
                     self.cfg.th_max_s,
@@ -667,20 +681,35 @@ impl Controller {
                 ),
             ..self.cfg.clone()
         };
-        let deadlock = self.check_deadlock(now_s, proj.s_um, p0);
         // The obstacles' frames for the upper layer: at P_c (the paper), or from the path at
         // the tip's projection (the path's own frame there, not the end approach's, whose
-        // tangent points from the tip back to the end point).
+        // tangent points from the tip back to the end point); switching radii widened from
+        // the planning radius and the speed flown (`avoidance_lead_periods`).
         let mut frames = std::mem::take(&mut self.upper_frames);
         frames.clear();
         let path_frame = self.path.frame_at(proj.s_um);
         for (o, &(s_exit, p_exit)) in self.obstacles.iter().zip(&self.exits) {
-            frames.push(if self.cfg.avoidance_frame_from_path {
+            let mut f = if self.cfg.avoidance_frame_from_path {
                 upper::path_obstacle_frame(o, &path_frame, s_exit, p_exit)
             } else {
                 *o
-            });
+            };
+            (f.r_h1_um, f.r_h2_um) = cfg.switching_radii_um(&o.obstacle, speed_um_s);
+            frames.push(f);
         }
+        // Speed near obstacles: V_d capped within r_h1 + N·T_h^min·V_d of any obstacle.
+        let preview_um =
+            self.cfg.horizon_steps as f64 * self.cfg.th_min_s * self.cfg.desired_speed_um_s;
+        let near = frames
+            .iter()
+            .any(|o| o.obstacle.rho_um(p0) <= o.r_h1_um + preview_um);
+        let vd = if near {
+            self.cfg.near_obstacle_speed_um_s()
+        } else {
+            self.cfg.desired_speed_um_s
+        };
+        cfg.desired_speed_um_s = vd;
+        let deadlock = self.check_deadlock(now_s, proj.s_um, p0, &frames);
         let mut dec = upper::decide(&cfg, p0, &frame, &frames, &mut self.memory);
         let n = self.cfg.horizon_steps;
         // Minor-axis switch-off against each axis' slowest driven speed (map at the floor).
@@ -723,6 +752,26 @@ impl Controller {
             v_now,
             &mut self.bypass_memory,
         );
+        if self.cfg.avoidance_period_max_intervals > 0.0 && dec.case != upper::Case::One {
+            // §VI case 2/3 T_h capped at k measurement intervals (T_h^min before an interval is
+            // known): the estimate is corrected at least every k frames near an obstacle.
+            let dt = self.meas_interval_s;
+            let cap = if dt.is_finite() {
+                self.cfg.avoidance_period_max_intervals * dt
+            } else {
+                0.0
+            };
+            dec.th_s = dec.th_s.min(cap.max(self.cfg.th_min_s));
+        }
+        if self.cfg.short_period_inside_planning_radius
+            && frames.iter().any(|o| {
+                o.obstacle.rho_um(p0) < cfg.planning_radius_um(o.obstacle.r_s_um(), cfg.th_min_s)
+            })
+        {
+            // The estimate inside even the smallest planning radius: the margin for one period
+            // of model error is spent, so the period is T_h^min, not case 3's T_h^max (§VI).
+            dec.th_s = cfg.th_min_s;
+        }
         self.upper_frames = frames;
         if end_target.is_some() && self.cfg.goal_radius_um < 5.0 {
             // End approach: a last period no longer than the slowest driven motion needs to
@@ -827,7 +876,13 @@ impl Controller {
     /// Deadlock re-plan ([`MpcConfig::deadlock_window_s`]): when the projection has advanced
     /// less than 2 µm over the window with an obstacle within r_h1, the avoidance side is
     /// reversed (once per window). Returns the note for the step record.
-    fn check_deadlock(&mut self, now_s: f64, s_um: f64, p_um: Vec2) -> Option<String> {
+    fn check_deadlock(
+        &mut self,
+        now_s: f64,
+        s_um: f64,
+        p_um: Vec2,
+        frames: &[ObstacleFrame],
+    ) -> Option<String> {
         let w = self.cfg.deadlock_window_s;
         if w <= 0.0 {
             return None;
@@ -843,10 +898,7 @@ impl Controller {
             }
         }
         let (t0, s0) = self.progress_mark?;
-        let near = self
-            .obstacles
-            .iter()
-            .any(|o| o.obstacle.rho_um(p_um) <= o.obstacle.r_h1_um());
+        let near = frames.iter().any(|o| o.obstacle.rho_um(p_um) <= o.r_h1_um);
         if now_s - t0 < w || !near {
             return None;
         }

@@ -147,7 +147,7 @@ pub fn decide(
         let clear = obstacles.iter().any(passed)
             && obstacles
                 .iter()
-                .all(|o| passed(o) || o.obstacle.rho_um(p_um) > o.obstacle.r_h1_um() + preview_um);
+                .all(|o| passed(o) || o.obstacle.rho_um(p_um) > o.r_h1_um + preview_um);
         if cfg.return_toward_path_offset_um > 0.0
             && e.abs() >= cfg.return_toward_path_offset_um
             && clear
@@ -173,7 +173,7 @@ pub fn decide(
     };
     let o = &obstacles[oi];
     let (v_c, j_c) = (o.frame_c.tangent, o.frame_c.normal);
-    let (r1, r2) = (o.obstacle.r_h1_um(), o.obstacle.r_h2_um());
+    let (r1, r2) = (o.r_h1_um, o.r_h2_um);
     let delta = match cfg.avoidance_side {
         AvoidanceSide::PaperTowardPath => sgn(dot(pp_s, j_c)),
         AvoidanceSide::AwayFromObstacle => match memory.side {
@@ -237,7 +237,7 @@ pub fn decide(
 /// into it). With [`MpcConfig::avoidance_arclength_gate`] an obstacle whose P_c lies more than
 /// r_h1 + 10 µm ahead of P_s along the path is not in case 2/3 yet.
 fn in_avoidance(cfg: &MpcConfig, o: &ObstacleFrame, p_um: Vec2, frame_s: &FrenetFrame) -> bool {
-    let r_h1 = o.obstacle.r_h1_um();
+    let r_h1 = o.r_h1_um;
     o.obstacle.rho_um(p_um) <= r_h1
         && (!cfg.avoidance_arclength_gate
             || o.frame_c.s_um - frame_s.s_um <= r_h1 + ARCLENGTH_GATE_SLACK_UM)
@@ -372,7 +372,7 @@ pub fn switch_axes(
     let preview_um = cfg.horizon_steps as f64 * cfg.th_min_s * cfg.desired_speed_um_s;
     let near = obstacles
         .iter()
-        .any(|o| o.obstacle.rho_um(p_um) <= o.obstacle.r_h1_um() + preview_um);
+        .any(|o| o.obstacle.rho_um(p_um) <= o.r_h1_um + preview_um);
     if !cfg.axis_switch_off || dec.case != Case::One || near {
         memory.off = [false; 2];
         dec.axis_on = [true; 2];
@@ -647,8 +647,8 @@ mod tests {
     #[test]
     fn the_avoiding_axis_stays_on_along_a_diagonal_path() {
         // Path at −45° with an obstacle on it; the tip in case 2 before abeam, where moving
-        // along x alone clears the planning circle. That motion leaves the path at 45°: the
-        // axis-off rule now keeps both axes driven; at 90° (before) y is switched off.
+        // along x alone clears the planning circle. That motion leaves the path at 45°: with
+        // the 26° limit both axes stay driven; at 90° (the default, no limit) y is switched off.
         let path = Path::line([0.0, 0.0], [300.0, -300.0]).unwrap();
         let obs = vec![Obstacle::new([150.0, -150.0], 18.0, 20.0)
             .unwrap()
@@ -662,7 +662,10 @@ mod tests {
             bypass_axes(cfg, &mut d, p, &fr, &obs, [[1.5; 2]; 2], [2.0; 2], &mut mem);
             d.axis_on
         };
-        let cfg = MpcConfig::default();
+        let cfg = MpcConfig {
+            bypass_axis_off_max_angle_deg: 26.0,
+            ..MpcConfig::default()
+        };
         assert_eq!(run(&cfg), [true, true]);
         let old = MpcConfig {
             bypass_axis_off_max_angle_deg: 90.0,
