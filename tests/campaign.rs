@@ -148,6 +148,143 @@ fn a_trial_rerun_alone_or_on_one_thread_gives_the_same_rows() {
     }
 }
 
+/// `nanompc report` on a campaign: Fig. 7 shows the trial with the smallest exact min ρ − r_s
+/// (`clearance`) over its own reference (`scenarios.path_spec`) with its own obstacles
+/// (`scenario_obstacles`), Fig. 9 that trial's ρ(t) with its r_s; Fig. 8 (trials overlaid at a
+/// shared obstacle) and Figs. 5–6 (paths without obstacles) say why they do not apply.
+#[test]
+fn a_campaign_report_draws_the_worst_trial_with_its_obstacles() {
+    let d = tempfile::tempdir().unwrap();
+    let run = run_ok(&robustness_script(), d.path(), FAST, None);
+    let o = common::bin().arg("report").arg(&run).output().unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", common::stderr(&o));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    let clearance = table(&run, "clearance");
+    let margins = floats(&clearance, "min_margin_um");
+    let trials = clearance.column("trial").unwrap().i64().unwrap().clone();
+    let (worst, margin) = margins
+        .iter()
+        .zip(trials.iter())
+        .map(|(m, t)| (t.unwrap(), *m))
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .unwrap();
+    let md = std::fs::read_to_string(run.join("report.md")).unwrap();
+    for text in [&*stdout, &*md] {
+        assert!(!text.contains("Fig. 7 skipped"), "{text}");
+        assert!(!text.contains("Fig. 9 skipped"), "{text}");
+        assert!(
+            text.contains("Fig. 8 skipped: only campaign experiments (`robustness`)"),
+            "{text}"
+        );
+        assert!(
+            text.contains("Fig. 5 skipped: no path-following experiment"),
+            "{text}"
+        );
+        assert!(!text.contains("no `obstacles` table rows"), "{text}");
+    }
+    assert!(md.contains("fig07_obstacle_trials.png"), "{md}");
+    assert!(run.join("figures/fig07_obstacle_trials.png").is_file());
+    assert!(run.join("figures/fig09_rho.png").is_file());
+
+    let obstacles = table(&run, "scenario_obstacles");
+    let of_worst = obstacles
+        .column("trial")
+        .unwrap()
+        .i64()
+        .unwrap()
+        .equal(worst);
+    let own = obstacles.filter(&of_worst).unwrap();
+    assert!(own.height() >= 1);
+    let fig7 = nanompc::report::figure_spec(&run, 7).unwrap();
+    assert_eq!(fig7.panels.len(), 1);
+    let p = &fig7.panels[0];
+    assert!(
+        p.title.contains(&format!(
+            "worst trial {worst} of 4, exact min ρ − r_s = {margin:.2} µm"
+        )),
+        "{}",
+        p.title
+    );
+    // Filled r_c disc and dashed r_s circle per obstacle of that trial, nobody else's.
+    assert_eq!(p.discs.len(), 2 * own.height());
+    for (k, (cx, cy)) in floats(&own, "cx_um")
+        .iter()
+        .zip(floats(&own, "cy_um"))
+        .enumerate()
+    {
+        assert_eq!(p.discs[2 * k].center, (*cx, cy));
+        assert_eq!(p.discs[2 * k].radius, floats(&own, "r_c_um")[k]);
+        assert_eq!(p.discs[2 * k + 1].radius, floats(&own, "r_s_um")[k]);
+    }
+    // The reference rebuilt from path_spec starts at the scripts' origin and has the length of
+    // `scenarios.path_length_um`.
+    let reference = p
+        .lines
+        .iter()
+        .find(|l| l.label.as_deref() == Some("reference"))
+        .expect("reference line");
+    assert_eq!(reference.points[0], (0.0, 0.0));
+    let length: f64 = reference
+        .points
+        .windows(2)
+        .map(|w| ((w[1].0 - w[0].0).powi(2) + (w[1].1 - w[0].1).powi(2)).sqrt())
+        .sum();
+    let scenarios = table(&run, "scenarios");
+    let row = floats(&scenarios, "trial")
+        .iter()
+        .position(|t| *t == worst as f64)
+        .unwrap();
+    let expected = floats(&scenarios, "path_length_um")[row];
+    assert!(
+        (length - expected).abs() < 1e-6 * expected,
+        "reference {length} µm, scenario {expected} µm"
+    );
+    // The tip line is the worst trial's true trajectory (trace rows of that trial).
+    let trace = table(&run, "trace");
+    let rows = trace.column("trial").unwrap().i64().unwrap().equal(worst);
+    let trace = trace.filter(&rows).unwrap();
+    let tip = p
+        .lines
+        .iter()
+        .find(|l| l.label.as_deref() == Some("tip (true)"))
+        .expect("tip line");
+    assert_eq!(tip.points.len(), trace.height());
+    assert_eq!(
+        tip.points[0],
+        (
+            floats(&trace, "x_true_um")[0],
+            floats(&trace, "y_true_um")[0]
+        )
+    );
+    let fig9 = nanompc::report::figure_spec(&run, 9).unwrap();
+    let p = &fig9.panels[0];
+    assert_eq!(p.lines.len(), 1, "one trial");
+    assert_eq!(p.lines[0].points.len(), trace.height());
+    let min_rho = p.lines[0]
+        .points
+        .iter()
+        .map(|q| q.1)
+        .fold(f64::INFINITY, f64::min);
+    let exact = floats(&clearance, "min_rho_exact_um")
+        [trials.iter().position(|t| t == Some(worst)).unwrap()];
+    assert!(exact <= min_rho + 1e-9, "exact {exact} > sampled {min_rho}");
+    let mut r_s: Vec<f64> = p
+        .hlines
+        .iter()
+        .filter(|h| h.label.as_deref().is_some_and(|l| l.starts_with("r_s")))
+        .map(|h| h.y)
+        .collect();
+    let mut own_r_s = floats(&own, "r_s_um");
+    r_s.sort_by(f64::total_cmp);
+    own_r_s.sort_by(f64::total_cmp);
+    own_r_s.dedup();
+    assert_eq!(r_s, own_r_s);
+    let e = nanompc::report::figure_spec(&run, 8)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("no shared obstacle"), "{e}");
+}
+
 fn merge(target: &Path, shards: &[PathBuf]) -> std::process::Output {
     common::bin()
         .arg("merge")

@@ -905,7 +905,11 @@ fn default_template_mask_fraction_and_save_round_trip() {
 #[test]
 #[ignore]
 fn clean_frame_error_grid() {
-    let cfg = SemConfig { noise_sigma: Some(0.0), line_jitter_px: 0.0, ..SemConfig::default() };
+    let cfg = SemConfig {
+        noise_sigma: Some(0.0),
+        line_jitter_px: 0.0,
+        ..SemConfig::default()
+    };
     let mut sem = Sem::new(cfg, SceneConfig::default()).unwrap();
     let t = sem.probe_template(TEMPLATE_PX, TEMPLATE_PX).unwrap();
     let n = 81;

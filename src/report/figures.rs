@@ -188,8 +188,8 @@ fn xy(df: &DataFrame) -> Option<Vec<(f64, f64)>> {
     None
 }
 
-fn reference_line(run: &RunData, experiment: &str) -> Option<Line> {
-    run.path_of(experiment).map(|points| Line {
+fn reference_line(points: Option<Vec<(f64, f64)>>) -> Option<Line> {
+    points.map(|points| Line {
         label: Some("reference".into()),
         points,
         color: REFERENCE,
@@ -198,11 +198,17 @@ fn reference_line(run: &RunData, experiment: &str) -> Option<Line> {
     })
 }
 
-fn obstacle_discs(run: &RunData, experiment: &str) -> Vec<Disc> {
+/// A radius for a legend: at most two decimals, none when whole (20 µm, 17.87 µm).
+fn short(v: f64) -> f64 {
+    (v * 100.0).round() / 100.0
+}
+
+/// Obstacle (r_c, filled) and safety (r_s, dashed) discs of (cx, cy, r_c, r_s) [µm].
+fn obstacle_discs(obstacles: &[[f64; 4]]) -> Vec<Disc> {
     let mut out = Vec::new();
-    for (i, o) in run.obstacles_of(experiment).iter().enumerate() {
+    for (i, o) in obstacles.iter().enumerate() {
         out.push(Disc {
-            label: (i == 0).then(|| format!("obstacle r_c = {} µm", o[2])),
+            label: (i == 0).then(|| format!("obstacle r_c = {} µm", short(o[2]))),
             center: (o[0], o[1]),
             radius: o[2],
             color: OBSTACLE,
@@ -210,7 +216,7 @@ fn obstacle_discs(run: &RunData, experiment: &str) -> Vec<Disc> {
             stroke: Stroke::Solid,
         });
         out.push(Disc {
-            label: (i == 0).then(|| format!("safety r_s = {} µm", o[3])),
+            label: (i == 0).then(|| format!("safety r_s = {} µm", short(o[3]))),
             center: (o[0], o[1]),
             radius: o[3],
             color: SAFETY,
@@ -343,16 +349,45 @@ fn velocity_maps(run: &RunData) -> Result<FigureSpec, ReportError> {
 }
 
 /// Eight-shape experiments, or every experiment without obstacles when none is an eight.
+/// Campaigns (each trial with its own path and obstacles) are neither.
 fn path_experiments(run: &RunData) -> Vec<String> {
-    let eight = run.eight_experiments();
+    let campaigns = run.campaign_experiments();
+    let eight: Vec<String> = run
+        .eight_experiments()
+        .into_iter()
+        .filter(|e| !campaigns.contains(e))
+        .collect();
     if !eight.is_empty() {
         return eight;
     }
     let obstacle = run.obstacle_experiments();
     run.experiments()
         .into_iter()
-        .filter(|e| !obstacle.contains(e))
+        .filter(|e| !obstacle.contains(e) && !campaigns.contains(e))
         .collect()
+}
+
+/// "`a`, `b`".
+fn quoted(names: &[String]) -> String {
+    names
+        .iter()
+        .map(|e| format!("`{e}`"))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// Why Figs. 5–6 have no experiment.
+fn no_path_experiment(run: &RunData) -> String {
+    let mut reason = String::from("no path-following experiment (without obstacles) in `steps`");
+    let campaigns = run.campaign_experiments();
+    if !campaigns.is_empty() {
+        reason.push_str(&format!(
+            "; campaign experiments ({}) have a path and obstacles per trial: Figs. 7 and 9 \
+             show their worst trial",
+            quoted(&campaigns)
+        ));
+    }
+    reason
 }
 
 /// Fig. 5: (a) trajectories over the reference; (b) tracking error along the path, every trial.
@@ -363,10 +398,7 @@ fn eight_trajectories(run: &RunData) -> Result<FigureSpec, ReportError> {
     }
     let experiments = path_experiments(run);
     if experiments.is_empty() {
-        return unavailable(
-            id,
-            "no path-following experiment (without obstacles) in `steps`",
-        );
+        return unavailable(id, no_path_experiment(run));
     }
     let mut panels = Vec::new();
     for exp in &experiments {
@@ -378,7 +410,7 @@ fn eight_trajectories(run: &RunData) -> Result<FigureSpec, ReportError> {
             equal_aspect: true,
             ..Default::default()
         };
-        traj.lines.extend(reference_line(run, exp));
+        traj.lines.extend(reference_line(run.path_of(exp)));
         let n = frames.len();
         for (i, (trial, df)) in frames.iter().enumerate() {
             if let Some(points) = xy(df) {
@@ -488,10 +520,7 @@ fn error_speed(run: &RunData) -> Result<FigureSpec, ReportError> {
     };
     let experiments = path_experiments(run);
     if experiments.is_empty() {
-        return unavailable(
-            id,
-            "no path-following experiment (without obstacles) in `steps`",
-        );
+        return unavailable(id, no_path_experiment(run));
     }
     let metrics = trial_metrics(run, &InputBounds::PAPER)?;
     let mut panels = Vec::new();
@@ -560,21 +589,117 @@ fn error_speed(run: &RunData) -> Result<FigureSpec, ReportError> {
     })
 }
 
-fn obstacle_list(run: &RunData, id: FigureId) -> Result<Vec<String>, ReportError> {
+/// Why no obstacle experiment of figure `id` is drawn, naming the tables looked at.
+fn no_obstacle_experiment(run: &RunData, id: FigureId) -> String {
+    let campaigns = run.campaign_experiments();
+    if campaigns.is_empty() {
+        return "no obstacle experiment (no `obstacles` or `scenario_obstacles` rows, no \
+                experiment named *obstacle*)"
+            .into();
+    }
+    let names = quoted(&campaigns);
+    match id {
+        FigureId::ObstacleRepeatability => format!(
+            "only campaign experiments ({names}): every trial has its own path and obstacles \
+             (table `scenario_obstacles`), so there is no shared obstacle to overlay the trials \
+             at; Figs. 7 and 9 show the worst trial and the robustness section the min ρ − r_s \
+             of every trial"
+        ),
+        _ => format!(
+            "campaign experiments ({names}) have no trial with obstacles in `scenario_obstacles`"
+        ),
+    }
+}
+
+/// Experiments drawn in figure `id`: those with shared obstacles, and for Figs. 7 and 9 the
+/// campaigns (their worst trial, with that trial's obstacles from `scenario_obstacles`).
+fn obstacle_list(run: &RunData, id: FigureId) -> Result<Vec<ObstacleExperiment>, ReportError> {
     if run.steps.is_none() {
         return unavailable(id, "no `steps` table in this run");
     }
-    let e = run.obstacle_experiments();
-    if e.is_empty() {
-        return unavailable(
-            id,
-            "no obstacle experiment (no `obstacles` table rows, no experiment named *obstacle*)",
-        );
+    let mut out: Vec<ObstacleExperiment> = run
+        .obstacle_experiments()
+        .into_iter()
+        .map(|name| ObstacleExperiment {
+            obstacles: run.obstacles_of(&name),
+            name,
+            worst: None,
+        })
+        .collect();
+    if id != FigureId::ObstacleRepeatability {
+        for name in run.campaign_experiments() {
+            let Some((trial, margin_um)) = run.worst_campaign_trial(&name) else {
+                continue;
+            };
+            out.push(ObstacleExperiment {
+                obstacles: run.scenario_obstacles_of(&name, trial),
+                worst: Some(WorstTrial {
+                    trial,
+                    margin_um,
+                    trials: run.trials_of(&name),
+                }),
+                name,
+            });
+        }
     }
-    Ok(e)
+    if out.is_empty() {
+        return unavailable(id, no_obstacle_experiment(run, id));
+    }
+    Ok(out)
 }
 
-/// Fig. 7 (first trial, whole path) and Fig. 8 (all trials, zoomed on the obstacles).
+/// The trial of a campaign shown in Figs. 7 and 9.
+struct WorstTrial {
+    trial: i64,
+    /// Exact min ρ − r_s of the trial (`clearance`) [µm], NaN without `clearance`.
+    margin_um: f64,
+    /// Trials of the campaign.
+    trials: usize,
+}
+
+/// An experiment of Figs. 7–9 with the obstacles drawn: shared by its trials, or those of the
+/// campaign's worst trial.
+struct ObstacleExperiment {
+    name: String,
+    /// (cx, cy, r_c, r_s) [µm].
+    obstacles: Vec<[f64; 4]>,
+    worst: Option<WorstTrial>,
+}
+
+impl ObstacleExperiment {
+    /// Per-trial frames of `need`: every trial, or the campaign's worst trial alone.
+    fn frames(&self, run: &RunData, need: &[&str]) -> Result<Vec<(i64, DataFrame)>, ReportError> {
+        let mut frames = trajectory_frames(run, &self.name, need)?;
+        if let Some(w) = &self.worst {
+            frames.retain(|f| f.0 == w.trial);
+        }
+        Ok(frames)
+    }
+
+    /// "(a) name: …" for a campaign's worst trial, None for a shared-obstacle experiment.
+    fn worst_title(&self, letter: char) -> Option<String> {
+        let w = self.worst.as_ref()?;
+        let margin = if w.margin_um.is_finite() {
+            format!(", exact min ρ − r_s = {:.2} µm", w.margin_um)
+        } else {
+            String::new()
+        };
+        Some(format!(
+            "({letter}) campaign {}: worst trial {} of {}{margin}",
+            self.name, w.trial, w.trials
+        ))
+    }
+
+    fn reference(&self, run: &RunData) -> Option<Line> {
+        reference_line(match &self.worst {
+            Some(w) => run.scenario_path_of(&self.name, w.trial),
+            None => run.path_of(&self.name),
+        })
+    }
+}
+
+/// Fig. 7 (first trial, whole path; a campaign's worst trial) and Fig. 8 (all trials, zoomed on
+/// the obstacles).
 fn obstacle_trials(run: &RunData, repeatability: bool) -> Result<FigureSpec, ReportError> {
     let id = if repeatability {
         FigureId::ObstacleRepeatability
@@ -585,27 +710,30 @@ fn obstacle_trials(run: &RunData, repeatability: bool) -> Result<FigureSpec, Rep
     let mut panels = Vec::new();
     for (k, exp) in experiments.iter().enumerate() {
         let letter = (b'a' + (k % 26) as u8) as char;
-        let frames = trajectory_frames(run, exp, &["x_true_um", "y_true_um"])?;
-        let discs = obstacle_discs(run, exp);
+        let frames = exp.frames(run, &["x_true_um", "y_true_um"])?;
+        let discs = obstacle_discs(&exp.obstacles);
+        let name = &exp.name;
         let mut panel = Panel {
-            title: if repeatability {
-                format!(
-                    "({letter}) {exp}: {} trials near the obstacle",
-                    frames.len()
-                )
-            } else {
-                format!(
-                    "({letter}) {exp}: trial {}",
-                    frames.first().map_or(0, |f| f.0)
-                )
-            },
+            title: exp.worst_title(letter).unwrap_or_else(|| {
+                if repeatability {
+                    format!(
+                        "({letter}) {name}: {} trials near the obstacle",
+                        frames.len()
+                    )
+                } else {
+                    format!(
+                        "({letter}) {name}: trial {}",
+                        frames.first().map_or(0, |f| f.0)
+                    )
+                }
+            }),
             x_label: "x [µm]".into(),
             y_label: "y [µm]".into(),
             equal_aspect: true,
             discs: discs.clone(),
             ..Default::default()
         };
-        panel.lines.extend(reference_line(run, exp));
+        panel.lines.extend(exp.reference(run));
         let shown = if repeatability {
             frames.len()
         } else {
@@ -628,7 +756,7 @@ fn obstacle_trials(run: &RunData, repeatability: bool) -> Result<FigureSpec, Rep
         }
         if repeatability && !discs.is_empty() {
             // Window: the obstacles' safety discs widened to the outer avoidance circle r_h1 = 3 r_c.
-            let obs = run.obstacles_of(exp);
+            let obs = &exp.obstacles;
             let reach = |o: &[f64; 4]| (3.0 * o[2]).max(o[3]) * 1.3;
             let x0 = obs
                 .iter()
@@ -665,26 +793,29 @@ fn obstacle_trials(run: &RunData, repeatability: bool) -> Result<FigureSpec, Rep
     })
 }
 
-/// Fig. 9: ρ(t) of every trial, with r_s (and r_c).
+/// Fig. 9: ρ(t) of every trial (a campaign's worst trial), with r_s (and r_c).
 fn rho(run: &RunData) -> Result<FigureSpec, ReportError> {
     let id = FigureId::Rho;
     let experiments = obstacle_list(run, id)?;
     let mut panels = Vec::new();
     for (k, exp) in experiments.iter().enumerate() {
         let letter = (b'a' + (k % 26) as u8) as char;
-        let frames = trajectory_frames(run, exp, &["rho_true_um"])?;
+        let frames = exp.frames(run, &["rho_true_um"])?;
+        let name = &exp.name;
         let mut panel = Panel {
-            title: format!("({letter}) {exp}"),
+            title: exp
+                .worst_title(letter)
+                .unwrap_or_else(|| format!("({letter}) {name}")),
             x_label: "time t [s]".into(),
             y_label: "distance ρ [µm]".into(),
             ..Default::default()
         };
         let n = frames.len();
         for (i, (trial, df)) in frames.iter().enumerate() {
-            let Some(name) = first_present(df, &["rho_true_um", "rho_um"]) else {
+            let Some(col) = first_present(df, &["rho_true_um", "rho_um"]) else {
                 continue;
             };
-            if let (Some(t), Some(r)) = (f64s(df, "t_s"), f64s(df, name)) {
+            if let (Some(t), Some(r)) = (f64s(df, "t_s"), f64s(df, col)) {
                 panel.lines.push(Line {
                     label: trial_label(i, n, *trial),
                     points: zip(&relative(&t), &r),
@@ -694,19 +825,18 @@ fn rho(run: &RunData) -> Result<FigureSpec, ReportError> {
                 });
             }
         }
-        let mut radii: Vec<(f64, f64)> =
-            run.obstacles_of(exp).iter().map(|o| (o[3], o[2])).collect();
+        let mut radii: Vec<(f64, f64)> = exp.obstacles.iter().map(|o| (o[3], o[2])).collect();
         radii.sort_by(|a, b| a.0.total_cmp(&b.0));
         radii.dedup();
         for (rs, rc) in radii {
             panel.hlines.push(HLine {
-                label: Some(format!("r_s = {rs} µm")),
+                label: Some(format!("r_s = {} µm", short(rs))),
                 y: rs,
                 color: SAFETY,
                 stroke: Stroke::Dashed,
             });
             panel.hlines.push(HLine {
-                label: Some(format!("r_c = {rc} µm")),
+                label: Some(format!("r_c = {} µm", short(rc))),
                 y: rc,
                 color: RGBColor(120, 90, 0),
                 stroke: Stroke::Dotted,
@@ -715,7 +845,7 @@ fn rho(run: &RunData) -> Result<FigureSpec, ReportError> {
         if panel.lines.is_empty() {
             return unavailable(
                 id,
-                format!("experiment `{exp}` has no ρ column (rho_true_um, rho_um)"),
+                format!("experiment `{name}` has no ρ column (rho_true_um, rho_um)"),
             );
         }
         panels.push(panel);

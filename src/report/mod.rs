@@ -5,8 +5,10 @@
 //! or column skips the section that needs it with a note.
 //!
 //! Tables read (column names carry units; see `docs/analysis.md`): `sweep`, `steps`, `trace`
-//! (optional, finer true trajectory), `trials`, `obstacles`, `paths`, `map_residuals`, and a
-//! velocity-map file (`maps.json` or any `*.json` of format `nanompc-velocity-map`).
+//! (optional, finer true trajectory), `trials`, `obstacles`, `paths`, `map_residuals`, the
+//! campaign tables `scenarios`, `scenario_obstacles`, `clearance` (per-trial paths and obstacles:
+//! Figs. 7 and 9 draw a campaign's worst trial), and a velocity-map file (`maps.json` or any
+//! `*.json` of format `nanompc-velocity-map`).
 
 mod canvas;
 mod error;
@@ -105,15 +107,29 @@ pub fn build_report_with(
     let run_dir = run_dir.as_ref();
     let run = RunData::load(run_dir)?;
     let mut notes = run.notes.clone();
+    let campaign = run.scenario_obstacles.is_some();
     for (table, needed_for) in [
-        ("sweep", "Fig. 2 and the fit-quality table"),
-        ("steps", "the trial metrics and Figs. 5–10"),
-        ("trials", "trial outcomes"),
+        ("sweep", "Fig. 2 and the fit-quality table skipped"),
+        ("steps", "the trial metrics and Figs. 5–10 skipped"),
+        ("trials", "trial outcomes skipped"),
         (
             "obstacles",
-            "obstacle circles in Figs. 7–9 and the clearance check",
+            if campaign {
+                "the clearance check of the summary skipped (the campaign's obstacles, per \
+                 trial in `scenario_obstacles`, are in Figs. 7, 9 and the robustness section)"
+            } else {
+                "obstacle circles in Figs. 7–9 and the clearance check skipped"
+            },
         ),
-        ("paths", "the reference paths in Figs. 5, 7 and 8"),
+        (
+            "paths",
+            if campaign {
+                "the reference paths in Figs. 5 and 8 skipped (a campaign's, from \
+                 `scenarios.path_spec`, are drawn in Fig. 7)"
+            } else {
+                "the reference paths in Figs. 5, 7 and 8 skipped"
+            },
+        ),
     ] {
         let present = match table {
             "sweep" => run.sweep.is_some(),
@@ -123,7 +139,7 @@ pub fn build_report_with(
             _ => run.paths.is_some(),
         };
         if !present {
-            notes.push(format!("no table `{table}`: {needed_for} skipped"));
+            notes.push(format!("no table `{table}`: {needed_for}"));
         }
     }
     let trials = metrics::trial_metrics(&run, &options.bounds)?;

@@ -35,6 +35,11 @@ pub struct RunData {
     pub trials: Option<DataFrame>,
     pub obstacles: Option<DataFrame>,
     pub paths: Option<DataFrame>,
+    /// Campaign tables (`campaign()`): one row per trial with its `path_spec`, the obstacles of
+    /// each trial, and the exact clearance per trial.
+    pub scenarios: Option<DataFrame>,
+    pub scenario_obstacles: Option<DataFrame>,
+    pub clearance: Option<DataFrame>,
     pub map_residuals: Option<DataFrame>,
     pub maps: Option<LoadedMaps>,
     /// What was missing or unusable, in the order found.
@@ -256,6 +261,9 @@ impl RunData {
         let obstacles = load_table(dir, &manifest, "obstacles")?;
         let paths = load_table(dir, &manifest, "paths")?;
         let map_residuals = load_table(dir, &manifest, "map_residuals")?;
+        let scenarios = load_table(dir, &manifest, "scenarios")?;
+        let scenario_obstacles = load_table(dir, &manifest, "scenario_obstacles")?;
+        let clearance = load_table(dir, &manifest, "clearance")?;
         if let Some(df) = steps.take() {
             steps = normalize(df, "steps", &["k", "t_s"], None, &mut notes)?;
         }
@@ -275,6 +283,9 @@ impl RunData {
             trials,
             obstacles,
             paths,
+            scenarios,
+            scenario_obstacles,
+            clearance,
             map_residuals,
             maps,
             notes,
@@ -350,14 +361,121 @@ impl RunData {
             .collect()
     }
 
-    /// Experiments with obstacles (rows in `obstacles`, or "obstacle" in the name).
+    /// Experiments with obstacles shared by their trials (rows in `obstacles`, or "obstacle" in
+    /// the name), campaigns excluded.
     pub fn obstacle_experiments(&self) -> Vec<String> {
+        let campaigns = self.campaign_experiments();
         self.experiments()
             .into_iter()
             .filter(|e| {
-                !self.obstacles_of(e).is_empty() || e.to_ascii_lowercase().contains("obstacle")
+                !campaigns.contains(e)
+                    && (!self.obstacles_of(e).is_empty()
+                        || e.to_ascii_lowercase().contains("obstacle"))
             })
             .collect()
+    }
+
+    /// Campaign experiments: rows in `scenario_obstacles` or `scenarios` (each trial has its
+    /// own path and obstacles).
+    pub fn campaign_experiments(&self) -> Vec<String> {
+        let named = |df: &Option<DataFrame>| {
+            df.as_ref()
+                .and_then(|d| strs(d, "experiment"))
+                .unwrap_or_default()
+        };
+        let mut own = named(&self.scenario_obstacles);
+        own.extend(named(&self.scenarios));
+        self.experiments()
+            .into_iter()
+            .filter(|e| own.contains(e))
+            .collect()
+    }
+
+    /// Number of trials of `experiment` (in `steps`, else `trials`).
+    pub fn trials_of(&self, experiment: &str) -> usize {
+        let Some(df) = self.steps.as_ref().or(self.trials.as_ref()) else {
+            return 0;
+        };
+        let (Some(exp), Some(t)) = (strs(df, "experiment"), f64s(df, "trial")) else {
+            return 0;
+        };
+        let mut trials: Vec<i64> = (0..df.height())
+            .filter(|&i| exp[i] == experiment)
+            .map(|i| t[i] as i64)
+            .collect();
+        trials.sort_unstable();
+        trials.dedup();
+        trials.len()
+    }
+
+    /// Obstacles of trial `trial` of campaign `experiment` (`scenario_obstacles`):
+    /// (cx, cy, r_c, r_s) [µm].
+    pub fn scenario_obstacles_of(&self, experiment: &str, trial: i64) -> Vec<[f64; 4]> {
+        let Some(df) = &self.scenario_obstacles else {
+            return Vec::new();
+        };
+        let cols: Vec<Option<Vec<f64>>> = ["trial", "cx_um", "cy_um", "r_c_um", "r_s_um"]
+            .iter()
+            .map(|c| f64s(df, c))
+            .collect();
+        let (Some(t), Some(cx), Some(cy), Some(rc), Some(rs), Some(exp)) = (
+            &cols[0],
+            &cols[1],
+            &cols[2],
+            &cols[3],
+            &cols[4],
+            strs(df, "experiment"),
+        ) else {
+            return Vec::new();
+        };
+        (0..df.height())
+            .filter(|&i| exp[i] == experiment && t[i] as i64 == trial)
+            .map(|i| [cx[i], cy[i], rc[i], rs[i]])
+            .collect()
+    }
+
+    /// The trial of campaign `experiment` with the smallest exact min ρ − r_s (`clearance`),
+    /// with that margin [µm]; without `clearance`, the first trial that has obstacles (margin
+    /// NaN).
+    pub fn worst_campaign_trial(&self, experiment: &str) -> Option<(i64, f64)> {
+        let rows = |df: &DataFrame, value: &str| -> Vec<(i64, f64)> {
+            let (Some(exp), Some(t)) = (strs(df, "experiment"), f64s(df, "trial")) else {
+                return Vec::new();
+            };
+            let v = f64s(df, value).unwrap_or_else(|| vec![f64::NAN; df.height()]);
+            (0..df.height())
+                .filter(|&i| exp[i] == experiment)
+                .map(|i| (t[i] as i64, v[i]))
+                .collect()
+        };
+        if let Some(c) = &self.clearance {
+            let worst = rows(c, "min_margin_um")
+                .into_iter()
+                .filter(|r| r.1.is_finite())
+                .min_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+            if worst.is_some() {
+                return worst;
+            }
+        }
+        let obstacles = self.scenario_obstacles.as_ref()?;
+        let mut trials = rows(obstacles, "trial");
+        trials.sort_by_key(|r| r.0);
+        trials.first().map(|r| (r.0, f64::NAN))
+    }
+
+    /// Reference path of trial `trial` of campaign `experiment`, rebuilt from its
+    /// `scenarios.path_spec` (x, y) [µm].
+    pub fn scenario_path_of(&self, experiment: &str, trial: i64) -> Option<Vec<(f64, f64)>> {
+        let df = self.scenarios.as_ref()?;
+        let (exp, t, spec) = (
+            strs(df, "experiment")?,
+            f64s(df, "trial")?,
+            strs(df, "path_spec")?,
+        );
+        let i = (0..df.height()).find(|&i| exp[i] == experiment && t[i] as i64 == trial)?;
+        let spec: crate::geometry::PathSpec = serde_json::from_str(&spec[i]).ok()?;
+        let path = crate::geometry::Path::from_spec(spec).ok()?;
+        Some(path.samples_um().iter().map(|p| (p[0], p[1])).collect())
     }
 
     /// Step-response experiments (name contains "step", no obstacle).
