@@ -101,3 +101,21 @@ fn every_registered_function_is_documented() {
         "undocumented in docs/scripting.md: {missing:#?}"
     );
 }
+
+/// The column lists of the trial tables in the scripting reference are the tables' definitions
+/// (`mpc::tables`), name for name and in order.
+#[test]
+fn the_documented_trial_table_columns_are_their_definitions() {
+    use nanompc::mpc::tables::{STEPS_TABLE, TRACE_TABLE, TRIALS_TABLE};
+    let text = doc();
+    for def in [STEPS_TABLE, TRACE_TABLE, TRIALS_TABLE] {
+        let prefix = format!("| `{}` | ", def.name);
+        let row = text
+            .lines()
+            .find(|l| l.starts_with(&prefix))
+            .unwrap_or_else(|| panic!("no row for `{}` in docs/scripting.md", def.name));
+        let cell = row.trim_end_matches('|').rsplit('|').next().unwrap().trim();
+        let documented: Vec<&str> = cell.trim_matches('`').split(", ").collect();
+        assert_eq!(documented, def.column_names(), "table `{}`", def.name);
+    }
+}

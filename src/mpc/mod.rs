@@ -8,6 +8,7 @@ pub mod closed_loop;
 pub mod config;
 pub mod controller;
 pub mod qp;
+pub mod tables;
 /// The crate's test doubles (moved to [`crate::device::testing`]).
 pub use crate::device::testing;
 pub mod upper;

@@ -9,6 +9,8 @@ use super::metrics::{trial_metrics, InputBounds};
 use super::tables::{f64s, first_present, has, per_trial, strs, RunData};
 use super::ReportError;
 use crate::axis::{Axis, Direction, VelocityModel};
+// Columns of the trial tables (`steps`, `trace`, `trials`).
+use crate::mpc::tables::col as tc;
 use plotters::style::{RGBColor, BLACK};
 use polars::prelude::DataFrame;
 
@@ -178,7 +180,10 @@ fn trajectory_frames(
 
 /// True positions when recorded (simulation), else the controller's estimate.
 fn xy(df: &DataFrame) -> Option<Vec<(f64, f64)>> {
-    for (x, y) in [("x_true_um", "y_true_um"), ("x_um", "y_um")] {
+    for (x, y) in [
+        (tc::X_TRUE_UM.name, tc::Y_TRUE_UM.name),
+        (tc::X_UM.name, tc::Y_UM.name),
+    ] {
         if let (Some(xs), Some(ys)) = (f64s(df, x), f64s(df, y)) {
             if xs.iter().any(|v| v.is_finite()) {
                 return Some(zip(&xs, &ys));
@@ -402,7 +407,7 @@ fn eight_trajectories(run: &RunData) -> Result<FigureSpec, ReportError> {
     }
     let mut panels = Vec::new();
     for exp in &experiments {
-        let frames = trajectory_frames(run, exp, &["x_true_um", "y_true_um"])?;
+        let frames = trajectory_frames(run, exp, &[tc::X_TRUE_UM.name, tc::Y_TRUE_UM.name])?;
         let mut traj = Panel {
             title: format!("(a) {exp}: trajectories"),
             x_label: "x [µm]".into(),
@@ -432,7 +437,7 @@ fn eight_trajectories(run: &RunData) -> Result<FigureSpec, ReportError> {
         let steps = per_trial(run.steps.as_ref().expect("checked"), exp)?;
         let n = steps.len();
         for (i, (trial, df)) in steps.iter().enumerate() {
-            if let (Some(s), Some(e)) = (f64s(df, "s_um"), f64s(df, "err_um")) {
+            if let (Some(s), Some(e)) = (f64s(df, tc::S_UM.name), f64s(df, tc::ERR_UM.name)) {
                 rep.lines.push(Line {
                     label: trial_label(i, n, *trial),
                     points: zip(&s, &e),
@@ -531,10 +536,10 @@ fn error_speed(run: &RunData) -> Result<FigureSpec, ReportError> {
             y_label: "tracking error e [µm]".into(),
             ..Default::default()
         };
-        let frames = trajectory_frames(run, exp, &["err_um"])?;
+        let frames = trajectory_frames(run, exp, &[tc::ERR_UM.name])?;
         let n = frames.len();
         for (i, (trial, df)) in frames.iter().enumerate() {
-            if let (Some(t), Some(e)) = (f64s(df, "t_s"), f64s(df, "err_um")) {
+            if let (Some(t), Some(e)) = (f64s(df, tc::T_S.name), f64s(df, tc::ERR_UM.name)) {
                 err.lines.push(Line {
                     label: trial_label(i, n, *trial),
                     points: zip(&relative(&t), &e),
@@ -553,7 +558,7 @@ fn error_speed(run: &RunData) -> Result<FigureSpec, ReportError> {
         let parts = per_trial(steps, exp)?;
         let n = parts.len();
         for (i, (trial, df)) in parts.iter().enumerate() {
-            if let (Some(t), Some(v)) = (f64s(df, "t_s"), f64s(df, "speed_um_s")) {
+            if let (Some(t), Some(v)) = (f64s(df, tc::T_S.name), f64s(df, tc::SPEED_UM_S.name)) {
                 speed.lines.push(Line {
                     label: trial_label(i, n, *trial),
                     points: staircase(&relative(&t), &v),
@@ -710,7 +715,7 @@ fn obstacle_trials(run: &RunData, repeatability: bool) -> Result<FigureSpec, Rep
     let mut panels = Vec::new();
     for (k, exp) in experiments.iter().enumerate() {
         let letter = (b'a' + (k % 26) as u8) as char;
-        let frames = exp.frames(run, &["x_true_um", "y_true_um"])?;
+        let frames = exp.frames(run, &[tc::X_TRUE_UM.name, tc::Y_TRUE_UM.name])?;
         let discs = obstacle_discs(&exp.obstacles);
         let name = &exp.name;
         let mut panel = Panel {
@@ -800,7 +805,7 @@ fn rho(run: &RunData) -> Result<FigureSpec, ReportError> {
     let mut panels = Vec::new();
     for (k, exp) in experiments.iter().enumerate() {
         let letter = (b'a' + (k % 26) as u8) as char;
-        let frames = exp.frames(run, &["rho_true_um"])?;
+        let frames = exp.frames(run, &[tc::RHO_TRUE_UM.name])?;
         let name = &exp.name;
         let mut panel = Panel {
             title: exp
@@ -812,10 +817,10 @@ fn rho(run: &RunData) -> Result<FigureSpec, ReportError> {
         };
         let n = frames.len();
         for (i, (trial, df)) in frames.iter().enumerate() {
-            let Some(col) = first_present(df, &["rho_true_um", "rho_um"]) else {
+            let Some(col) = first_present(df, &[tc::RHO_TRUE_UM.name, tc::RHO_UM.name]) else {
                 continue;
             };
-            if let (Some(t), Some(r)) = (f64s(df, "t_s"), f64s(df, col)) {
+            if let (Some(t), Some(r)) = (f64s(df, tc::T_S.name), f64s(df, col)) {
                 panel.lines.push(Line {
                     label: trial_label(i, n, *trial),
                     points: zip(&relative(&t), &r),
@@ -866,10 +871,10 @@ fn inputs(run: &RunData, b: &InputBounds) -> Result<FigureSpec, ReportError> {
         return unavailable(id, "no `steps` table in this run");
     };
     let cols = [
-        "amplitude_x_v",
-        "frequency_x_hz",
-        "amplitude_y_v",
-        "frequency_y_hz",
+        tc::AMPLITUDE_X_V.name,
+        tc::FREQUENCY_X_HZ.name,
+        tc::AMPLITUDE_Y_V.name,
+        tc::FREQUENCY_Y_HZ.name,
     ];
     if let Some(c) = cols.iter().find(|c| !has(steps, c)) {
         return unavailable(id, format!("table `steps` lacks column `{c}`"));
@@ -898,7 +903,7 @@ fn inputs(run: &RunData, b: &InputBounds) -> Result<FigureSpec, ReportError> {
             };
             letter = letter.saturating_add(1);
             for (i, (trial, df)) in parts.iter().enumerate() {
-                let (Some(t), Some(mut v)) = (f64s(df, "t_s"), f64s(df, c)) else {
+                let (Some(t), Some(mut v)) = (f64s(df, tc::T_S.name), f64s(df, c)) else {
                     continue;
                 };
                 // Per-axis stop flags (x columns: stopped_x, y columns: stopped_y) when present.
@@ -907,7 +912,7 @@ fn inputs(run: &RunData, b: &InputBounds) -> Result<FigureSpec, ReportError> {
                 } else {
                     "stopped_y"
                 };
-                if let Some(stopped) = f64s(df, flag).or_else(|| f64s(df, "stopped")) {
+                if let Some(stopped) = f64s(df, flag).or_else(|| f64s(df, tc::STOPPED.name)) {
                     // A stopped axis applies no sawtooth: break the line there.
                     for (x, s) in v.iter_mut().zip(stopped) {
                         if s != 0.0 {

@@ -2,6 +2,8 @@
 //! fit quality, figure links, notes) and the aligned summary printed by `nanompc report`.
 
 use super::{Report, RunData, FIGURES_DIR};
+// Columns of the trial tables (`steps`, `trace`, `trials`).
+use crate::mpc::tables::col as tc;
 use std::fmt::Write;
 
 fn f(v: Option<f64>, digits: usize) -> String {
@@ -128,7 +130,7 @@ fn trial_table(r: &Report) -> Table {
     let mut t = Table::new(&[
         "experiment",
         "trial",
-        "outcome",
+        tc::OUTCOME.name,
         "steps",
         "duration [s]",
         "mean err [µm]",

@@ -5,6 +5,8 @@
 use super::tables::{f64s, first_present, has, strs, RunData};
 use super::ReportError;
 use crate::axis::{Axis, Direction};
+// Columns of the trial tables (`steps`, `trace`, `trials`).
+use crate::mpc::tables::col as tc;
 use polars::prelude::*;
 use serde::Serialize;
 use std::collections::HashMap;
@@ -154,21 +156,21 @@ fn not_nan(name: &str) -> Expr {
 /// Per-trial error, ρ, true path length and time span of a trajectory frame (`steps` or `trace`).
 fn kinematics(df: &DataFrame) -> Result<DataFrame, ReportError> {
     let mut aggs = vec![len().alias("n")];
-    if has(df, "t_s") {
-        aggs.push(col("t_s").min().alias("t0"));
-        aggs.push(col("t_s").max().alias("t1"));
+    if has(df, tc::T_S.name) {
+        aggs.push(col(tc::T_S.name).min().alias("t0"));
+        aggs.push(col(tc::T_S.name).max().alias("t1"));
     }
-    if has(df, "err_um") {
-        aggs.push(not_nan("err_um").mean().alias("mean_error_um"));
-        aggs.push(not_nan("err_um").max().alias("max_error_um"));
+    if has(df, tc::ERR_UM.name) {
+        aggs.push(not_nan(tc::ERR_UM.name).mean().alias("mean_error_um"));
+        aggs.push(not_nan(tc::ERR_UM.name).max().alias("max_error_um"));
     }
-    if let Some(rho) = first_present(df, &["rho_true_um", "rho_um"]) {
+    if let Some(rho) = first_present(df, &[tc::RHO_TRUE_UM.name, tc::RHO_UM.name]) {
         aggs.push(not_nan(rho).min().alias("min_rho_um"));
     }
-    if has(df, "x_true_um") && has(df, "y_true_um") {
+    if has(df, tc::X_TRUE_UM.name) && has(df, tc::Y_TRUE_UM.name) {
         // Polyline length of the true positions, segment by segment within the trial.
-        let dx = col("x_true_um") - col("x_true_um").shift(lit(1));
-        let dy = col("y_true_um") - col("y_true_um").shift(lit(1));
+        let dx = col(tc::X_TRUE_UM.name) - col(tc::X_TRUE_UM.name).shift(lit(1));
+        let dy = col(tc::Y_TRUE_UM.name) - col(tc::Y_TRUE_UM.name).shift(lit(1));
         let d = (dx.pow(2.0) + dy.pow(2.0)).sqrt();
         aggs.push(
             d.clone()
@@ -178,8 +180,8 @@ fn kinematics(df: &DataFrame) -> Result<DataFrame, ReportError> {
         );
     }
     let mut lf = df.clone().lazy();
-    if has(df, "t_s") {
-        lf = lf.with_column(col("t_s").cast(DataType::Float64));
+    if has(df, tc::T_S.name) {
+        lf = lf.with_column(col(tc::T_S.name).cast(DataType::Float64));
     }
     Ok(lf
         .group_by_stable([col("experiment"), col("trial")])
@@ -191,28 +193,28 @@ fn kinematics(df: &DataFrame) -> Result<DataFrame, ReportError> {
 fn step_aggregates(df: &DataFrame, b: &InputBounds) -> Result<DataFrame, ReportError> {
     let mut lf = df.clone().lazy();
     let mut aggs = vec![len().alias("steps")];
-    if has(df, "t_s") {
+    if has(df, tc::T_S.name) {
         // Each speed is held until the next control instant: time mean = Σ v·Δt / Σ Δt.
-        let dt = col("t_s").shift(lit(-1)) - col("t_s");
-        if has(df, "speed_um_s") {
+        let dt = col(tc::T_S.name).shift(lit(-1)) - col(tc::T_S.name);
+        if has(df, tc::SPEED_UM_S.name) {
             aggs.push(
-                ((col("speed_um_s") * dt.clone()).sum() / dt.clone().sum())
+                ((col(tc::SPEED_UM_S.name) * dt.clone()).sum() / dt.clone().sum())
                     .alias("mean_model_speed_um_s"),
             );
         }
-        if has(df, "s_um") {
+        if has(df, tc::S_UM.name) {
             aggs.push(
-                ((col("s_um").last() - col("s_um").first())
-                    / (col("t_s").max() - col("t_s").min()))
+                ((col(tc::S_UM.name).last() - col(tc::S_UM.name).first())
+                    / (col(tc::T_S.name).max() - col(tc::T_S.name).min()))
                 .alias("progress_speed_um_s"),
             );
         }
     }
     let inputs = [
-        "amplitude_x_v",
-        "frequency_x_hz",
-        "amplitude_y_v",
-        "frequency_y_hz",
+        tc::AMPLITUDE_X_V.name,
+        tc::FREQUENCY_X_HZ.name,
+        tc::AMPLITUDE_Y_V.name,
+        tc::FREQUENCY_Y_HZ.name,
     ];
     if inputs.iter().all(|c| has(df, c)) {
         // An axis is driven unless it is stopped (safe stop, path end, or switched off): per-axis
@@ -221,8 +223,8 @@ fn step_aggregates(df: &DataFrame, b: &InputBounds) -> Result<DataFrame, ReportE
             let per_axis = format!("stopped_{axis}");
             if has(df, &per_axis) {
                 col(per_axis.as_str()).cast(DataType::Boolean).not()
-            } else if has(df, "stopped") {
-                col("stopped").cast(DataType::Boolean).not()
+            } else if has(df, tc::STOPPED.name) {
+                col(tc::STOPPED.name).cast(DataType::Boolean).not()
             } else {
                 lit(true)
             }
@@ -327,7 +329,7 @@ pub fn trial_metrics(
     }
     // Error, ρ and true speed from the finest trajectory available.
     let traj = match (&run.trace, &run.steps) {
-        (Some(t), _) if has(t, "err_um") || has(t, "x_true_um") => Some((t, "trace")),
+        (Some(t), _) if has(t, tc::ERR_UM.name) || has(t, tc::X_TRUE_UM.name) => Some((t, "trace")),
         (_, Some(s)) => Some((s, "steps")),
         _ => None,
     };
@@ -356,7 +358,7 @@ pub fn trial_metrics(
         let pick = |names: &[&str], i: usize| -> Option<f64> {
             first_present(t, names).and_then(|n| get_f(t, n, i))
         };
-        let outcomes = strs(t, "outcome");
+        let outcomes = strs(t, tc::OUTCOME.name);
         for (i, key) in keys(t).iter().enumerate() {
             let idx = row_of(&mut rows, key);
             let r = &mut rows[idx];
@@ -367,8 +369,10 @@ pub fn trial_metrics(
             r.duration_s = r.duration_s.or(pick(&["duration_s"], i));
             r.mean_error_um = r
                 .mean_error_um
-                .or(pick(&["mean_error_um", "mean_err_um"], i));
-            r.max_error_um = r.max_error_um.or(pick(&["max_error_um", "max_err_um"], i));
+                .or(pick(&["mean_error_um", tc::MEAN_ERR_UM.name], i));
+            r.max_error_um = r
+                .max_error_um
+                .or(pick(&["max_error_um", tc::MAX_ERR_UM.name], i));
             r.mean_speed_um_s = r.mean_speed_um_s.or(pick(&["mean_speed_um_s"], i));
             r.mean_model_speed_um_s = r
                 .mean_model_speed_um_s
@@ -380,7 +384,7 @@ pub fn trial_metrics(
             }
             if r.bound_violations.is_none() {
                 r.bound_violations =
-                    pick(&["constraint_violations", "violations"], i).map(|v| v as u64);
+                    pick(&["constraint_violations", tc::VIOLATIONS.name], i).map(|v| v as u64);
             }
         }
     }

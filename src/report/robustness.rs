@@ -9,6 +9,8 @@
 use super::canvas::{color, FigureSpec, Line, Markers, Panel, Stroke};
 use super::tables::{f64s, strs, RunData};
 use super::{ImageFormat, ReportError, FIGURES_DIR};
+// Columns of the trial tables (`steps`, `trace`, `trials`).
+use crate::mpc::tables::col as tc;
 use polars::prelude::*;
 use std::collections::HashMap;
 use std::fmt::Write;
@@ -73,7 +75,7 @@ pub fn section(dir: &Path, run: &RunData, svg: bool) -> Result<Option<String>, R
         Some((e, t))
     };
     let mut outcome: HashMap<(String, i64), String> = HashMap::new();
-    let outs = strs(trials, "outcome").unwrap_or_default();
+    let outs = strs(trials, tc::OUTCOME.name).unwrap_or_default();
     for (i, o) in outs.iter().enumerate() {
         if let Some(k) = key(trials, i) {
             outcome.insert(k, o.clone());

@@ -4,6 +4,8 @@
 //! damaged is an error naming the file (a report never silently leaves data out).
 
 use super::ReportError;
+// Columns of the trial tables (`steps`, `trace`, `trials`).
+use crate::mpc::tables::col as tc;
 use crate::store::{self, parquet, Manifest};
 use crate::velocity_map::{MapFile, MapSet};
 use polars::prelude::*;
@@ -265,10 +267,10 @@ impl RunData {
         let scenario_obstacles = load_table(dir, &manifest, "scenario_obstacles")?;
         let clearance = load_table(dir, &manifest, "clearance")?;
         if let Some(df) = steps.take() {
-            steps = normalize(df, "steps", &["k", "t_s"], None, &mut notes)?;
+            steps = normalize(df, "steps", &[tc::K.name, tc::T_S.name], None, &mut notes)?;
         }
         if let Some(df) = trace.take() {
-            trace = normalize(df, "trace", &["t_s"], steps.as_ref(), &mut notes)?;
+            trace = normalize(df, "trace", &[tc::T_S.name], steps.as_ref(), &mut notes)?;
         }
         if let Some(df) = trials.take() {
             trials = normalize(df, "trials", &[], steps.as_ref(), &mut notes)?;
@@ -343,7 +345,7 @@ impl RunData {
     pub fn path_kind_of(&self, experiment: &str) -> Option<String> {
         let df = self.trials.as_ref()?;
         let exp = strs(df, "experiment")?;
-        let kind = strs(df, "path")?;
+        let kind = strs(df, tc::PATH.name)?;
         exp.iter()
             .zip(kind)
             .find(|(e, _)| e.as_str() == experiment)

@@ -11,7 +11,7 @@ use super::{characterize::MapHandle, ScriptModule};
 use crate::geometry::{Obstacle, Path, PathSpec};
 use crate::mpc::{
     run_closed_loop, ClosedLoopConfig, Controller, IdealSensor, MpcConfig, MpcError,
-    PositionSensor, StepRecord, TracePoint, TrialOutcome, TrialRun, TrialSummary, Watchdog,
+    PositionSensor, TrialOutcome, TrialRun, TrialSummary, Watchdog,
 };
 use crate::velocity_map::{MapFile, MapSet};
 use polars::prelude::*;
@@ -271,96 +271,6 @@ fn run_built(
         }
         None => run_closed_loop(stage, truth, sensor.as_dyn(), &mut controller, &config),
     }
-}
-
-fn step_frame(exp: &str, rows: &[StepRecord]) -> PolarsResult<DataFrame> {
-    macro_rules! col {
-        ($f:ident) => {
-            rows.iter().map(|r| r.$f).collect::<Vec<_>>()
-        };
-    }
-    df!(
-        "experiment" => vec![exp; rows.len()],
-        "trial" => rows.iter().map(|r| r.trial as i64).collect::<Vec<_>>(),
-        "k" => rows.iter().map(|r| r.k as i64).collect::<Vec<_>>(),
-        "t_s" => col!(t_s),
-        "x_um" => col!(x_um),
-        "y_um" => col!(y_um),
-        "x_true_um" => col!(x_true_um),
-        "y_true_um" => col!(y_true_um),
-        "xs_um" => col!(xs_um),
-        "ys_um" => col!(ys_um),
-        "s_um" => col!(s_um),
-        "err_um" => col!(err_um),
-        "vx_um_s" => col!(vx_um_s),
-        "vy_um_s" => col!(vy_um_s),
-        "speed_um_s" => col!(speed_um_s),
-        "amplitude_x_v" => col!(amplitude_x_v),
-        "frequency_x_hz" => col!(frequency_x_hz),
-        "amplitude_y_v" => col!(amplitude_y_v),
-        "frequency_y_hz" => col!(frequency_y_hz),
-        "dir_x" => rows.iter().map(|r| r.dir_x.as_str()).collect::<Vec<_>>(),
-        "dir_y" => rows.iter().map(|r| r.dir_y.as_str()).collect::<Vec<_>>(),
-        "th_s" => col!(th_s),
-        "case" => rows.iter().map(|r| r.case as i64).collect::<Vec<_>>(),
-        "rho_um" => col!(rho_um),
-        "rho_true_um" => col!(rho_true_um),
-        "qp_status" => rows.iter().map(|r| r.qp_status.as_str()).collect::<Vec<_>>(),
-        "qp_detail" => rows.iter().map(|r| r.qp_detail.as_str()).collect::<Vec<_>>(),
-        "qp_iters" => rows.iter().map(|r| r.qp_iters as i64).collect::<Vec<_>>(),
-        "solve_us" => col!(solve_us),
-        "step_us" => col!(step_us),
-        "measurement_age_s" => col!(measurement_age_s),
-        "stopped" => col!(stopped),
-        "stopped_x" => col!(stopped_x),
-        "stopped_y" => col!(stopped_y),
-        "map_gain_x" => col!(map_gain_x),
-        "map_gain_y" => col!(map_gain_y),
-        "compute_s" => col!(compute_s),
-        "frame_age_s" => col!(frame_age_s),
-        "late_s" => col!(late_s),
-        "deadline_miss" => col!(deadline_miss),
-    )
-}
-
-fn trace_frame(exp: &str, rows: &[TracePoint]) -> PolarsResult<DataFrame> {
-    df!(
-        "experiment" => vec![exp; rows.len()],
-        "trial" => rows.iter().map(|r| r.trial as i64).collect::<Vec<_>>(),
-        "t_s" => rows.iter().map(|r| r.t_s).collect::<Vec<_>>(),
-        "x_true_um" => rows.iter().map(|r| r.x_true_um).collect::<Vec<_>>(),
-        "y_true_um" => rows.iter().map(|r| r.y_true_um).collect::<Vec<_>>(),
-        "err_um" => rows.iter().map(|r| r.err_um).collect::<Vec<_>>(),
-        "rho_true_um" => rows.iter().map(|r| r.rho_true_um).collect::<Vec<_>>(),
-    )
-}
-
-fn summary_frame(exp: &str, s: &TrialSummary) -> PolarsResult<DataFrame> {
-    df!(
-        "experiment" => [exp],
-        "trial" => [s.trial as i64],
-        "seed" => [s.seed.to_string()],
-        "path" => [s.path.as_str()],
-        "outcome" => [s.outcome.as_str()],
-        "mean_err_um" => [s.mean_error_um],
-        "max_err_um" => [s.max_error_um],
-        "mean_speed_um_s" => [s.mean_speed_um_s],
-        "mean_model_speed_um_s" => [s.mean_model_speed_um_s],
-        "progress_speed_um_s" => [s.progress_speed_um_s],
-        "end_distance_um" => [s.end_distance_um],
-        "reason" => [s.reason.as_str()],
-        "min_rho_um" => [s.min_rho_um],
-        "duration_s" => [s.duration_s],
-        "steps" => [s.steps as i64],
-        "violations" => [s.constraint_violations as i64],
-        "clearance_violations" => [s.clearance_violations as i64],
-        "safe_stops" => [s.safe_stops as i64],
-        "qp_fallbacks" => [s.qp_fallbacks as i64],
-        "mean_solve_us" => [s.mean_solve_us],
-        "max_solve_us" => [s.max_solve_us],
-        "stop_latency_s" => [s.stop_latency_s],
-        "deadline_misses" => [s.deadline_misses as i64],
-    )
 }
 
 pub(crate) fn summary_map(exp: &str, s: &TrialSummary) -> Map {
@@ -701,10 +611,15 @@ pub(crate) fn append_run(
     trial: u64,
     localizations: &[crate::vision::Measurement],
 ) -> RhaiResult<()> {
-    let steps = step_frame(exp, &run.steps).map_err(lib_err("trial"))?;
-    let trace = trace_frame(exp, &run.trace).map_err(lib_err("trial"))?;
-    let summary = summary_frame(exp, &run.summary).map_err(lib_err("trial"))?;
-    let mut tables = vec![("steps", steps), ("trace", trace), ("trials", summary)];
+    use crate::mpc::tables::{self, STEPS_TABLE, TRACE_TABLE, TRIALS_TABLE};
+    let steps = tables::steps_frame(exp, &run.steps).map_err(lib_err("trial"))?;
+    let trace = tables::trace_frame(exp, &run.trace).map_err(lib_err("trial"))?;
+    let summary = tables::trials_frame(exp, &run.summary).map_err(lib_err("trial"))?;
+    let mut tables = vec![
+        (STEPS_TABLE.name, steps),
+        (TRACE_TABLE.name, trace),
+        (TRIALS_TABLE.name, summary),
+    ];
     if !localizations.is_empty() {
         let mut df = super::vision::localization_frame(localizations).map_err(lib_err("trial"))?;
         let n = df.height();
@@ -726,7 +641,11 @@ pub(crate) fn append_run(
 /// reused from unit records, so a resumed or merged run writes the same layout).
 pub(crate) fn partition_trial_tables(session: &SessionRef) -> RhaiResult<()> {
     let mut s = session.borrow_mut();
-    for name in ["steps", "trace", "trial_localization"] {
+    for name in [
+        crate::mpc::tables::STEPS_TABLE.name,
+        crate::mpc::tables::TRACE_TABLE.name,
+        "trial_localization",
+    ] {
         if s.table_ref(name).is_some() {
             s.set_partition(name, name, "experiment")
                 .map_err(lib_err("trial"))?;

@@ -11,6 +11,7 @@ mod lock;
 mod manifest;
 pub mod parquet;
 mod run;
+mod schema;
 pub mod shard;
 mod table;
 mod unit;
@@ -22,6 +23,7 @@ pub use manifest::{
     TableRecord,
 };
 pub use run::{sha256_hex, verify_platform, Run, RunSpec, DEFAULT_RUNS_DIR};
+pub use schema::{ColumnDef, Dtype, TableDef};
 pub use table::{unit_of, units_of, validate_name, TableBuf, Value};
 pub use unit::{committed_units, UnitChecksums, UnitRecord, UnitReuse};
 
