@@ -138,6 +138,48 @@ pub enum ClockKind {
     Wall,
 }
 
+/// Allowed range of a time step `dt_s` ([`Clock::advance`], `plant::Stage::advance`).
+pub const DT_S_ALLOWED: &str = "finite and at least 0 s";
+
+/// A time step `dt_s` outside [`DT_S_ALLOWED`].
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+#[error("`dt_s` = {dt_s} s out of range (allowed: finite and at least 0 s)")]
+pub struct BadTimeStep {
+    pub dt_s: f64,
+}
+
+/// The one check of a time step, shared by every clock and simulated stage: `dt_s` must be
+/// finite and ≥ 0 s.
+pub fn check_dt_s(dt_s: f64) -> Result<(), BadTimeStep> {
+    if dt_s.is_finite() && dt_s >= 0.0 {
+        Ok(())
+    } else {
+        Err(BadTimeStep { dt_s })
+    }
+}
+
+impl BadTimeStep {
+    /// As the error of device `device`.
+    pub fn on_device(self, device: impl Into<String>) -> DeviceError {
+        DeviceError::OutOfRange {
+            device: device.into(),
+            field: "dt_s",
+            value: self.dt_s,
+            allowed: DT_S_ALLOWED.into(),
+        }
+    }
+}
+
+impl From<BadTimeStep> for PlantError {
+    fn from(e: BadTimeStep) -> PlantError {
+        PlantError::OutOfRange {
+            field: "dt_s",
+            value: e.dt_s,
+            allowed: DT_S_ALLOWED.into(),
+        }
+    }
+}
+
 /// Clock role: the run's time [s] and the way to let it pass.
 pub trait Clock: Send {
     /// Current time [s].
@@ -221,3 +263,35 @@ pub trait Truth: Send + Sync {
 
 /// A shared handle to a simulation's truth.
 pub type TruthHandle = Arc<dyn Truth>;
+
+#[cfg(test)]
+mod tests {
+    use super::testing::{AnalyticVelocityModel, KinematicStage};
+    use super::*;
+    use crate::plant::Stage;
+
+    #[test]
+    fn a_time_step_is_checked_once_with_the_field_and_its_range() {
+        for ok in [0.0, 1e-9, 3.5] {
+            assert_eq!(check_dt_s(ok), Ok(()));
+        }
+        for bad in [-1e-12, f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+            let e = check_dt_s(bad).unwrap_err();
+            assert!(
+                e.to_string().contains("`dt_s`") && e.to_string().contains(DT_S_ALLOWED),
+                "{e}"
+            );
+            assert!(matches!(
+                e.on_device("mcs"),
+                DeviceError::OutOfRange { field: "dt_s", ref allowed, ref device, .. }
+                    if allowed == DT_S_ALLOWED && device == "mcs"
+            ));
+        }
+        let mut stage = KinematicStage::new(AnalyticVelocityModel::paper_like(), [0.0, 0.0]);
+        assert!(matches!(
+            stage.advance(-1.0),
+            Err(PlantError::OutOfRange { field: "dt_s", value, ref allowed })
+                if value == -1.0 && allowed == DT_S_ALLOWED
+        ));
+    }
+}

@@ -216,13 +216,7 @@ impl<M: VelocityModel> Stage for KinematicStage<M> {
     }
 
     fn advance(&mut self, dt_s: f64) -> Result<(), PlantError> {
-        if !dt_s.is_finite() || dt_s < 0.0 {
-            return Err(PlantError::OutOfRange {
-                field: "dt_s",
-                value: dt_s,
-                allowed: "≥ 0 s".into(),
-            });
-        }
+        crate::device::check_dt_s(dt_s)?;
         let t_end = self.time_s + dt_s;
         while self.time_s < t_end {
             // Next event: the earliest period boundary of an active axis, or the end.

@@ -581,14 +581,7 @@ impl Clock for SmaractStage {
 
     /// Waits in real time, renewing held drives half a burst before their burst ends.
     fn advance(&mut self, dt_s: f64) -> Result<(), DeviceError> {
-        if !dt_s.is_finite() || dt_s < 0.0 {
-            return Err(DeviceError::OutOfRange {
-                device: self.device.clone(),
-                field: "dt_s",
-                value: dt_s,
-                allowed: "finite and at least 0 s".to_string(),
-            });
-        }
+        crate::device::check_dt_s(dt_s).map_err(|e| e.on_device(self.device.clone()))?;
         let target = self.now_s() + dt_s;
         loop {
             let now = self.now_s();
