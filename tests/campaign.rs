@@ -461,3 +461,126 @@ fn a_merge_runs_on_the_shards_platform_file_or_refuses_naming_it() {
         "{err}"
     );
 }
+
+/// Runs `nanompc run SCRIPT --out OUT --quiet ARGS…`, expecting the script's `throw` (status
+/// `failed`); returns the run folder.
+fn run_failed(script: &Path, out: &Path, args: &[&str]) -> PathBuf {
+    let o = common::bin()
+        .arg("run")
+        .arg(script)
+        .arg("--out")
+        .arg(out)
+        .arg("--quiet")
+        .args(args)
+        .output()
+        .unwrap();
+    assert_ne!(o.status.code(), Some(0), "the script throws");
+    let run = std::fs::read_dir(out)
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    let (m, _) = nanompc::store::open_manifest(&run).unwrap();
+    assert_eq!(m.status, nanompc::store::RunStatus::Failed);
+    run
+}
+
+fn resume(script: &Path, run: &Path) -> std::process::Output {
+    common::bin()
+        .arg("run")
+        .arg(script)
+        .args(["--quiet", "--resume"])
+        .arg(run)
+        .output()
+        .unwrap()
+}
+
+/// The platform file a script opens with `platform(path)` (what the workspace's generated
+/// plan.rhai does for `nanompc serve --platform FILE`) and the files a platform file names (its
+/// `[stage] parameters`, for `platform()` and `--platform` alike) are recorded in the manifest
+/// with their SHA-256; `--resume` refuses, naming the file, when one changed, and continues once
+/// it is restored.
+#[test]
+fn a_resume_refuses_a_changed_platform_or_parameters_file_naming_it() {
+    let d = tempfile::tempdir().unwrap();
+    let params = d.path().join("params.toml");
+    let params_text =
+        std::fs::read_to_string(root().join("characterization/platforms/isir-robotex-sim.toml"))
+            .unwrap();
+    std::fs::write(&params, &params_text).unwrap();
+    let plat = d.path().join("p.toml");
+    let plat_text =
+        "name = \"p\"\n[stage]\ndriver = \"sim\"\nparameters = \"params.toml\"\n".to_string();
+    std::fs::write(&plat, &plat_text).unwrap();
+    let abs = |p: &Path| std::path::absolute(p).unwrap().display().to_string();
+    let body = "let line = path(#{ kind: \"line\", start_um: [0, 0], end_um: [10, 0] });\n\
+                trials(2, #{ experiment: \"r\", path: line, sensor: \"ideal\" });\n";
+    let script = d.path().join("served.rhai");
+    std::fs::write(
+        &script,
+        format!("platform(\"p.toml\");\n{body}throw \"stop here\";\n"),
+    )
+    .unwrap();
+    let run = run_failed(&script, &d.path().join("a"), &[]);
+    let (m, _) = nanompc::store::open_manifest(&run).unwrap();
+    assert_eq!(m.platform, None, "no --platform");
+    let files: Vec<(String, String, String)> = m
+        .platform_files
+        .iter()
+        .map(|f| (f.path.clone(), f.sha256.clone(), f.named_by.clone()))
+        .collect();
+    let sha = |t: &str| nanompc::store::sha256_hex(t.as_bytes());
+    assert_eq!(
+        files,
+        vec![
+            (abs(&plat), sha(&plat_text), "platform()".to_string()),
+            (
+                abs(&params),
+                sha(&params_text),
+                format!("{} [stage] parameters", abs(&plat))
+            ),
+        ]
+    );
+    // The resumed script no longer throws (a changed script is allowed; its units are reused).
+    std::fs::write(&script, format!("platform(\"p.toml\");\n{body}")).unwrap();
+    for (file, text) in [(&plat, &plat_text), (&params, &params_text)] {
+        std::fs::write(file, format!("{text}# edited\n")).unwrap();
+        let o = resume(&script, &run);
+        assert_eq!(o.status.code(), Some(2), "{}", common::stderr(&o));
+        let err = common::stderr(&o);
+        assert!(
+            err.contains(&format!("platform file {} changed since", abs(file))),
+            "{err}"
+        );
+        std::fs::write(file, text).unwrap();
+    }
+    let o = resume(&script, &run);
+    assert_eq!(o.status.code(), Some(0), "{}", common::stderr(&o));
+    assert_eq!(table(&run, "trials").height(), 2);
+
+    // `--platform FILE`: the file is the manifest's `platform`, the files it names are listed.
+    let cli = d.path().join("cli.rhai");
+    std::fs::write(&cli, format!("{body}throw \"stop here\";\n")).unwrap();
+    let run = run_failed(
+        &cli,
+        &d.path().join("b"),
+        &["--platform", plat.to_str().unwrap()],
+    );
+    let (m, _) = nanompc::store::open_manifest(&run).unwrap();
+    assert_eq!(m.platform.unwrap().sha256, sha(&plat_text));
+    assert_eq!(m.platform_files.len(), 1);
+    assert_eq!(m.platform_files[0].path, abs(&params));
+    std::fs::write(&cli, body).unwrap();
+    std::fs::remove_file(&params).unwrap();
+    let o = resume(&cli, &run);
+    assert_eq!(o.status.code(), Some(2), "{}", common::stderr(&o));
+    let err = common::stderr(&o);
+    assert!(
+        err.contains(&format!("platform file {} cannot be read", abs(&params))),
+        "{err}"
+    );
+    std::fs::write(&params, &params_text).unwrap();
+    let o = resume(&cli, &run);
+    assert_eq!(o.status.code(), Some(0), "{}", common::stderr(&o));
+}

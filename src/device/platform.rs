@@ -106,6 +106,10 @@ pub struct Platform {
     pub microscope: MicroscopeConfig,
     /// Pace simulations to the wall clock (`realtime = true` at the top level).
     pub realtime: bool,
+    /// The files the platform file names, resolved against its folder, each with the setting
+    /// that names it (`[stage] parameters`, `[stage] map`, `[microscope] template`, a capture's
+    /// `[microscope] path` when it is a file): a run records them with their SHA-256.
+    pub files: Vec<(String, PathBuf)>,
 }
 
 impl std::fmt::Debug for Platform {
@@ -129,6 +133,7 @@ impl Platform {
             stage: StageConfig::Sim(SimSpec::default_physics()),
             microscope: MicroscopeConfig::Sim { scan_mode: 1 },
             realtime: false,
+            files: Vec::new(),
         }
     }
 
@@ -216,12 +221,14 @@ impl Platform {
                 parse_microscope(t, &shown, &base)?
             }
         };
+        let files = named_files(&root, &base);
         Ok(Platform {
             name,
             path: Some(path.to_path_buf()),
             stage,
             microscope,
             realtime,
+            files,
         })
     }
 
@@ -245,6 +252,30 @@ impl Platform {
             }
         }
     }
+}
+
+/// The files a (parsed, valid) platform file names, resolved against `base`: `[stage]
+/// parameters` and `map`, `[microscope] template`, and `[microscope] path` when it is a file (a
+/// capture's video; the frame folders of `replay` and `folder` are not files).
+fn named_files(root: &toml::Table, base: &Path) -> Vec<(String, PathBuf)> {
+    let mut out = Vec::new();
+    for (section, keys) in [
+        ("stage", &["parameters", "map"][..]),
+        ("microscope", &["template", "path"][..]),
+    ] {
+        let Some(t) = root.get(section).and_then(|v| v.as_table()) else {
+            continue;
+        };
+        for key in keys {
+            if let Some(p) = t.get(*key).and_then(|v| v.as_str()) {
+                let file = base.join(p);
+                if file.is_file() {
+                    out.push((format!("[{section}] {key}"), file));
+                }
+            }
+        }
+    }
+    out
 }
 
 fn setting(path: &str, section: &'static str, key: &str, reason: String) -> PlatformError {
@@ -479,6 +510,28 @@ mod tests {
 
     fn parse(text: &str) -> Result<Platform, PlatformError> {
         Platform::from_toml_str(text, Path::new("characterization/platforms/t.toml"))
+    }
+
+    #[test]
+    fn the_files_a_platform_names_are_listed_resolved_against_its_folder() {
+        let base = Path::new("characterization/platforms");
+        let p = parse(
+            "[stage]\ndriver = \"sim\"\nparameters = \"isir-robotex-sim.toml\"\n\
+             [microscope]\nsource = \"replay\"\npath = \".\"\ntemplate = \"sim.toml\"\n",
+        )
+        .unwrap();
+        // The replay folder is frames, not a file; the template is any file the key names.
+        assert_eq!(
+            p.files,
+            vec![
+                (
+                    "[stage] parameters".to_string(),
+                    base.join("isir-robotex-sim.toml")
+                ),
+                ("[microscope] template".to_string(), base.join("sim.toml")),
+            ]
+        );
+        assert!(Platform::embedded().files.is_empty());
     }
 
     #[test]

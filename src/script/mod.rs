@@ -335,6 +335,10 @@ pub fn execute(
             s.devices.select(p.clone());
         }
     }
+    // The files the `--platform` file names are recorded (checked on resume) like its own.
+    if let Some(p) = &options.platform {
+        session.borrow_mut().record_platform(p, false)?;
+    }
     let engine = build_engine(&session, options, sources.clone());
     let registry = calls::Registry::from_engine(&engine);
 

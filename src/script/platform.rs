@@ -50,6 +50,9 @@ impl ScriptModule for PlatformModule {
                     file = path.into();
                 }
                 let p = Platform::from_file(&file).map_err(lib_err("platform"))?;
+                sess.borrow_mut()
+                    .record_platform(&p, true)
+                    .map_err(lib_err("platform"))?;
                 let out = describe(&p);
                 tracing::info!(platform = %p.name, file = %file.display(), "platform selected");
                 sess.borrow_mut().devices.select(p);

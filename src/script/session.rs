@@ -119,6 +119,27 @@ impl Session {
         }
     }
 
+    /// Records the files the run's devices are read from in the manifest (checked unchanged on
+    /// resume): `p`'s own file when a script opened it (`opened_by_script`, `platform(path)`; a
+    /// `--platform` file is the manifest's `platform`), and every file it names.
+    pub fn record_platform(
+        &mut self,
+        p: &crate::device::Platform,
+        opened_by_script: bool,
+    ) -> Result<(), StoreError> {
+        let Some(file) = &p.path else {
+            return Ok(());
+        };
+        if opened_by_script {
+            self.run.record_platform_file(file, "platform()")?;
+        }
+        for (key, named) in &p.files {
+            let by = format!("{} {key}", file.display());
+            self.run.record_platform_file(named, &by)?;
+        }
+        Ok(())
+    }
+
     pub fn run(&self) -> &Run {
         &self.run
     }

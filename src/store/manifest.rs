@@ -39,6 +39,18 @@ pub struct ScriptRecord {
     pub text: String,
 }
 
+/// A file the run's devices were read from besides the `--platform` file: a platform file opened
+/// by `platform(path)` in the script, or a file a platform file names (`[stage] parameters`,
+/// `[stage] map`, `[microscope] template`, a capture `path`). Checked unchanged on resume.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct PlatformFile {
+    /// Absolute path.
+    pub path: String,
+    pub sha256: String,
+    /// Who opened it: `platform()`, or `<platform file> [section] key`.
+    pub named_by: String,
+}
+
 /// An error that ended the run, with its position when the script caused it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ErrorRecord {
@@ -129,4 +141,9 @@ pub struct Manifest {
     /// file, unchanged, or refuse.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub platform: Option<ScriptRecord>,
+    /// Every other file the devices were read from (platform files opened by `platform(path)`,
+    /// the files platform files name), once per path with its SHA-256: a resume and a merge
+    /// refuse, naming the file, when one changed.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub platform_files: Vec<PlatformFile>,
 }

@@ -19,10 +19,10 @@ mod unit;
 pub use listing::{check_table, list_runs, open_manifest, summarize, RunSummary, TableSummary};
 pub use lock::{read_holder, LockHolder};
 pub use manifest::{
-    ErrorRecord, Manifest, ResumeRecord, RunStatus, ScriptRecord, TableColumn, TableLayout,
-    TableRecord,
+    ErrorRecord, Manifest, PlatformFile, ResumeRecord, RunStatus, ScriptRecord, TableColumn,
+    TableLayout, TableRecord,
 };
-pub use run::{sha256_hex, verify_platform, Run, RunSpec, DEFAULT_RUNS_DIR};
+pub use run::{sha256_hex, verify_platform, verify_platform_files, Run, RunSpec, DEFAULT_RUNS_DIR};
 pub use schema::{ColumnDef, Dtype, TableDef};
 pub use table::{unit_of, units_of, validate_name, TableBuf, Value};
 pub use unit::{committed_units, UnitChecksums, UnitRecord, UnitReuse};

@@ -158,6 +158,7 @@ impl Run {
             units_completed: 0,
             shard: None,
             platform: None,
+            platform_files: Vec::new(),
             tables: BTreeMap::new(),
         };
         let run = Run {
@@ -277,7 +278,9 @@ impl Run {
     /// The platform file a resumed run continues on: the recorded one (checked unchanged) when
     /// `given` is `None`; else `given`, which must have the recorded contents. A run started on
     /// the embedded platform resumes only without `--platform`.
+    /// Every file in `platform_files` must be unchanged too (else the error names it).
     pub fn platform_for_resume(&self, given: Option<&Path>) -> Result<Option<PathBuf>, StoreError> {
+        verify_platform_files(&self.manifest)?;
         let recorded = self.manifest.platform.as_ref();
         match (recorded, given) {
             (None, None) => Ok(None),
@@ -302,6 +305,31 @@ impl Run {
 
     pub fn manifest(&self) -> &Manifest {
         &self.manifest
+    }
+
+    /// Records `path`, a file the run's devices are read from (opened by `platform(path)`, or
+    /// named by a platform file: `named_by`), with its SHA-256, once per path. A file recorded
+    /// before with other contents (changed while the run ran, or since it was started) is
+    /// refused, naming it.
+    pub fn record_platform_file(&mut self, path: &Path, named_by: &str) -> Result<(), StoreError> {
+        let path = std::path::absolute(path)
+            .unwrap_or_else(|_| path.to_path_buf())
+            .display()
+            .to_string();
+        if let Some(r) = self.manifest.platform_files.iter().find(|r| r.path == path) {
+            return verify_file(&r.path, &r.sha256);
+        }
+        let bytes = std::fs::read(&path).map_err(|e| StoreError::PlatformChanged {
+            path: path.clone(),
+            reason: format!("cannot be read ({e})"),
+            sha256: "none".into(),
+        })?;
+        self.manifest.platform_files.push(super::PlatformFile {
+            path,
+            sha256: sha256_hex(&bytes),
+            named_by: named_by.to_string(),
+        });
+        self.save_manifest()
     }
 
     /// Records an imported module's text (once per path).
@@ -867,13 +895,26 @@ mod tests {
 
 /// Checks that the recorded platform file `r` is still there with the recorded contents.
 pub fn verify_platform(r: &ScriptRecord) -> Result<(), StoreError> {
+    verify_file(&r.path, &r.sha256)
+}
+
+/// Checks every file of `m.platform_files` (opened by `platform()`, named by a platform file)
+/// like [`verify_platform`].
+pub fn verify_platform_files(m: &Manifest) -> Result<(), StoreError> {
+    m.platform_files
+        .iter()
+        .try_for_each(|r| verify_file(&r.path, &r.sha256))
+}
+
+/// The file at `path` must have SHA-256 `sha256`; else [`StoreError::PlatformChanged`].
+fn verify_file(path: &str, sha256: &str) -> Result<(), StoreError> {
     let changed = |reason: String| StoreError::PlatformChanged {
-        path: r.path.clone(),
+        path: path.to_string(),
         reason,
-        sha256: r.sha256.clone(),
+        sha256: sha256.to_string(),
     };
-    let text = std::fs::read(&r.path).map_err(|e| changed(format!("cannot be read ({e})")))?;
-    if sha256_hex(&text) != r.sha256 {
+    let text = std::fs::read(path).map_err(|e| changed(format!("cannot be read ({e})")))?;
+    if sha256_hex(&text) != sha256 {
         return Err(changed(format!(
             "changed since (sha256 now {})",
             sha256_hex(&text)

@@ -164,7 +164,7 @@ pub fn prepare_merge(target: &Path, shards: &[PathBuf]) -> Result<MergePlan, Sha
                     p.path.clone()
                 })
         };
-        let checks: [(&'static str, bool, String); 5] = [
+        let checks: [(&'static str, bool, String); 6] = [
             (
                 "the script",
                 f.script.sha256 == m.script.sha256,
@@ -185,6 +185,15 @@ pub fn prepare_merge(target: &Path, shards: &[PathBuf]) -> Result<MergePlan, Sha
                 "the platform file",
                 f.platform.as_ref().map(|p| &p.sha256) == m.platform.as_ref().map(|p| &p.sha256),
                 platform_of(f),
+            ),
+            (
+                "the files the platform was read from",
+                f.platform_files == m.platform_files,
+                f.platform_files
+                    .iter()
+                    .map(|p| p.path.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", "),
             ),
         ];
         if let Some((what, _, first)) = checks.into_iter().find(|c| !c.1) {
@@ -217,6 +226,7 @@ pub fn prepare_merge(target: &Path, shards: &[PathBuf]) -> Result<MergePlan, Sha
     if let Some(p) = &first.platform {
         super::verify_platform(p)?;
     }
+    super::verify_platform_files(&first)?;
     let units_dir = target.join("units");
     fs::create_dir_all(&units_dir).map_err(|e| StoreError::io(&units_dir, e))?;
     let mut units = 0;
