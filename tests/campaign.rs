@@ -465,22 +465,8 @@ fn a_merge_runs_on_the_shards_platform_file_or_refuses_naming_it() {
 /// Runs `nanompc run SCRIPT --out OUT --quiet ARGS…`, expecting the script's `throw` (status
 /// `failed`); returns the run folder.
 fn run_failed(script: &Path, out: &Path, args: &[&str]) -> PathBuf {
-    let o = common::bin()
-        .arg("run")
-        .arg(script)
-        .arg("--out")
-        .arg(out)
-        .arg("--quiet")
-        .args(args)
-        .output()
-        .unwrap();
+    let (o, run) = common::run_in(script, out, args, None);
     assert_ne!(o.status.code(), Some(0), "the script throws");
-    let run = std::fs::read_dir(out)
-        .unwrap()
-        .next()
-        .unwrap()
-        .unwrap()
-        .path();
     let (m, _) = nanompc::store::open_manifest(&run).unwrap();
     assert_eq!(m.status, nanompc::store::RunStatus::Failed);
     run

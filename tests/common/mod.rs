@@ -23,9 +23,14 @@ pub fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
-/// Runs `nanompc run SCRIPT --out OUT --quiet ARGS…` (on `threads` rayon threads if given),
-/// asserts exit code 0 and returns the one run folder under OUT.
-pub fn run_ok(script: &Path, out: &Path, args: &[&str], threads: Option<usize>) -> PathBuf {
+/// Runs `nanompc run SCRIPT --out OUT --quiet ARGS…` (on `threads` rayon threads if given);
+/// returns the process output and the one run folder under OUT.
+pub fn run_in(
+    script: &Path,
+    out: &Path,
+    args: &[&str],
+    threads: Option<usize>,
+) -> (Output, PathBuf) {
     let mut cmd = bin();
     if let Some(n) = threads {
         cmd.env("RAYON_NUM_THREADS", n.to_string());
@@ -39,13 +44,19 @@ pub fn run_ok(script: &Path, out: &Path, args: &[&str], threads: Option<usize>) 
         .args(args)
         .output()
         .unwrap();
-    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     let mut runs: Vec<PathBuf> = std::fs::read_dir(out)
         .unwrap()
         .map(|e| e.unwrap().path())
         .collect();
     assert_eq!(runs.len(), 1, "one run folder under {}", out.display());
-    runs.pop().unwrap()
+    (o, runs.pop().unwrap())
+}
+
+/// [`run_in`], asserting exit code 0; returns the run folder.
+pub fn run_ok(script: &Path, out: &Path, args: &[&str], threads: Option<usize>) -> PathBuf {
+    let (o, run) = run_in(script, out, args, threads);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    run
 }
 
 /// Columns that measure the machine (solver wall times), the only ones that differ between runs
