@@ -102,20 +102,42 @@ fn every_registered_function_is_documented() {
     );
 }
 
-/// The column lists of the trial tables in the scripting reference are the tables' definitions
-/// (`mpc::tables`), name for name and in order.
+/// The column lists of the native tables in the scripting reference are the tables'
+/// definitions (`mpc::tables`, `geometry::tables`, `script::campaign`), name for name and in
+/// order: a row of the trials' table of tables, or "`name` (`a, b, …`)" in the campaign text.
 #[test]
-fn the_documented_trial_table_columns_are_their_definitions() {
+fn the_documented_table_columns_are_their_definitions() {
+    use nanompc::geometry::tables::{OBSTACLES_TABLE, PATHS_TABLE};
     use nanompc::mpc::tables::{STEPS_TABLE, TRACE_TABLE, TRIALS_TABLE};
+    use nanompc::script::campaign::{CLEARANCE_TABLE, SCENARIO_OBSTACLES_TABLE};
     let text = doc();
-    for def in [STEPS_TABLE, TRACE_TABLE, TRIALS_TABLE] {
+    for def in [
+        STEPS_TABLE,
+        TRACE_TABLE,
+        TRIALS_TABLE,
+        PATHS_TABLE,
+        OBSTACLES_TABLE,
+    ] {
         let prefix = format!("| `{}` | ", def.name);
         let row = text
             .lines()
+            .skip_while(|l| !l.starts_with("| table | rows | columns |"))
+            .take_while(|l| l.starts_with('|'))
             .find(|l| l.starts_with(&prefix))
             .unwrap_or_else(|| panic!("no row for `{}` in docs/scripting.md", def.name));
         let cell = row.trim_end_matches('|').rsplit('|').next().unwrap().trim();
         let documented: Vec<&str> = cell.trim_matches('`').split(", ").collect();
+        assert_eq!(documented, def.column_names(), "table `{}`", def.name);
+    }
+    let flat = text.replace('\n', " ");
+    for def in [SCENARIO_OBSTACLES_TABLE, CLEARANCE_TABLE] {
+        let start = format!("`{}` (`", def.name);
+        let at = flat
+            .find(&start)
+            .unwrap_or_else(|| panic!("no column list of `{}` in docs/scripting.md", def.name))
+            + start.len();
+        let list = &flat[at..at + flat[at..].find('`').unwrap()];
+        let documented: Vec<&str> = list.split(", ").map(str::trim).collect();
         assert_eq!(documented, def.column_names(), "table `{}`", def.name);
     }
 }

@@ -3,6 +3,7 @@
 
 pub mod obstacle;
 pub mod path;
+pub mod tables;
 
 pub use obstacle::{Obstacle, ObstacleFrame};
 pub use path::{FrenetFrame, Path, PathSpec, Projection, Vec2};

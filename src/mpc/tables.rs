@@ -10,9 +10,8 @@ use polars::prelude::*;
 /// Column definitions of the trial tables (a name shared by two tables is one definition).
 pub mod col {
     use crate::store::ColumnDef;
+    pub use crate::store::{EXPERIMENT, TRIAL};
 
-    pub const EXPERIMENT: ColumnDef = ColumnDef::str("experiment");
-    pub const TRIAL: ColumnDef = ColumnDef::i64("trial");
     pub const K: ColumnDef = ColumnDef::i64("k");
     pub const T_S: ColumnDef = ColumnDef::f64("t_s");
     pub const X_UM: ColumnDef = ColumnDef::f64("x_um");

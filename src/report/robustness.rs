@@ -9,6 +9,7 @@
 use super::canvas::{color, FigureSpec, Line, Markers, Panel, Stroke};
 use super::tables::{f64s, strs, RunData};
 use super::{ImageFormat, ReportError, FIGURES_DIR};
+use crate::script::campaign as ct;
 // Columns of the trial tables (`steps`, `trace`, `trials`).
 use crate::mpc::tables::col as tc;
 use polars::prelude::*;
@@ -65,10 +66,10 @@ fn success(r: &Row) -> bool {
 /// The markdown of the robustness section (figures written under `<run>/figures/`), or None when
 /// the run has no campaign.
 pub fn section(dir: &Path, run: &RunData, svg: bool) -> Result<Option<String>, ReportError> {
-    let (Some(scen), Some(trials)) = (read(dir, "scenarios"), run.trials.as_ref()) else {
+    let (Some(scen), Some(trials)) = (read(dir, ct::SCENARIOS), run.trials.as_ref()) else {
         return Ok(None);
     };
-    let clearance = read(dir, "clearance");
+    let clearance = read(dir, ct::CLEARANCE_TABLE.name);
     let key = |df: &DataFrame, i: usize| -> Option<(String, i64)> {
         let e = strs(df, "experiment")?.get(i)?.clone();
         let t = f64s(df, "trial")?.get(i).copied()? as i64;
@@ -83,8 +84,8 @@ pub fn section(dir: &Path, run: &RunData, svg: bool) -> Result<Option<String>, R
     }
     let mut margin: HashMap<(String, i64), (f64, bool)> = HashMap::new();
     if let Some(c) = &clearance {
-        let m = f64s(c, "min_margin_um").unwrap_or_default();
-        let col = f64s(c, "collision_exact").unwrap_or_default();
+        let m = f64s(c, ct::col::MIN_MARGIN_UM.name).unwrap_or_default();
+        let col = f64s(c, ct::col::COLLISION_EXACT.name).unwrap_or_default();
         for i in 0..c.height() {
             if let Some(k) = key(c, i) {
                 let v = (*m.get(i).unwrap_or(&f64::NAN), col.get(i) == Some(&1.0));

@@ -3,7 +3,10 @@
 //! type. A missing table becomes a note; a table the run has but whose file is missing or
 //! damaged is an error naming the file (a report never silently leaves data out).
 
+// Columns of the geometry tables (`paths`, `obstacles`) and of the campaign tables.
 use super::ReportError;
+use crate::geometry::tables::{self as gt, col as gc};
+use crate::script::campaign::{self as ct, col as cc};
 // Columns of the trial tables (`steps`, `trace`, `trials`).
 use crate::mpc::tables::col as tc;
 use crate::store::{self, parquet, Manifest};
@@ -260,12 +263,12 @@ impl RunData {
         let mut steps = load_table(dir, &manifest, "steps")?;
         let mut trace = load_table(dir, &manifest, "trace")?;
         let mut trials = load_table(dir, &manifest, "trials")?;
-        let obstacles = load_table(dir, &manifest, "obstacles")?;
-        let paths = load_table(dir, &manifest, "paths")?;
+        let obstacles = load_table(dir, &manifest, gt::OBSTACLES_TABLE.name)?;
+        let paths = load_table(dir, &manifest, gt::PATHS_TABLE.name)?;
         let map_residuals = load_table(dir, &manifest, "map_residuals")?;
-        let scenarios = load_table(dir, &manifest, "scenarios")?;
-        let scenario_obstacles = load_table(dir, &manifest, "scenario_obstacles")?;
-        let clearance = load_table(dir, &manifest, "clearance")?;
+        let scenarios = load_table(dir, &manifest, ct::SCENARIOS)?;
+        let scenario_obstacles = load_table(dir, &manifest, ct::SCENARIO_OBSTACLES_TABLE.name)?;
+        let clearance = load_table(dir, &manifest, ct::CLEARANCE_TABLE.name)?;
         if let Some(df) = steps.take() {
             steps = normalize(df, "steps", &[tc::K.name, tc::T_S.name], None, &mut notes)?;
         }
@@ -308,9 +311,9 @@ impl RunData {
         let Some(df) = &self.obstacles else {
             return Vec::new();
         };
-        let cols: Vec<Option<Vec<f64>>> = ["cx_um", "cy_um", "r_c_um", "r_s_um"]
+        let cols: Vec<Option<Vec<f64>>> = [gc::CX_UM, gc::CY_UM, gc::R_C_UM, gc::R_S_UM]
             .iter()
-            .map(|c| f64s(df, c))
+            .map(|c| f64s(df, c.name))
             .collect();
         let (Some(cx), Some(cy), Some(rc), Some(rs)) = (&cols[0], &cols[1], &cols[2], &cols[3])
         else {
@@ -326,9 +329,9 @@ impl RunData {
     /// Sampled reference path of an experiment (x, y) [µm], in arclength order.
     pub fn path_of(&self, experiment: &str) -> Option<Vec<(f64, f64)>> {
         let df = self.paths.as_ref()?;
-        let x = f64s(df, "x_um")?;
-        let y = f64s(df, "y_um")?;
-        let s = f64s(df, "s_um");
+        let x = f64s(df, gc::X_UM.name)?;
+        let y = f64s(df, gc::Y_UM.name)?;
+        let s = f64s(df, gc::S_UM.name);
         let exp = strs(df, "experiment");
         let mut pts: Vec<(f64, f64, f64)> = (0..df.height())
             .filter(|&i| exp.as_ref().is_none_or(|e| e[i] == experiment))
@@ -416,9 +419,9 @@ impl RunData {
         let Some(df) = &self.scenario_obstacles else {
             return Vec::new();
         };
-        let cols: Vec<Option<Vec<f64>>> = ["trial", "cx_um", "cy_um", "r_c_um", "r_s_um"]
+        let cols: Vec<Option<Vec<f64>>> = [cc::TRIAL, cc::CX_UM, cc::CY_UM, cc::R_C_UM, cc::R_S_UM]
             .iter()
-            .map(|c| f64s(df, c))
+            .map(|c| f64s(df, c.name))
             .collect();
         let (Some(t), Some(cx), Some(cy), Some(rc), Some(rs), Some(exp)) = (
             &cols[0],
@@ -451,7 +454,7 @@ impl RunData {
                 .collect()
         };
         if let Some(c) = &self.clearance {
-            let worst = rows(c, "min_margin_um")
+            let worst = rows(c, cc::MIN_MARGIN_UM.name)
                 .into_iter()
                 .filter(|r| r.1.is_finite())
                 .min_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
@@ -460,7 +463,7 @@ impl RunData {
             }
         }
         let obstacles = self.scenario_obstacles.as_ref()?;
-        let mut trials = rows(obstacles, "trial");
+        let mut trials = rows(obstacles, cc::TRIAL.name);
         trials.sort_by_key(|r| r.0);
         trials.first().map(|r| (r.0, f64::NAN))
     }
@@ -472,7 +475,7 @@ impl RunData {
         let (exp, t, spec) = (
             strs(df, "experiment")?,
             f64s(df, "trial")?,
-            strs(df, "path_spec")?,
+            strs(df, cc::PATH_SPEC.name)?,
         );
         let i = (0..df.height()).find(|&i| exp[i] == experiment && t[i] as i64 == trial)?;
         let spec: crate::geometry::PathSpec = serde_json::from_str(&spec[i]).ok()?;

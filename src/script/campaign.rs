@@ -146,6 +146,67 @@ pub struct Clearance {
     pub collision: bool,
 }
 
+/// Column definitions of the campaign tables `scenario_obstacles` and `clearance` (the
+/// `scenarios` columns depend on what each campaign draws: [`scenario_row`]).
+pub mod col {
+    /// The obstacle columns are those of `obstacles` (`geometry::tables`).
+    pub use crate::geometry::tables::col::{CX_UM, CY_UM, R_C_UM, R_S_UM};
+    use crate::store::ColumnDef;
+    pub use crate::store::{EXPERIMENT, TRIAL};
+
+    pub const OBSTACLE: ColumnDef = ColumnDef::i64("obstacle");
+    pub const OFFSET_UM: ColumnDef = ColumnDef::f64("offset_um");
+    pub const MIN_RHO_EXACT_UM: ColumnDef = ColumnDef::f64("min_rho_exact_um");
+    pub const MIN_MARGIN_UM: ColumnDef = ColumnDef::f64("min_margin_um");
+    pub const MIN_MARGIN_SAMPLES_UM: ColumnDef = ColumnDef::f64("min_margin_samples_um");
+    pub const NEAREST_OBSTACLE: ColumnDef = ColumnDef::i64("nearest_obstacle");
+    pub const COLLISION_EXACT: ColumnDef = ColumnDef::bool("collision_exact");
+    /// `scenarios`: the reference path of the trial as JSON (a `PathSpec`).
+    pub const PATH_SPEC: ColumnDef = ColumnDef::str("path_spec");
+}
+
+/// `scenarios`: one row per trial, every parameter it ran with ([`scenario_row`]).
+pub const SCENARIOS: &str = "scenarios";
+
+/// `scenario_obstacles`: the obstacles of each trial.
+pub const SCENARIO_OBSTACLES_TABLE: crate::store::TableDef = crate::store::TableDef {
+    name: "scenario_obstacles",
+    columns: &[
+        col::EXPERIMENT,
+        col::TRIAL,
+        col::OBSTACLE,
+        col::CX_UM,
+        col::CY_UM,
+        col::R_C_UM,
+        col::R_S_UM,
+        col::OFFSET_UM,
+    ],
+};
+
+/// `clearance`: the exact clearance of each trial ([`Clearance`]).
+pub const CLEARANCE_TABLE: crate::store::TableDef = crate::store::TableDef {
+    name: "clearance",
+    columns: &[
+        col::EXPERIMENT,
+        col::TRIAL,
+        col::MIN_RHO_EXACT_UM,
+        col::MIN_MARGIN_UM,
+        col::MIN_MARGIN_SAMPLES_UM,
+        col::NEAREST_OBSTACLE,
+        col::COLLISION_EXACT,
+    ],
+};
+
+/// A row of `def`: its columns' names with `values`, in the definition's order.
+fn row_of(def: &crate::store::TableDef, values: Vec<Value>) -> Vec<(String, Value)> {
+    assert_eq!(values.len(), def.columns.len(), "table `{}`", def.name);
+    def.columns
+        .iter()
+        .map(|c| c.name.to_string())
+        .zip(values)
+        .collect()
+}
+
 /// Distance from `c` to the segment a–b [µm].
 fn segment_distance(a: Vec2, b: Vec2, c: Vec2) -> f64 {
     let ab = sub(b, a);
@@ -360,7 +421,7 @@ fn scenario_row(d: &Drawn, trial: u64, seed: u64) -> RhaiResult<Vec<(String, Val
     put("path_kind", Value::Str(e.path.spec().kind().to_string()));
     put("path_length_um", Value::F64(e.path.length_um()));
     let spec = serde_json::to_string(e.path.spec()).expect("path specs serialize");
-    put("path_spec", Value::Str(spec));
+    put(col::PATH_SPEC.name, Value::Str(spec));
     put("desired_speed_um_s", Value::F64(e.mpc.desired_speed_um_s));
     let extra = d.extra.unwrap_or(SensorExtra {
         noise_um: 0.0,
@@ -479,34 +540,37 @@ fn append_campaign_rows(
             .and_then(|t| t.push_row(row))
             .map_err(lib_err("campaign"))
     };
-    push(&mut s, "scenarios", row)?;
+    push(&mut s, SCENARIOS, row)?;
     for (k, o) in d.exp.obstacles.iter().enumerate() {
         let c = o.center_um();
-        let row = vec![
-            ("experiment".to_string(), Value::Str(name.into())),
-            ("trial".into(), Value::I64(trial as i64)),
-            ("obstacle".into(), Value::I64(k as i64)),
-            ("cx_um".into(), Value::F64(c[0])),
-            ("cy_um".into(), Value::F64(c[1])),
-            ("r_c_um".into(), Value::F64(o.r_c_um())),
-            ("r_s_um".into(), Value::F64(o.r_s_um())),
-            ("offset_um".into(), Value::F64(d.exp.path.distance_um(c))),
-        ];
-        push(&mut s, "scenario_obstacles", row)?;
+        let row = row_of(
+            &SCENARIO_OBSTACLES_TABLE,
+            vec![
+                Value::Str(name.into()),
+                Value::I64(trial as i64),
+                Value::I64(k as i64),
+                Value::F64(c[0]),
+                Value::F64(c[1]),
+                Value::F64(o.r_c_um()),
+                Value::F64(o.r_s_um()),
+                Value::F64(d.exp.path.distance_um(c)),
+            ],
+        );
+        push(&mut s, SCENARIO_OBSTACLES_TABLE.name, row)?;
     }
-    let row = vec![
-        ("experiment".to_string(), Value::Str(name.into())),
-        ("trial".into(), Value::I64(trial as i64)),
-        ("min_rho_exact_um".into(), Value::F64(clearance.min_rho_um)),
-        ("min_margin_um".into(), Value::F64(clearance.min_margin_um)),
-        (
-            "min_margin_samples_um".into(),
+    let row = row_of(
+        &CLEARANCE_TABLE,
+        vec![
+            Value::Str(name.into()),
+            Value::I64(trial as i64),
+            Value::F64(clearance.min_rho_um),
+            Value::F64(clearance.min_margin_um),
             Value::F64(clearance.min_margin_samples_um),
-        ),
-        ("nearest_obstacle".into(), Value::I64(clearance.obstacle)),
-        ("collision_exact".into(), Value::Bool(clearance.collision)),
-    ];
-    push(&mut s, "clearance", row)
+            Value::I64(clearance.obstacle),
+            Value::Bool(clearance.collision),
+        ],
+    );
+    push(&mut s, CLEARANCE_TABLE.name, row)
 }
 
 /// The trial indices of `n`: an int (0..n−1) or an array of indices (to re-run some alone).

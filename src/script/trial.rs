@@ -560,16 +560,18 @@ pub fn trials_summary(results: &[Map]) -> String {
 fn record_geometry(session: &SessionRef, exp: &Experiment) -> RhaiResult<()> {
     let mut s = session.borrow_mut();
     let already = s
-        .table_ref("paths")
+        .table_ref(crate::geometry::tables::PATHS_TABLE.name)
         .map(|t| {
             t.frame()
                 .ok()
                 .and_then(|f| {
-                    f.column("experiment").ok().map(|c| {
-                        c.str()
-                            .map(|c| c.iter().any(|v| v == Some(exp.name.as_str())))
-                            .unwrap_or(false)
-                    })
+                    f.column(crate::geometry::tables::col::EXPERIMENT.name)
+                        .ok()
+                        .map(|c| {
+                            c.str()
+                                .map(|c| c.iter().any(|v| v == Some(exp.name.as_str())))
+                                .unwrap_or(false)
+                        })
                 })
                 .unwrap_or(false)
         })
@@ -577,28 +579,13 @@ fn record_geometry(session: &SessionRef, exp: &Experiment) -> RhaiResult<()> {
     if already || s.in_unit() {
         return Ok(());
     }
-    let pts = exp.path.samples_um();
-    let step = exp.path.step_um();
-    let df = df!(
-        "experiment" => vec![exp.name.as_str(); pts.len()],
-        "s_um" => (0..pts.len()).map(|i| i as f64 * step).collect::<Vec<_>>(),
-        "x_um" => pts.iter().map(|p| p[0]).collect::<Vec<_>>(),
-        "y_um" => pts.iter().map(|p| p[1]).collect::<Vec<_>>(),
-    )
-    .map_err(lib_err("trial"))?;
-    s.append_frame("paths", "paths", df)
+    use crate::geometry::tables::{self, OBSTACLES_TABLE, PATHS_TABLE};
+    let df = tables::paths_frame(&exp.name, &exp.path).map_err(lib_err("trial"))?;
+    s.append_frame(PATHS_TABLE.name, PATHS_TABLE.name, df)
         .map_err(lib_err("trial"))?;
     if !exp.obstacles.is_empty() {
-        let ob = &exp.obstacles;
-        let df = df!(
-            "experiment" => vec![exp.name.as_str(); ob.len()],
-            "cx_um" => ob.iter().map(|o| o.center_um()[0]).collect::<Vec<_>>(),
-            "cy_um" => ob.iter().map(|o| o.center_um()[1]).collect::<Vec<_>>(),
-            "r_c_um" => ob.iter().map(|o| o.r_c_um()).collect::<Vec<_>>(),
-            "r_s_um" => ob.iter().map(|o| o.r_s_um()).collect::<Vec<_>>(),
-        )
-        .map_err(lib_err("trial"))?;
-        s.append_frame("obstacles", "obstacles", df)
+        let df = tables::obstacles_frame(&exp.name, &exp.obstacles).map_err(lib_err("trial"))?;
+        s.append_frame(OBSTACLES_TABLE.name, OBSTACLES_TABLE.name, df)
             .map_err(lib_err("trial"))?;
     }
     Ok(())

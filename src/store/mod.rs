@@ -23,7 +23,7 @@ pub use manifest::{
     TableLayout, TableRecord,
 };
 pub use run::{sha256_hex, verify_platform, verify_platform_files, Run, RunSpec, DEFAULT_RUNS_DIR};
-pub use schema::{ColumnDef, Dtype, TableDef};
+pub use schema::{ColumnDef, Dtype, TableDef, EXPERIMENT, TRIAL};
 pub use table::{unit_of, units_of, validate_name, TableBuf, Value};
 pub use unit::{committed_units, UnitChecksums, UnitRecord, UnitReuse};
 

@@ -73,6 +73,10 @@ impl ColumnDef {
     }
 }
 
+/// The join keys of the per-trial tables: the experiment's name and the trial's index.
+pub const EXPERIMENT: ColumnDef = ColumnDef::str("experiment");
+pub const TRIAL: ColumnDef = ColumnDef::i64("trial");
+
 /// A native table: its name and columns in table order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct TableDef {
