@@ -169,6 +169,143 @@ fn a_trial_rerun_alone_or_on_one_thread_gives_the_same_rows() {
     }
 }
 
+/// `nanompc report` on a campaign: Fig. 7 shows the trial with the smallest exact min ρ − r_s
+/// (`clearance`) over its own reference (`scenarios.path_spec`) with its own obstacles
+/// (`scenario_obstacles`), Fig. 9 that trial's ρ(t) with its r_s; Fig. 8 (trials overlaid at a
+/// shared obstacle) and Figs. 5–6 (paths without obstacles) say why they do not apply.
+#[test]
+fn a_campaign_report_draws_the_worst_trial_with_its_obstacles() {
+    let d = tempfile::tempdir().unwrap();
+    let run = run_ok(&robustness_script(), d.path(), FAST, None);
+    let o = common::bin().arg("report").arg(&run).output().unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", common::stderr(&o));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    let clearance = table(&run, "clearance");
+    let margins = floats(&clearance, "min_margin_um");
+    let trials = clearance.column("trial").unwrap().i64().unwrap().clone();
+    let (worst, margin) = margins
+        .iter()
+        .zip(trials.iter())
+        .map(|(m, t)| (t.unwrap(), *m))
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .unwrap();
+    let md = std::fs::read_to_string(run.join("report.md")).unwrap();
+    for text in [&*stdout, &*md] {
+        assert!(!text.contains("Fig. 7 skipped"), "{text}");
+        assert!(!text.contains("Fig. 9 skipped"), "{text}");
+        assert!(
+            text.contains("Fig. 8 skipped: only campaign experiments (`robustness`)"),
+            "{text}"
+        );
+        assert!(
+            text.contains("Fig. 5 skipped: no path-following experiment"),
+            "{text}"
+        );
+        assert!(!text.contains("no `obstacles` table rows"), "{text}");
+    }
+    assert!(md.contains("fig07_obstacle_trials.png"), "{md}");
+    assert!(run.join("figures/fig07_obstacle_trials.png").is_file());
+    assert!(run.join("figures/fig09_rho.png").is_file());
+
+    let obstacles = table(&run, "scenario_obstacles");
+    let of_worst = obstacles
+        .column("trial")
+        .unwrap()
+        .i64()
+        .unwrap()
+        .equal(worst);
+    let own = obstacles.filter(&of_worst).unwrap();
+    assert!(own.height() >= 1);
+    let fig7 = nanompc::report::figure_spec(&run, 7).unwrap();
+    assert_eq!(fig7.panels.len(), 1);
+    let p = &fig7.panels[0];
+    assert!(
+        p.title.contains(&format!(
+            "worst trial {worst} of 4, exact min ρ − r_s = {margin:.2} µm"
+        )),
+        "{}",
+        p.title
+    );
+    // Filled r_c disc and dashed r_s circle per obstacle of that trial, nobody else's.
+    assert_eq!(p.discs.len(), 2 * own.height());
+    for (k, (cx, cy)) in floats(&own, "cx_um")
+        .iter()
+        .zip(floats(&own, "cy_um"))
+        .enumerate()
+    {
+        assert_eq!(p.discs[2 * k].center, (*cx, cy));
+        assert_eq!(p.discs[2 * k].radius, floats(&own, "r_c_um")[k]);
+        assert_eq!(p.discs[2 * k + 1].radius, floats(&own, "r_s_um")[k]);
+    }
+    // The reference rebuilt from path_spec starts at the scripts' origin and has the length of
+    // `scenarios.path_length_um`.
+    let reference = p
+        .lines
+        .iter()
+        .find(|l| l.label.as_deref() == Some("reference"))
+        .expect("reference line");
+    assert_eq!(reference.points[0], (0.0, 0.0));
+    let length: f64 = reference
+        .points
+        .windows(2)
+        .map(|w| ((w[1].0 - w[0].0).powi(2) + (w[1].1 - w[0].1).powi(2)).sqrt())
+        .sum();
+    let scenarios = table(&run, "scenarios");
+    let row = floats(&scenarios, "trial")
+        .iter()
+        .position(|t| *t == worst as f64)
+        .unwrap();
+    let expected = floats(&scenarios, "path_length_um")[row];
+    assert!(
+        (length - expected).abs() < 1e-6 * expected,
+        "reference {length} µm, scenario {expected} µm"
+    );
+    // The tip line is the worst trial's true trajectory (trace rows of that trial).
+    let trace = table(&run, "trace");
+    let rows = trace.column("trial").unwrap().i64().unwrap().equal(worst);
+    let trace = trace.filter(&rows).unwrap();
+    let tip = p
+        .lines
+        .iter()
+        .find(|l| l.label.as_deref() == Some("tip (true)"))
+        .expect("tip line");
+    assert_eq!(tip.points.len(), trace.height());
+    assert_eq!(
+        tip.points[0],
+        (
+            floats(&trace, "x_true_um")[0],
+            floats(&trace, "y_true_um")[0]
+        )
+    );
+    let fig9 = nanompc::report::figure_spec(&run, 9).unwrap();
+    let p = &fig9.panels[0];
+    assert_eq!(p.lines.len(), 1, "one trial");
+    assert_eq!(p.lines[0].points.len(), trace.height());
+    let min_rho = p.lines[0]
+        .points
+        .iter()
+        .map(|q| q.1)
+        .fold(f64::INFINITY, f64::min);
+    let exact = floats(&clearance, "min_rho_exact_um")
+        [trials.iter().position(|t| t == Some(worst)).unwrap()];
+    assert!(exact <= min_rho + 1e-9, "exact {exact} > sampled {min_rho}");
+    let mut r_s: Vec<f64> = p
+        .hlines
+        .iter()
+        .filter(|h| h.label.as_deref().is_some_and(|l| l.starts_with("r_s")))
+        .map(|h| h.y)
+        .collect();
+    let mut own_r_s = floats(&own, "r_s_um");
+    r_s.sort_by(f64::total_cmp);
+    own_r_s.sort_by(f64::total_cmp);
+    own_r_s.dedup();
+    assert_eq!(r_s, own_r_s);
+    let e = nanompc::report::figure_spec(&run, 8)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("no shared obstacle"), "{e}");
+}
+
 fn merge(target: &Path, shards: &[PathBuf]) -> std::process::Output {
     common::bin()
         .arg("merge")
@@ -344,4 +481,113 @@ fn a_merge_runs_on_the_shards_platform_file_or_refuses_naming_it() {
         err.contains(&format!("platform file {shown} cannot be read")),
         "{err}"
     );
+}
+
+/// Runs `nanompc run SCRIPT --out OUT --quiet ARGS…`, expecting the script's `throw` (status
+/// `failed`); returns the run folder.
+fn run_failed(script: &Path, out: &Path, args: &[&str]) -> PathBuf {
+    let (o, run) = common::run_in(script, out, args, None);
+    assert_ne!(o.status.code(), Some(0), "the script throws");
+    let (m, _) = nanompc::store::open_manifest(&run).unwrap();
+    assert_eq!(m.status, nanompc::store::RunStatus::Failed);
+    run
+}
+
+fn resume(script: &Path, run: &Path) -> std::process::Output {
+    common::bin()
+        .arg("run")
+        .arg(script)
+        .args(["--quiet", "--resume"])
+        .arg(run)
+        .output()
+        .unwrap()
+}
+
+/// The platform file a script opens with `platform(path)` (what the workspace's generated
+/// plan.rhai does for `nanompc serve --platform FILE`) and the files a platform file names (its
+/// `[stage] parameters`, for `platform()` and `--platform` alike) are recorded in the manifest
+/// with their SHA-256; `--resume` refuses, naming the file, when one changed, and continues once
+/// it is restored.
+#[test]
+fn a_resume_refuses_a_changed_platform_or_parameters_file_naming_it() {
+    let d = tempfile::tempdir().unwrap();
+    let params = d.path().join("params.toml");
+    let params_text =
+        std::fs::read_to_string(root().join("characterization/platforms/isir-robotex-sim.toml"))
+            .unwrap();
+    std::fs::write(&params, &params_text).unwrap();
+    let plat = d.path().join("p.toml");
+    let plat_text =
+        "name = \"p\"\n[stage]\ndriver = \"sim\"\nparameters = \"params.toml\"\n".to_string();
+    std::fs::write(&plat, &plat_text).unwrap();
+    let abs = |p: &Path| std::path::absolute(p).unwrap().display().to_string();
+    let body = "let line = path(#{ kind: \"line\", start_um: [0, 0], end_um: [10, 0] });\n\
+                trials(2, #{ experiment: \"r\", path: line, sensor: \"ideal\" });\n";
+    let script = d.path().join("served.rhai");
+    std::fs::write(
+        &script,
+        format!("platform(\"p.toml\");\n{body}throw \"stop here\";\n"),
+    )
+    .unwrap();
+    let run = run_failed(&script, &d.path().join("a"), &[]);
+    let (m, _) = nanompc::store::open_manifest(&run).unwrap();
+    assert_eq!(m.platform, None, "no --platform");
+    let files: Vec<(String, String, String)> = m
+        .platform_files
+        .iter()
+        .map(|f| (f.path.clone(), f.sha256.clone(), f.named_by.clone()))
+        .collect();
+    let sha = |t: &str| nanompc::store::sha256_hex(t.as_bytes());
+    assert_eq!(
+        files,
+        vec![
+            (abs(&plat), sha(&plat_text), "platform()".to_string()),
+            (
+                abs(&params),
+                sha(&params_text),
+                format!("{} [stage] parameters", abs(&plat))
+            ),
+        ]
+    );
+    // The resumed script no longer throws (a changed script is allowed; its units are reused).
+    std::fs::write(&script, format!("platform(\"p.toml\");\n{body}")).unwrap();
+    for (file, text) in [(&plat, &plat_text), (&params, &params_text)] {
+        std::fs::write(file, format!("{text}# edited\n")).unwrap();
+        let o = resume(&script, &run);
+        assert_eq!(o.status.code(), Some(2), "{}", common::stderr(&o));
+        let err = common::stderr(&o);
+        assert!(
+            err.contains(&format!("platform file {} changed since", abs(file))),
+            "{err}"
+        );
+        std::fs::write(file, text).unwrap();
+    }
+    let o = resume(&script, &run);
+    assert_eq!(o.status.code(), Some(0), "{}", common::stderr(&o));
+    assert_eq!(table(&run, "trials").height(), 2);
+
+    // `--platform FILE`: the file is the manifest's `platform`, the files it names are listed.
+    let cli = d.path().join("cli.rhai");
+    std::fs::write(&cli, format!("{body}throw \"stop here\";\n")).unwrap();
+    let run = run_failed(
+        &cli,
+        &d.path().join("b"),
+        &["--platform", plat.to_str().unwrap()],
+    );
+    let (m, _) = nanompc::store::open_manifest(&run).unwrap();
+    assert_eq!(m.platform.unwrap().sha256, sha(&plat_text));
+    assert_eq!(m.platform_files.len(), 1);
+    assert_eq!(m.platform_files[0].path, abs(&params));
+    std::fs::write(&cli, body).unwrap();
+    std::fs::remove_file(&params).unwrap();
+    let o = resume(&cli, &run);
+    assert_eq!(o.status.code(), Some(2), "{}", common::stderr(&o));
+    let err = common::stderr(&o);
+    assert!(
+        err.contains(&format!("platform file {} cannot be read", abs(&params))),
+        "{err}"
+    );
+    std::fs::write(&params, &params_text).unwrap();
+    let o = resume(&cli, &run);
+    assert_eq!(o.status.code(), Some(0), "{}", common::stderr(&o));
 }

@@ -3,7 +3,12 @@
 //! type. A missing table becomes a note; a table the run has but whose file is missing or
 //! damaged is an error naming the file (a report never silently leaves data out).
 
+// Columns of the geometry tables (`paths`, `obstacles`) and of the campaign tables.
 use super::ReportError;
+use crate::geometry::tables::{self as gt, col as gc};
+use crate::script::campaign::{self as ct, col as cc};
+// Columns of the trial tables (`steps`, `trace`, `trials`).
+use crate::mpc::tables::col as tc;
 use crate::store::{self, parquet, Manifest};
 use crate::velocity_map::{MapFile, MapSet};
 use polars::prelude::*;
@@ -35,6 +40,11 @@ pub struct RunData {
     pub trials: Option<DataFrame>,
     pub obstacles: Option<DataFrame>,
     pub paths: Option<DataFrame>,
+    /// Campaign tables (`campaign()`): one row per trial with its `path_spec`, the obstacles of
+    /// each trial, and the exact clearance per trial.
+    pub scenarios: Option<DataFrame>,
+    pub scenario_obstacles: Option<DataFrame>,
+    pub clearance: Option<DataFrame>,
     pub map_residuals: Option<DataFrame>,
     pub maps: Option<LoadedMaps>,
     /// What was missing or unusable, in the order found.
@@ -253,14 +263,17 @@ impl RunData {
         let mut steps = load_table(dir, &manifest, "steps")?;
         let mut trace = load_table(dir, &manifest, "trace")?;
         let mut trials = load_table(dir, &manifest, "trials")?;
-        let obstacles = load_table(dir, &manifest, "obstacles")?;
-        let paths = load_table(dir, &manifest, "paths")?;
+        let obstacles = load_table(dir, &manifest, gt::OBSTACLES_TABLE.name)?;
+        let paths = load_table(dir, &manifest, gt::PATHS_TABLE.name)?;
         let map_residuals = load_table(dir, &manifest, "map_residuals")?;
+        let scenarios = load_table(dir, &manifest, ct::SCENARIOS)?;
+        let scenario_obstacles = load_table(dir, &manifest, ct::SCENARIO_OBSTACLES_TABLE.name)?;
+        let clearance = load_table(dir, &manifest, ct::CLEARANCE_TABLE.name)?;
         if let Some(df) = steps.take() {
-            steps = normalize(df, "steps", &["k", "t_s"], None, &mut notes)?;
+            steps = normalize(df, "steps", &[tc::K.name, tc::T_S.name], None, &mut notes)?;
         }
         if let Some(df) = trace.take() {
-            trace = normalize(df, "trace", &["t_s"], steps.as_ref(), &mut notes)?;
+            trace = normalize(df, "trace", &[tc::T_S.name], steps.as_ref(), &mut notes)?;
         }
         if let Some(df) = trials.take() {
             trials = normalize(df, "trials", &[], steps.as_ref(), &mut notes)?;
@@ -275,6 +288,9 @@ impl RunData {
             trials,
             obstacles,
             paths,
+            scenarios,
+            scenario_obstacles,
+            clearance,
             map_residuals,
             maps,
             notes,
@@ -295,9 +311,9 @@ impl RunData {
         let Some(df) = &self.obstacles else {
             return Vec::new();
         };
-        let cols: Vec<Option<Vec<f64>>> = ["cx_um", "cy_um", "r_c_um", "r_s_um"]
+        let cols: Vec<Option<Vec<f64>>> = [gc::CX_UM, gc::CY_UM, gc::R_C_UM, gc::R_S_UM]
             .iter()
-            .map(|c| f64s(df, c))
+            .map(|c| f64s(df, c.name))
             .collect();
         let (Some(cx), Some(cy), Some(rc), Some(rs)) = (&cols[0], &cols[1], &cols[2], &cols[3])
         else {
@@ -313,9 +329,9 @@ impl RunData {
     /// Sampled reference path of an experiment (x, y) [µm], in arclength order.
     pub fn path_of(&self, experiment: &str) -> Option<Vec<(f64, f64)>> {
         let df = self.paths.as_ref()?;
-        let x = f64s(df, "x_um")?;
-        let y = f64s(df, "y_um")?;
-        let s = f64s(df, "s_um");
+        let x = f64s(df, gc::X_UM.name)?;
+        let y = f64s(df, gc::Y_UM.name)?;
+        let s = f64s(df, gc::S_UM.name);
         let exp = strs(df, "experiment");
         let mut pts: Vec<(f64, f64, f64)> = (0..df.height())
             .filter(|&i| exp.as_ref().is_none_or(|e| e[i] == experiment))
@@ -332,7 +348,7 @@ impl RunData {
     pub fn path_kind_of(&self, experiment: &str) -> Option<String> {
         let df = self.trials.as_ref()?;
         let exp = strs(df, "experiment")?;
-        let kind = strs(df, "path")?;
+        let kind = strs(df, tc::PATH.name)?;
         exp.iter()
             .zip(kind)
             .find(|(e, _)| e.as_str() == experiment)
@@ -350,14 +366,121 @@ impl RunData {
             .collect()
     }
 
-    /// Experiments with obstacles (rows in `obstacles`, or "obstacle" in the name).
+    /// Experiments with obstacles shared by their trials (rows in `obstacles`, or "obstacle" in
+    /// the name), campaigns excluded.
     pub fn obstacle_experiments(&self) -> Vec<String> {
+        let campaigns = self.campaign_experiments();
         self.experiments()
             .into_iter()
             .filter(|e| {
-                !self.obstacles_of(e).is_empty() || e.to_ascii_lowercase().contains("obstacle")
+                !campaigns.contains(e)
+                    && (!self.obstacles_of(e).is_empty()
+                        || e.to_ascii_lowercase().contains("obstacle"))
             })
             .collect()
+    }
+
+    /// Campaign experiments: rows in `scenario_obstacles` or `scenarios` (each trial has its
+    /// own path and obstacles).
+    pub fn campaign_experiments(&self) -> Vec<String> {
+        let named = |df: &Option<DataFrame>| {
+            df.as_ref()
+                .and_then(|d| strs(d, "experiment"))
+                .unwrap_or_default()
+        };
+        let mut own = named(&self.scenario_obstacles);
+        own.extend(named(&self.scenarios));
+        self.experiments()
+            .into_iter()
+            .filter(|e| own.contains(e))
+            .collect()
+    }
+
+    /// Number of trials of `experiment` (in `steps`, else `trials`).
+    pub fn trials_of(&self, experiment: &str) -> usize {
+        let Some(df) = self.steps.as_ref().or(self.trials.as_ref()) else {
+            return 0;
+        };
+        let (Some(exp), Some(t)) = (strs(df, "experiment"), f64s(df, "trial")) else {
+            return 0;
+        };
+        let mut trials: Vec<i64> = (0..df.height())
+            .filter(|&i| exp[i] == experiment)
+            .map(|i| t[i] as i64)
+            .collect();
+        trials.sort_unstable();
+        trials.dedup();
+        trials.len()
+    }
+
+    /// Obstacles of trial `trial` of campaign `experiment` (`scenario_obstacles`):
+    /// (cx, cy, r_c, r_s) [µm].
+    pub fn scenario_obstacles_of(&self, experiment: &str, trial: i64) -> Vec<[f64; 4]> {
+        let Some(df) = &self.scenario_obstacles else {
+            return Vec::new();
+        };
+        let cols: Vec<Option<Vec<f64>>> = [cc::TRIAL, cc::CX_UM, cc::CY_UM, cc::R_C_UM, cc::R_S_UM]
+            .iter()
+            .map(|c| f64s(df, c.name))
+            .collect();
+        let (Some(t), Some(cx), Some(cy), Some(rc), Some(rs), Some(exp)) = (
+            &cols[0],
+            &cols[1],
+            &cols[2],
+            &cols[3],
+            &cols[4],
+            strs(df, "experiment"),
+        ) else {
+            return Vec::new();
+        };
+        (0..df.height())
+            .filter(|&i| exp[i] == experiment && t[i] as i64 == trial)
+            .map(|i| [cx[i], cy[i], rc[i], rs[i]])
+            .collect()
+    }
+
+    /// The trial of campaign `experiment` with the smallest exact min ρ − r_s (`clearance`),
+    /// with that margin [µm]; without `clearance`, the first trial that has obstacles (margin
+    /// NaN).
+    pub fn worst_campaign_trial(&self, experiment: &str) -> Option<(i64, f64)> {
+        let rows = |df: &DataFrame, value: &str| -> Vec<(i64, f64)> {
+            let (Some(exp), Some(t)) = (strs(df, "experiment"), f64s(df, "trial")) else {
+                return Vec::new();
+            };
+            let v = f64s(df, value).unwrap_or_else(|| vec![f64::NAN; df.height()]);
+            (0..df.height())
+                .filter(|&i| exp[i] == experiment)
+                .map(|i| (t[i] as i64, v[i]))
+                .collect()
+        };
+        if let Some(c) = &self.clearance {
+            let worst = rows(c, cc::MIN_MARGIN_UM.name)
+                .into_iter()
+                .filter(|r| r.1.is_finite())
+                .min_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+            if worst.is_some() {
+                return worst;
+            }
+        }
+        let obstacles = self.scenario_obstacles.as_ref()?;
+        let mut trials = rows(obstacles, cc::TRIAL.name);
+        trials.sort_by_key(|r| r.0);
+        trials.first().map(|r| (r.0, f64::NAN))
+    }
+
+    /// Reference path of trial `trial` of campaign `experiment`, rebuilt from its
+    /// `scenarios.path_spec` (x, y) [µm].
+    pub fn scenario_path_of(&self, experiment: &str, trial: i64) -> Option<Vec<(f64, f64)>> {
+        let df = self.scenarios.as_ref()?;
+        let (exp, t, spec) = (
+            strs(df, "experiment")?,
+            f64s(df, "trial")?,
+            strs(df, cc::PATH_SPEC.name)?,
+        );
+        let i = (0..df.height()).find(|&i| exp[i] == experiment && t[i] as i64 == trial)?;
+        let spec: crate::geometry::PathSpec = serde_json::from_str(&spec[i]).ok()?;
+        let path = crate::geometry::Path::from_spec(spec).ok()?;
+        Some(path.samples_um().iter().map(|p| (p[0], p[1])).collect())
     }
 
     /// Step-response experiments (name contains "step", no obstacle).
