@@ -135,13 +135,7 @@ impl Stage for IdealStage {
     }
 
     fn advance(&mut self, dt_s: f64) -> Result<(), PlantError> {
-        if !dt_s.is_finite() || dt_s < 0.0 {
-            return Err(PlantError::OutOfRange {
-                field: "dt_s",
-                value: dt_s,
-                allowed: "finite and at least 0 s".to_string(),
-            });
-        }
+        crate::device::check_dt_s(dt_s)?;
         self.t_s += dt_s;
         for a in Axis::ALL {
             self.roll_periods(a, self.t_s);

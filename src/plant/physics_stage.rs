@@ -87,13 +87,7 @@ impl Stage for PhysicsStage {
     }
 
     fn advance(&mut self, dt_s: f64) -> Result<(), PlantError> {
-        if !dt_s.is_finite() || dt_s < 0.0 {
-            return Err(PlantError::OutOfRange {
-                field: "dt_s",
-                value: dt_s,
-                allowed: "finite and at least 0 s".to_string(),
-            });
-        }
+        crate::device::check_dt_s(dt_s)?;
         self.t_s += dt_s;
         let t = self.t_s;
         for a in &mut self.axes {
