@@ -134,6 +134,25 @@ fn former_clearance_violations_of_the_campaign_keep_r_s() {
     }
 }
 
+/// Former "no progress" stalls of the n = 1000 campaign (docs/mpc.md "Robustness campaign"):
+/// 589 and 684 stopped 4.6 and 16 µm from the end point: the horizon ran on past it into a disc
+/// beside the end (QP infeasible, re-planned steps) or the upper layer avoided an obstacle the
+/// approach does not pass. With the end approach past clear obstacles they complete, keeping
+/// ρ ≥ r_s exactly.
+#[test]
+fn former_stalls_at_the_path_end_complete() {
+    for k in [589, 684] {
+        let d = tempfile::tempdir().unwrap();
+        let only = format!("only={k}");
+        let run = run_ok(&robustness_script(), d.path(), &["--set", &only], None);
+        let trials = table(&run, "trials");
+        let outcome = trials.column("outcome").unwrap().str().unwrap().clone();
+        assert_eq!(outcome.get(0), Some("completed"), "trial {k}");
+        let m = floats(&table(&run, "clearance"), "min_margin_um")[0];
+        assert!(m >= 0.0, "trial {k}: exact min ρ − r_s = {m} µm");
+    }
+}
+
 /// The ideal sensor keeps these tests fast; `only=K` re-runs trial K alone.
 const FAST: &[&str] = &["--set", "sensor=ideal", "--set", "n=4"];
 

@@ -44,6 +44,17 @@ pub fn dot(a: Vec2, b: Vec2) -> f64 {
 pub fn norm(a: Vec2) -> f64 {
     a[0].hypot(a[1])
 }
+/// Distance from `c` to the segment a–b [µm].
+pub fn segment_distance(a: Vec2, b: Vec2, c: Vec2) -> f64 {
+    let ab = sub(b, a);
+    let l2 = dot(ab, ab);
+    let t = if l2 > 0.0 {
+        (dot(sub(c, a), ab) / l2).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    norm(sub(add(a, scale(ab, t)), c))
+}
 /// Rotation by +90°: the left normal of a tangent.
 #[inline]
 pub fn left_normal(t: Vec2) -> Vec2 {

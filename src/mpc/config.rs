@@ -293,6 +293,16 @@ pub struct MpcConfig {
     /// error acts over age + T_h, not T_h alone (trial 918: 3 µm of estimate error at
     /// 6 µm/s with a 2.7 s old frame). `false`: the term covers T_h only (the paper's margin).
     pub clearance_margin_over_age: bool,
+    /// End approach past clear obstacles (an addition): in the end approach (the projection at
+    /// the path's end, the tip steering to the end point) an obstacle whose planning radius
+    /// R(T_h^max) the segment from the tip to the end point does not cut is not avoided by
+    /// the upper layer, and the QP keeps its clearance rows for the first interval only (the
+    /// one flown before the next re-plan). The drive cannot go slower than its floor speed,
+    /// so the horizon predicts the tip running on past the end point (N·T_h at ≥ v_min) into
+    /// discs the tip never goes near: the QP became infeasible, or case 2 steered the tip
+    /// round an obstacle beside the end point (trials 253, 589, 684 stalled 4.6–16 µm from
+    /// the end). `false`: every obstacle as on the way.
+    pub end_approach_past_clear_obstacles: bool,
     /// Clarabel iteration limit and tolerances.
     pub solver_max_iter: u32,
     pub solver_tol: f64,
@@ -355,6 +365,7 @@ impl Default for MpcConfig {
             short_period_inside_planning_radius: true,
             avoidance_period_max_intervals: 2.0,
             clearance_margin_over_age: true,
+            end_approach_past_clear_obstacles: true,
             solver_max_iter: 100,
             solver_tol: 1e-7,
             solver_iterative_refinement: false,
@@ -808,8 +819,9 @@ impl MpcConfig {
     /// margin, rejoin rule, re-plan on infeasibility, deadlock re-plan, goal radius, projection
     /// window from the motion, avoidance frame from the path, margin from the planned speed,
     /// axis-off angle limit, return towards the path, switching radii from the planning radius,
-    /// short period inside the planning radius, period cap in measurement intervals, margin over the measurement's age): the
-    /// controller as it was before them.
+    /// short period inside the planning radius, period cap in measurement intervals, margin
+    /// over the measurement's age, end approach past clear obstacles): the controller as it
+    /// was before them.
     pub fn without_robustness(self) -> MpcConfig {
         MpcConfig {
             obstacle_speed_um_s: 0.0,
@@ -828,6 +840,7 @@ impl MpcConfig {
             short_period_inside_planning_radius: false,
             avoidance_period_max_intervals: 0.0,
             clearance_margin_over_age: false,
+            end_approach_past_clear_obstacles: false,
             ..self
         }
     }

@@ -21,7 +21,9 @@ use super::qp::{LtvQp, QpData, QpStatus, SolveInfo};
 use super::upper::{self, AvoidanceMemory, AxisSwitchMemory, BypassMemory, UpperDecision};
 use super::MpcError;
 use crate::axis::{Axis, Direction, VelocityModel};
-use crate::geometry::path::{add, norm, scale, sub, FrenetFrame, Projection, Vec2};
+use crate::geometry::path::{
+    add, norm, scale, segment_distance, sub, FrenetFrame, Projection, Vec2,
+};
 use crate::geometry::{Obstacle, ObstacleFrame, Path};
 
 /// Tolerance on constraint rows when accepting a candidate plan [row units: V, Hz, µm].
@@ -166,6 +168,11 @@ pub struct Controller {
     exits: Vec<(f64, Vec2)>,
     /// The obstacles with the frame the upper layer uses at this step (reused buffer).
     upper_frames: Vec<ObstacleFrame>,
+    /// Per obstacle: passed by in the end approach this step, its clearance rows dropped
+    /// ([`MpcConfig::end_approach_past_clear_obstacles`]).
+    end_clear: Vec<bool>,
+    /// The upper layer's obstacles without those passed by in the end approach (reused buffer).
+    on_way_frames: Vec<ObstacleFrame>,
 }
 
 /// Shortest period of the end approach [s].
@@ -344,6 +351,8 @@ impl Controller {
             tangent_now: [1.0, 0.0],
             exits,
             upper_frames: frames.clone(),
+            end_clear: vec![false; no],
+            on_way_frames: frames.clone(),
             cfg,
             path,
             obstacles: frames,
@@ -603,7 +612,9 @@ impl Controller {
                     };
                     d.clear_n[k] = nv;
                     d.clear_r_um[k] = r_eff;
-                    d.clear_active[k] = active;
+                    // End approach: rows beyond the first interval of an obstacle passed by
+                    // dropped ([`MpcConfig::end_approach_past_clear_obstacles`]).
+                    d.clear_active[k] = active && !(j > 0 && self.end_clear[o]);
                 }
                 p = add(p, scale(self.nom_vel[j], th));
             }
@@ -710,7 +721,28 @@ impl Controller {
         };
         cfg.desired_speed_um_s = vd;
         let deadlock = self.check_deadlock(now_s, proj.s_um, p0, &frames);
-        let mut dec = upper::decide(&cfg, p0, &frame, &frames, &mut self.memory);
+        // End approach past clear obstacles: an obstacle whose planning radius R(T_h^max) the
+        // segment tip → end point does not cut is not on the way: the upper layer leaves it
+        // out, and the QP keeps its clearance rows for the first interval only (the one flown
+        // before the next re-plan; the horizon beyond it runs on past the end point).
+        self.end_clear.iter_mut().for_each(|c| *c = false);
+        if self.cfg.end_approach_past_clear_obstacles && end_target.is_some() {
+            let end = self.path.end_um();
+            for (c, o) in self.end_clear.iter_mut().zip(&frames) {
+                let r_plan = cfg.planning_radius_um(o.obstacle.r_s_um(), cfg.th_max_s);
+                *c = segment_distance(p0, end, o.obstacle.center_um()) > r_plan;
+            }
+        }
+        let mut on_way = std::mem::take(&mut self.on_way_frames);
+        on_way.clear();
+        on_way.extend(
+            frames
+                .iter()
+                .zip(&self.end_clear)
+                .filter(|(_, &c)| !c)
+                .map(|(f, _)| *f),
+        );
+        let mut dec = upper::decide(&cfg, p0, &frame, &on_way, &mut self.memory);
         let n = self.cfg.horizon_steps;
         // Minor-axis switch-off against each axis' slowest driven speed (map at the floor).
         let mut v_min = [[0.0; 2]; 2];
@@ -733,7 +765,7 @@ impl Controller {
             &mut dec,
             p0,
             &frame,
-            &frames,
+            &on_way,
             v_min,
             &mut self.switch_memory,
         );
@@ -747,7 +779,7 @@ impl Controller {
             &mut dec,
             p0,
             &frame,
-            &frames,
+            &on_way,
             v_min,
             v_now,
             &mut self.bypass_memory,
@@ -773,6 +805,7 @@ impl Controller {
             dec.th_s = cfg.th_min_s;
         }
         self.upper_frames = frames;
+        self.on_way_frames = on_way;
         if end_target.is_some() && self.cfg.goal_radius_um < 5.0 {
             // End approach: a last period no longer than the slowest driven motion needs to
             // cover the distance to the end point (not below 0.5 s), so the tip settles on it

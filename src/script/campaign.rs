@@ -17,7 +17,7 @@ use super::stage::{derived_seed, StageSpec};
 use super::trial::{self, Experiment, SensorSpec, StageChoice, TrialOutput};
 use super::ScriptModule;
 use crate::axis::{Axis, Direction};
-use crate::geometry::path::{dot, norm, sub, Vec2};
+use crate::geometry::path::{norm, segment_distance, sub, Vec2};
 use crate::mpc::{MpcError, PositionSensor, SensorError, SensorReading, TrialRun};
 use crate::store::Value;
 use crate::velocity_map::{MapSet, VelocityMap};
@@ -144,18 +144,6 @@ pub struct Clearance {
     pub obstacle: i64,
     /// Some ρ < r_c (a collision) between or at samples.
     pub collision: bool,
-}
-
-/// Distance from `c` to the segment a–b [µm].
-fn segment_distance(a: Vec2, b: Vec2, c: Vec2) -> f64 {
-    let ab = sub(b, a);
-    let l2 = dot(ab, ab);
-    let t = if l2 > 0.0 {
-        (dot(sub(c, a), ab) / l2).clamp(0.0, 1.0)
-    } else {
-        0.0
-    };
-    norm(sub([a[0] + t * ab[0], a[1] + t * ab[1]], c))
 }
 
 /// The true trajectory of a trial: trace samples and control instants, in time order.
