@@ -122,34 +122,32 @@ fn a_seeded_campaign_slice_completes_with_the_clearance() {
 #[test]
 fn former_clearance_violations_of_the_campaign_keep_r_s() {
     for k in [698, 918, 537] {
-        let d = tempfile::tempdir().unwrap();
-        let only = format!("only={k}");
-        let run = run_ok(&robustness_script(), d.path(), &["--set", &only], None);
-        let trials = table(&run, "trials");
-        let clearance = table(&run, "clearance");
-        let outcome = trials.column("outcome").unwrap().str().unwrap().clone();
-        assert_eq!(outcome.get(0), Some("completed"), "trial {k}");
-        let m = floats(&clearance, "min_margin_um")[0];
-        assert!(m >= 0.0, "trial {k}: exact min ρ − r_s = {m} µm");
+        assert_trial_completes_outside_r_s(k);
     }
+}
+
+/// Re-runs campaign trial `k` alone: `completed`, exact min ρ − r_s ≥ 0.
+fn assert_trial_completes_outside_r_s(k: i64) {
+    let d = tempfile::tempdir().unwrap();
+    let only = format!("only={k}");
+    let run = run_ok(&robustness_script(), d.path(), &["--set", &only], None);
+    let trials = table(&run, "trials");
+    let outcome = trials.column("outcome").unwrap().str().unwrap().clone();
+    assert_eq!(outcome.get(0), Some("completed"), "trial {k}");
+    let m = floats(&table(&run, "clearance"), "min_margin_um")[0];
+    assert!(m >= 0.0, "trial {k}: exact min ρ − r_s = {m} µm");
 }
 
 /// Former "no progress" stalls of the n = 1000 campaign (docs/mpc.md "Robustness campaign"):
 /// 589 and 684 stopped 4.6 and 16 µm from the end point: the horizon ran on past it into a disc
 /// beside the end (QP infeasible, re-planned steps) or the upper layer avoided an obstacle the
 /// approach does not pass. With the end approach past clear obstacles they complete, keeping
-/// ρ ≥ r_s exactly.
+/// ρ ≥ r_s exactly; so does 15, which started inside a cluster's widened r_h1 and went round
+/// the side the path does not take, with the side of a cluster from the path at the start.
 #[test]
-fn former_stalls_at_the_path_end_complete() {
-    for k in [589, 684] {
-        let d = tempfile::tempdir().unwrap();
-        let only = format!("only={k}");
-        let run = run_ok(&robustness_script(), d.path(), &["--set", &only], None);
-        let trials = table(&run, "trials");
-        let outcome = trials.column("outcome").unwrap().str().unwrap().clone();
-        assert_eq!(outcome.get(0), Some("completed"), "trial {k}");
-        let m = floats(&table(&run, "clearance"), "min_margin_um")[0];
-        assert!(m >= 0.0, "trial {k}: exact min ρ − r_s = {m} µm");
+fn former_stalls_at_the_path_end_and_start_complete() {
+    for k in [589, 684, 15] {
+        assert_trial_completes_outside_r_s(k);
     }
 }
 

@@ -303,6 +303,13 @@ pub struct MpcConfig {
     /// round an obstacle beside the end point (trials 253, 589, 684 stalled 4.6–16 µm from
     /// the end). `false`: every obstacle as on the way.
     pub end_approach_past_clear_obstacles: bool,
+    /// Side of a cluster from the path at the start (an addition): with
+    /// [`AvoidanceSide::AwayFromObstacle`], an avoidance that starts with P_s at the path's
+    /// start (the start inside a widened r_h1) at an obstacle whose safety disc overlaps
+    /// another's takes the side on which the path passes its centre, sgn((P_c − C)·j), not the
+    /// tip's side of C in the chord frame (trial 15 went round the other side of two discs and
+    /// left the path backwards). `false`: the tip's side.
+    pub cluster_side_from_path_at_start: bool,
     /// Clarabel iteration limit and tolerances.
     pub solver_max_iter: u32,
     pub solver_tol: f64,
@@ -366,6 +373,7 @@ impl Default for MpcConfig {
             avoidance_period_max_intervals: 2.0,
             clearance_margin_over_age: true,
             end_approach_past_clear_obstacles: true,
+            cluster_side_from_path_at_start: true,
             solver_max_iter: 100,
             solver_tol: 1e-7,
             solver_iterative_refinement: false,
@@ -820,8 +828,8 @@ impl MpcConfig {
     /// window from the motion, avoidance frame from the path, margin from the planned speed,
     /// axis-off angle limit, return towards the path, switching radii from the planning radius,
     /// short period inside the planning radius, period cap in measurement intervals, margin
-    /// over the measurement's age, end approach past clear obstacles): the controller as it
-    /// was before them.
+    /// over the measurement's age, end approach past clear obstacles, side of a cluster from
+    /// the path at the start): the controller as it was before them.
     pub fn without_robustness(self) -> MpcConfig {
         MpcConfig {
             obstacle_speed_um_s: 0.0,
@@ -841,6 +849,7 @@ impl MpcConfig {
             avoidance_period_max_intervals: 0.0,
             clearance_margin_over_age: false,
             end_approach_past_clear_obstacles: false,
+            cluster_side_from_path_at_start: false,
             ..self
         }
     }

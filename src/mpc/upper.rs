@@ -188,7 +188,17 @@ pub fn decide(
             }
             None => {
                 let c = o.obstacle.center_um();
-                let lateral = dot(sub(p_um, c), j_c);
+                let path_side = dot(sub(o.frame_c.origin_um, c), j_c);
+                let lateral = if cfg.cluster_side_from_path_at_start
+                    && frame_s.s_um <= START_SIDE_MAX_UM
+                    && path_side.abs() >= START_SIDE_MIN_UM
+                    && in_cluster(o, obstacles)
+                {
+                    // At the path's start beside a cluster: the side on which the path passes C.
+                    path_side
+                } else {
+                    dot(sub(p_um, c), j_c)
+                };
                 let d = if lateral.abs() > 1e-9 {
                     sgn(lateral)
                 } else {
@@ -244,6 +254,21 @@ fn in_avoidance(cfg: &MpcConfig, o: &ObstacleFrame, p_um: Vec2, frame_s: &Frenet
         && (o.gamma_dot_vb_um(p_um) > 0.0
             || (cfg.rejoin_outside_safety_disc
                 && o.obstacle.rho_um(frame_s.origin_um) < o.obstacle.r_s_um()))
+}
+
+/// Largest arclength of P_s [µm] at which an avoidance counts as starting at the path's start,
+/// and least offset of P_c from C across the frame [µm], for
+/// [`MpcConfig::cluster_side_from_path_at_start`].
+const START_SIDE_MAX_UM: f64 = 1.0;
+const START_SIDE_MIN_UM: f64 = 1.0;
+
+/// Whether the safety disc of `o` overlaps that of another obstacle.
+fn in_cluster(o: &ObstacleFrame, obstacles: &[ObstacleFrame]) -> bool {
+    let c = o.obstacle.center_um();
+    obstacles.iter().any(|q| {
+        let d = norm(sub(q.obstacle.center_um(), c));
+        d > 0.0 && d < o.obstacle.r_s_um() + q.obstacle.r_s_um()
+    })
 }
 
 /// Slack of the arclength gate over r_h1 [µm]: on a straight path the arclength to P_c is at
