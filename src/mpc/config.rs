@@ -254,9 +254,9 @@ pub struct MpcConfig {
     /// `bypass_axis_off` may switch the avoiding axis off (an addition). Moving along one axis
     /// alone runs at this angle to the path: on a diagonal path (45°) the tip left the path by
     /// 40–50 µm along the axis before case 1 brought it back, and missed checkpoints. 90: any
-    /// angle (the default since the third pass of issue 13, whose switching radii, period cap
-    /// and margin over the age made the limit unnecessary: 985 of 1000 campaign trials complete
-    /// at 90°, 972 at the second pass's 26°; docs/mpc.md).
+    /// angle. Default 40°: an exact ±45° path (the zig-zag of tests/trial.rs) keeps both axes
+    /// driven (at 45° and 90° its trial 1 stalls); 20° fails the CI slice, 30–40° pass both; the
+    /// 1000-trial campaign completes 985 at 40°, 984 at 35°, 990 at 90° (docs/mpc.md).
     pub bypass_axis_off_max_angle_deg: f64,
     /// Return towards the path in case 1 (an addition to §VI): with the tip at least this far
     /// [µm] from the path (|PP_s·j_s|) after a bypass (an obstacle passed along the path, P_s
@@ -366,7 +366,7 @@ impl Default for MpcConfig {
             projection_window_from_motion: true,
             avoidance_frame_from_path: true,
             clearance_margin_plan_speed: true,
-            bypass_axis_off_max_angle_deg: 90.0,
+            bypass_axis_off_max_angle_deg: 40.0,
             return_toward_path_offset_um: 5.0,
             avoidance_lead_periods: 1.0,
             short_period_inside_planning_radius: true,
