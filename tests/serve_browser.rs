@@ -472,6 +472,20 @@ async fn on_the_emulated_smaract_platform_folder_frames_show_and_a_clicked_trial
     assert!(table(&dir, "trial_localization").height() >= 3);
     assert!(emulated::stops(&emu) > stops_before);
 
+    // A new plan from where the tip stands (the end of the first path) back to the origin,
+    // so that the run is under way when Stop is pressed (the first path again would end at
+    // once: its end point is reached, its start never).
+    click_id(&c, "clear").await;
+    c.find(Locator::Css("input[name=mode][value=path]"))
+        .await
+        .unwrap()
+        .click()
+        .await
+        .unwrap();
+    for p in [[60.0, 0.0], [30.0, 0.0], [0.0, 0.0]] {
+        click_at(&c, p).await;
+    }
+    assert_eq!(count(&dataset(&c, "points").await), 3);
     // Start again and press Stop: aborted, and the emulated stage stands still.
     click_id(&c, "start").await;
     wait_for(&c, "runId", "a second run", |v| {
@@ -483,7 +497,13 @@ async fn on_the_emulated_smaract_platform_folder_frames_show_and_a_clicked_trial
     let stops_before = emulated::stops(&emu);
     click_id(&c, "stop").await;
     wait_for(&c, "runState", "the run ends", |v| v == "finished").await;
-    assert_eq!(dataset(&c, "outcome").await, "aborted");
+    let second = data.join(dataset(&c, "runId").await.as_str().unwrap());
+    assert_eq!(
+        dataset(&c, "outcome").await,
+        "aborted",
+        "{:?}",
+        strings(&table(&second, "trials"), "reason")
+    );
     assert!(
         emulated::stops(&emu) > stops_before,
         "stops sent to the controller"
