@@ -206,14 +206,19 @@ async fn draw_plan(c: &Client, url: &str, points: &[[f64; 2]], zone_center: [f64
         click_at(c, p).await;
     }
     assert_eq!(count(&dataset(c, "points").await), points.len() as u64);
-    c.find(Locator::Css("input[name=mode][value=zone]"))
+    draw_mode(c, "zone").await;
+    drag(c, zone_center, [zone_center[0], zone_center[1] + r_c]).await;
+    assert_eq!(count(&dataset(c, "zones").await), 1);
+}
+
+/// Selects the drawing mode (`path`, `zone` or `pan`).
+async fn draw_mode(c: &Client, mode: &str) {
+    c.find(Locator::Css(&format!("input[name=mode][value={mode}]")))
         .await
         .unwrap()
         .click()
         .await
         .unwrap();
-    drag(c, zone_center, [zone_center[0], zone_center[1] + r_c]).await;
-    assert_eq!(count(&dataset(c, "zones").await), 1);
 }
 
 /// Clicks the element with id `id`.
@@ -476,12 +481,7 @@ async fn on_the_emulated_smaract_platform_folder_frames_show_and_a_clicked_trial
     // so that the run is under way when Stop is pressed (the first path again would end at
     // once: its end point is reached, its start never).
     click_id(&c, "clear").await;
-    c.find(Locator::Css("input[name=mode][value=path]"))
-        .await
-        .unwrap()
-        .click()
-        .await
-        .unwrap();
+    draw_mode(&c, "path").await;
     for p in [[60.0, 0.0], [30.0, 0.0], [0.0, 0.0]] {
         click_at(&c, p).await;
     }
