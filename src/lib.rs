@@ -1,6 +1,7 @@
 //! nanompc: MPC with obstacle avoidance for stick-slip actuated AFM probes inside a SEM.
 
 pub mod axis;
+pub mod campaign;
 pub mod characterize;
 pub mod device;
 pub mod feedback;

@@ -13,9 +13,9 @@ mod common;
 
 use common::emulated::{emulator, emulator_with_truth, platform_file, stops, wait_for_frames};
 use common::{floats, position_at, root, strings, table, truth_log};
+use nanompc::campaign::exact_clearance;
 use nanompc::geometry::{Obstacle, Path as RefPath};
 use nanompc::instrument::Emulator;
-use nanompc::script::campaign::exact_clearance;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};

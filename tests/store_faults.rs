@@ -2,20 +2,15 @@
 //! concurrently resumed runs, damaged and edited files, locks left by dead processes. Every test
 //! compares the tables read back from Parquet with an uninterrupted run's.
 
+mod common;
+
+use common::{bin, stderr, table_without_timings};
 use nanompc::store::parquet;
 use polars::prelude::*;
 use std::fs;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
+use std::process::{Output, Stdio};
 use std::time::{Duration, Instant};
-
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_nanompc"))
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
 
 fn stdout(o: &Output) -> String {
     String::from_utf8_lossy(&o.stdout).into_owned()
@@ -63,26 +58,6 @@ let p = path(#{ kind: "line", start_um: [0, 0], end_um: [12, 0] });
 let rs = trials(param("n", 4), #{ experiment: "short", path: p });
 if file_exists("fail.flag") { throw "failing after the trials"; }
 "#;
-
-/// Columns that hold solver wall times (they differ between any two runs).
-const WALL_TIME_COLUMNS: &[&str] = &["step_us", "solve_us", "mean_solve_us", "max_solve_us"];
-
-fn table(run: &Path, name: &str) -> DataFrame {
-    let m = manifest(run);
-    let rec = &m["tables"][name];
-    let path = if rec["partition_by"].is_string() {
-        run.join(name)
-    } else {
-        run.join(format!("{name}.parquet"))
-    };
-    let df = parquet::read_table(&path).unwrap();
-    let drop: Vec<&str> = WALL_TIME_COLUMNS
-        .iter()
-        .copied()
-        .filter(|c| df.schema().contains(c))
-        .collect();
-    df.drop_many(drop)
-}
 
 fn trial_column(df: &DataFrame) -> Vec<i64> {
     df.column("trial")
@@ -133,7 +108,11 @@ fn failed_trials_run() -> Trials {
 
 fn assert_same_tables(a: &Path, b: &Path) {
     for name in ["steps", "trace", "trials", "paths"] {
-        assert_eq!(table(a, name), table(b, name), "table {name}");
+        assert_eq!(
+            table_without_timings(a, name),
+            table_without_timings(b, name),
+            "table {name}"
+        );
     }
 }
 
@@ -185,7 +164,10 @@ fn a_resume_that_reuses_every_trial_keeps_the_partitioned_layout() {
     .unwrap()
     .collect()
     .unwrap();
-    assert_eq!(steps.height(), table(&t.reference, "steps").height());
+    assert_eq!(
+        steps.height(),
+        table_without_timings(&t.reference, "steps").height()
+    );
     assert_same_tables(&run_dir, &t.reference);
 }
 
@@ -208,7 +190,10 @@ fn a_missing_or_edited_unit_in_the_middle_keeps_rows_in_unit_order() {
         "{log}"
     );
     assert_eq!(manifest(&run_dir)["resumes"][0]["reused_units"], 3);
-    assert_eq!(trial_column(&table(&run_dir, "trials")), vec![0, 1, 2, 3]);
+    assert_eq!(
+        trial_column(&table_without_timings(&run_dir, "trials")),
+        vec![0, 1, 2, 3]
+    );
     assert_same_tables(&run_dir, &t.reference);
 }
 

@@ -20,7 +20,9 @@ pub use axis_sim::{AxisSimulator, Integrator};
 pub use ideal::IdealStage;
 pub use params::{AxisParams, DirectionParams, PlatformParams, RealismParams};
 pub use physics_stage::PhysicsStage;
-pub use trajectory::{drive_for, record, record_axes, TrajectorySample};
+pub use trajectory::{
+    drive_for, record, record_axes, trajectory_frame, TrajectorySample, TRAJECTORY_TABLE,
+};
 
 /// Largest sawtooth amplitude accepted by any stage [V] (amplifier limit of the platform).
 pub const MAX_AMPLITUDE_V: f64 = 150.0;

@@ -1,10 +1,58 @@
 //! Trajectory logging at a chosen rate (never per integration step): rows of the `trajectory`
-//! table (`t_s, axis, x_um, amplitude_v, frequency_hz, direction`) recorded while a stage is
-//! driven or coasts.
+//! table recorded while a stage is driven or coasts, and the table's definition
+//! ([`TRAJECTORY_TABLE`]) with the function that builds its frame.
 
 use super::{Drive, PlantError, Stage};
 use crate::axis::{Axis, Direction};
+use crate::store::{ColumnDef, TableDef};
+use polars::prelude::{DataFrame, PolarsResult};
 use serde::Serialize;
+
+/// Column definitions of the `trajectory` table.
+pub mod col {
+    use crate::store::ColumnDef;
+
+    pub const T_S: ColumnDef = ColumnDef::f64("t_s");
+    /// `x`, `y` or `z`.
+    pub const AXIS: ColumnDef = ColumnDef::str("axis");
+    pub const X_UM: ColumnDef = ColumnDef::f64("x_um");
+    pub const AMPLITUDE_V: ColumnDef = ColumnDef::f64("amplitude_v");
+    pub const FREQUENCY_HZ: ColumnDef = ColumnDef::f64("frequency_hz");
+    /// `forward` or `backward`.
+    pub const DIRECTION: ColumnDef = ColumnDef::str("direction");
+}
+
+/// `trajectory`: the logged samples of `Stage.drive` / `Stage.record` ([`TrajectorySample`]).
+pub const TRAJECTORY_TABLE: TableDef = TableDef {
+    name: "trajectory",
+    columns: &[
+        col::T_S,
+        col::AXIS,
+        col::X_UM,
+        col::AMPLITUDE_V,
+        col::FREQUENCY_HZ,
+        col::DIRECTION,
+    ],
+};
+
+/// The `trajectory` rows of `rows`.
+pub fn trajectory_frame(rows: &[TrajectorySample]) -> PolarsResult<DataFrame> {
+    let f = |c: ColumnDef, g: fn(&TrajectorySample) -> f64| {
+        c.column(rows.iter().map(g).collect::<Vec<_>>())
+    };
+    TRAJECTORY_TABLE.frame(vec![
+        f(col::T_S, |r| r.t_s),
+        col::AXIS.column(rows.iter().map(|r| r.axis.as_str()).collect::<Vec<_>>()),
+        f(col::X_UM, |r| r.x_um),
+        f(col::AMPLITUDE_V, |r| r.amplitude_v),
+        f(col::FREQUENCY_HZ, |r| r.frequency_hz),
+        col::DIRECTION.column(
+            rows.iter()
+                .map(|r| r.direction.as_str())
+                .collect::<Vec<_>>(),
+        ),
+    ])
+}
 
 /// One row of the `trajectory` table.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]

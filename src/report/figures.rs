@@ -10,7 +10,9 @@ use super::tables::{f64s, first_present, has, per_trial, strs, RunData};
 use super::ReportError;
 use crate::axis::{Axis, Direction, VelocityModel};
 // Columns of the trial tables (`steps`, `trace`, `trials`).
-use crate::mpc::tables::col as tc;
+use crate::mpc::tables::{col as tc, STEPS_TABLE};
+use crate::store::TableDef;
+use crate::velocity_map::tables::{col as vc, MAP_RESIDUALS_TABLE, SWEEP_TABLE};
 use plotters::style::{RGBColor, BLACK};
 use polars::prelude::DataFrame;
 
@@ -115,6 +117,11 @@ fn unavailable<T>(id: FigureId, reason: impl Into<String>) -> Result<T, ReportEr
         figure: id.number(),
         reason: reason.into(),
     })
+}
+
+/// [`unavailable`]: the run has no table `def`.
+fn no_table<T>(id: FigureId, def: TableDef) -> Result<T, ReportError> {
+    unavailable(id, format!("no `{}` table in this run", def.name))
 }
 
 const REFERENCE: RGBColor = RGBColor(20, 20, 20);
@@ -237,18 +244,30 @@ fn obstacle_discs(obstacles: &[[f64; 4]]) -> Vec<Disc> {
 fn velocity_maps(run: &RunData) -> Result<FigureSpec, ReportError> {
     let id = FigureId::VelocityMaps;
     let Some(sweep) = &run.sweep else {
-        return unavailable(id, "no `sweep` table in this run");
+        return no_table(id, SWEEP_TABLE);
     };
+    let needed = [
+        vc::AXIS,
+        vc::DIRECTION,
+        vc::AMPLITUDE_V,
+        vc::FREQUENCY_HZ,
+        vc::VELOCITY_UM_S,
+    ];
     let (Some(axes), Some(dirs), Some(a), Some(f), Some(v)) = (
-        strs(sweep, "axis"),
-        strs(sweep, "direction"),
-        f64s(sweep, "amplitude_v"),
-        f64s(sweep, "frequency_hz"),
-        f64s(sweep, "velocity_um_s"),
+        strs(sweep, vc::AXIS.name),
+        strs(sweep, vc::DIRECTION.name),
+        f64s(sweep, vc::AMPLITUDE_V.name),
+        f64s(sweep, vc::FREQUENCY_HZ.name),
+        f64s(sweep, vc::VELOCITY_UM_S.name),
     ) else {
+        let names: Vec<&str> = needed.iter().map(|c| c.name).collect();
         return unavailable(
             id,
-            "table `sweep` lacks one of axis, direction, amplitude_v, frequency_hz, velocity_um_s",
+            format!(
+                "table `{}` lacks one of {}",
+                SWEEP_TABLE.name,
+                names.join(", ")
+            ),
         );
     };
     let mut amplitudes: Vec<f64> = a.iter().copied().filter(|x| x.is_finite()).collect();
@@ -258,17 +277,20 @@ fn velocity_maps(run: &RunData) -> Result<FigureSpec, ReportError> {
     let f_hi = f.iter().copied().fold(f64::NEG_INFINITY, f64::max);
     let residuals = run.map_residuals.as_ref().filter(|r| {
         [
-            "axis",
-            "direction",
-            "amplitude_v",
-            "frequency_hz",
-            "fitted_um_s",
+            vc::AXIS,
+            vc::DIRECTION,
+            vc::AMPLITUDE_V,
+            vc::FREQUENCY_HZ,
+            vc::FITTED_UM_S,
         ]
         .iter()
-        .all(|c| has(r, c))
+        .all(|c| has(r, c.name))
     });
     let mut panels = Vec::new();
-    let mut source = "points only: no map file or `map_residuals` table".to_string();
+    let mut source = format!(
+        "points only: no map file or `{}` table",
+        MAP_RESIDUALS_TABLE.name
+    );
     for axis in Axis::ALL {
         for dir in Direction::BOTH {
             let rows: Vec<usize> = (0..sweep.height())
@@ -309,11 +331,11 @@ fn velocity_maps(run: &RunData) -> Result<FigureSpec, ReportError> {
                     })
                 } else {
                     residuals.and_then(|r| {
-                        let (ra, rd) = (strs(r, "axis")?, strs(r, "direction")?);
+                        let (ra, rd) = (strs(r, vc::AXIS.name)?, strs(r, vc::DIRECTION.name)?);
                         let (rampl, rf, rv) = (
-                            f64s(r, "amplitude_v")?,
-                            f64s(r, "frequency_hz")?,
-                            f64s(r, "fitted_um_s")?,
+                            f64s(r, vc::AMPLITUDE_V.name)?,
+                            f64s(r, vc::FREQUENCY_HZ.name)?,
+                            f64s(r, vc::FITTED_UM_S.name)?,
                         );
                         let mut pts: Vec<(f64, f64)> = (0..r.height())
                             .filter(|&i| {
@@ -342,7 +364,7 @@ fn velocity_maps(run: &RunData) -> Result<FigureSpec, ReportError> {
     if let Some(m) = &run.maps {
         source = format!("lines: map from {}", m.file);
     } else if residuals.is_some() {
-        source = "lines: fitted values from `map_residuals`".into();
+        source = format!("lines: fitted values from `{}`", MAP_RESIDUALS_TABLE.name);
     }
     Ok(FigureSpec {
         number: id.number(),
@@ -399,7 +421,7 @@ fn no_path_experiment(run: &RunData) -> String {
 fn eight_trajectories(run: &RunData) -> Result<FigureSpec, ReportError> {
     let id = FigureId::EightTrajectories;
     if run.steps.is_none() {
-        return unavailable(id, "no `steps` table in this run");
+        return no_table(id, STEPS_TABLE);
     }
     let experiments = path_experiments(run);
     if experiments.is_empty() {
@@ -521,7 +543,7 @@ fn binned_mean(lines: &[Line], bins: usize) -> Option<Vec<(f64, f64)>> {
 fn error_speed(run: &RunData) -> Result<FigureSpec, ReportError> {
     let id = FigureId::EightErrorSpeed;
     let Some(steps) = &run.steps else {
-        return unavailable(id, "no `steps` table in this run");
+        return no_table(id, STEPS_TABLE);
     };
     let experiments = path_experiments(run);
     if experiments.is_empty() {
@@ -620,7 +642,7 @@ fn no_obstacle_experiment(run: &RunData, id: FigureId) -> String {
 /// campaigns (their worst trial, with that trial's obstacles from `scenario_obstacles`).
 fn obstacle_list(run: &RunData, id: FigureId) -> Result<Vec<ObstacleExperiment>, ReportError> {
     if run.steps.is_none() {
-        return unavailable(id, "no `steps` table in this run");
+        return no_table(id, STEPS_TABLE);
     }
     let mut out: Vec<ObstacleExperiment> = run
         .obstacle_experiments()
@@ -868,7 +890,7 @@ fn rho(run: &RunData) -> Result<FigureSpec, ReportError> {
 fn inputs(run: &RunData, b: &InputBounds) -> Result<FigureSpec, ReportError> {
     let id = FigureId::Inputs;
     let Some(steps) = &run.steps else {
-        return unavailable(id, "no `steps` table in this run");
+        return no_table(id, STEPS_TABLE);
     };
     let cols = [
         tc::AMPLITUDE_X_V.name,
@@ -877,7 +899,8 @@ fn inputs(run: &RunData, b: &InputBounds) -> Result<FigureSpec, ReportError> {
         tc::FREQUENCY_Y_HZ.name,
     ];
     if let Some(c) = cols.iter().find(|c| !has(steps, c)) {
-        return unavailable(id, format!("table `steps` lacks column `{c}`"));
+        let steps = STEPS_TABLE.name;
+        return unavailable(id, format!("table `{steps}` lacks column `{c}`"));
     }
     let mut experiments = run.obstacle_experiments();
     if experiments.is_empty() {
@@ -908,9 +931,9 @@ fn inputs(run: &RunData, b: &InputBounds) -> Result<FigureSpec, ReportError> {
                 };
                 // Per-axis stop flags (x columns: stopped_x, y columns: stopped_y) when present.
                 let flag = if c.contains("_x_") {
-                    "stopped_x"
+                    tc::STOPPED_X.name
                 } else {
-                    "stopped_y"
+                    tc::STOPPED_Y.name
                 };
                 if let Some(stopped) = f64s(df, flag).or_else(|| f64s(df, tc::STOPPED.name)) {
                     // A stopped axis applies no sawtooth: break the line there.

@@ -5,8 +5,11 @@
 use super::tables::{f64s, first_present, has, strs, RunData};
 use super::ReportError;
 use crate::axis::{Axis, Direction};
-// Columns of the trial tables (`steps`, `trace`, `trials`).
-use crate::mpc::tables::col as tc;
+// The tables' definitions: trials (`steps`, `trace`, `trials`) and fit (`sweep`,
+// `map_residuals`).
+use crate::mpc::tables::{self as mt, col as tc};
+use crate::store::{EXPERIMENT, TRIAL};
+use crate::velocity_map::tables::{self as vt, col as vc};
 use polars::prelude::*;
 use serde::Serialize;
 use std::collections::HashMap;
@@ -131,6 +134,12 @@ pub struct FitQuality {
     pub r2: Option<f64>,
 }
 
+/// Names a hand-written `trials` table may use for `mean_err_um`, `max_err_um` and
+/// `violations` (preferred when present).
+const HAND_MEAN_ERROR_UM: &str = "mean_error_um";
+const HAND_MAX_ERROR_UM: &str = "max_error_um";
+const HAND_VIOLATIONS: &str = "constraint_violations";
+
 fn finite(v: f64) -> Option<f64> {
     v.is_finite().then_some(v)
 }
@@ -144,8 +153,8 @@ fn get_u(df: &DataFrame, name: &str, i: usize) -> Option<u64> {
 }
 
 fn keys(df: &DataFrame) -> Vec<(String, i64)> {
-    let e = strs(df, "experiment").unwrap_or_default();
-    let t = f64s(df, "trial").unwrap_or_default();
+    let e = strs(df, EXPERIMENT.name).unwrap_or_default();
+    let t = f64s(df, TRIAL.name).unwrap_or_default();
     e.into_iter().zip(t).map(|(e, t)| (e, t as i64)).collect()
 }
 
@@ -184,7 +193,7 @@ fn kinematics(df: &DataFrame) -> Result<DataFrame, ReportError> {
         lf = lf.with_column(col(tc::T_S.name).cast(DataType::Float64));
     }
     Ok(lf
-        .group_by_stable([col("experiment"), col("trial")])
+        .group_by_stable([col(EXPERIMENT.name), col(TRIAL.name)])
         .agg(aggs)
         .collect()?)
 }
@@ -219,17 +228,19 @@ fn step_aggregates(df: &DataFrame, b: &InputBounds) -> Result<DataFrame, ReportE
     if inputs.iter().all(|c| has(df, c)) {
         // An axis is driven unless it is stopped (safe stop, path end, or switched off): per-axis
         // flags when the table has them, else the step-wide `stopped`.
-        let driven = |axis: &str| {
-            let per_axis = format!("stopped_{axis}");
-            if has(df, &per_axis) {
-                col(per_axis.as_str()).cast(DataType::Boolean).not()
+        let driven = |per_axis: &str| {
+            if has(df, per_axis) {
+                col(per_axis).cast(DataType::Boolean).not()
             } else if has(df, tc::STOPPED.name) {
                 col(tc::STOPPED.name).cast(DataType::Boolean).not()
             } else {
                 lit(true)
             }
         };
-        lf = lf.with_columns([driven("x").alias("__on_x"), driven("y").alias("__on_y")]);
+        lf = lf.with_columns([
+            driven(tc::STOPPED_X.name).alias("__on_x"),
+            driven(tc::STOPPED_Y.name).alias("__on_y"),
+        ]);
         let axes = [
             (
                 "__on_x",
@@ -280,7 +291,7 @@ fn step_aggregates(df: &DataFrame, b: &InputBounds) -> Result<DataFrame, ReportE
         );
     }
     Ok(lf
-        .group_by_stable([col("experiment"), col("trial")])
+        .group_by_stable([col(EXPERIMENT.name), col(TRIAL.name)])
         .agg(aggs)
         .collect()?)
 }
@@ -329,8 +340,10 @@ pub fn trial_metrics(
     }
     // Error, ρ and true speed from the finest trajectory available.
     let traj = match (&run.trace, &run.steps) {
-        (Some(t), _) if has(t, tc::ERR_UM.name) || has(t, tc::X_TRUE_UM.name) => Some((t, "trace")),
-        (_, Some(s)) => Some((s, "steps")),
+        (Some(t), _) if has(t, tc::ERR_UM.name) || has(t, tc::X_TRUE_UM.name) => {
+            Some((t, mt::TRACE_TABLE.name))
+        }
+        (_, Some(s)) => Some((s, mt::STEPS_TABLE.name)),
         _ => None,
     };
     if let Some((df, source)) = traj {
@@ -364,27 +377,29 @@ pub fn trial_metrics(
             let r = &mut rows[idx];
             r.outcome = outcomes.as_ref().map(|o| o[i].clone());
             if r.source.is_empty() {
-                r.source = "trials".into();
+                r.source = mt::TRIALS_TABLE.name.into();
             }
-            r.duration_s = r.duration_s.or(pick(&["duration_s"], i));
+            r.duration_s = r.duration_s.or(pick(&[tc::DURATION_S.name], i));
             r.mean_error_um = r
                 .mean_error_um
-                .or(pick(&["mean_error_um", tc::MEAN_ERR_UM.name], i));
+                .or(pick(&[HAND_MEAN_ERROR_UM, tc::MEAN_ERR_UM.name], i));
             r.max_error_um = r
                 .max_error_um
-                .or(pick(&["max_error_um", tc::MAX_ERR_UM.name], i));
-            r.mean_speed_um_s = r.mean_speed_um_s.or(pick(&["mean_speed_um_s"], i));
+                .or(pick(&[HAND_MAX_ERROR_UM, tc::MAX_ERR_UM.name], i));
+            r.mean_speed_um_s = r.mean_speed_um_s.or(pick(&[tc::MEAN_SPEED_UM_S.name], i));
             r.mean_model_speed_um_s = r
                 .mean_model_speed_um_s
-                .or(pick(&["mean_model_speed_um_s"], i));
-            r.progress_speed_um_s = r.progress_speed_um_s.or(pick(&["progress_speed_um_s"], i));
-            r.min_rho_um = r.min_rho_um.or(pick(&["min_rho_um"], i));
+                .or(pick(&[tc::MEAN_MODEL_SPEED_UM_S.name], i));
+            r.progress_speed_um_s = r
+                .progress_speed_um_s
+                .or(pick(&[tc::PROGRESS_SPEED_UM_S.name], i));
+            r.min_rho_um = r.min_rho_um.or(pick(&[tc::MIN_RHO_UM.name], i));
             if r.steps == 0 {
-                r.steps = pick(&["steps"], i).map_or(0, |v| v as u64);
+                r.steps = pick(&[tc::STEPS.name], i).map_or(0, |v| v as u64);
             }
             if r.bound_violations.is_none() {
                 r.bound_violations =
-                    pick(&["constraint_violations", tc::VIOLATIONS.name], i).map(|v| v as u64);
+                    pick(&[HAND_VIOLATIONS, tc::VIOLATIONS.name], i).map(|v| v as u64);
             }
         }
     }
@@ -413,7 +428,7 @@ pub fn experiment_metrics(
     };
     let df = DataFrame::new_infer_height(vec![
         Column::new(
-            "experiment".into(),
+            EXPERIMENT.name.into(),
             trials
                 .iter()
                 .map(|t| t.experiment.clone())
@@ -441,7 +456,7 @@ pub fn experiment_metrics(
     let counted = |name: &str| col(name).is_not_null().cast(DataType::UInt32).sum();
     let agg = df
         .lazy()
-        .group_by_stable([col("experiment")])
+        .group_by_stable([col(EXPERIMENT.name)])
         .agg([
             len().alias("trials"),
             col("completed").sum().alias("completed"),
@@ -461,9 +476,9 @@ pub fn experiment_metrics(
             col("duration_s").mean().alias("mean_duration_s"),
             col("duration_s").max().alias("max_duration_s"),
         ])
-        .sort(["experiment"], Default::default())
+        .sort([EXPERIMENT.name], Default::default())
         .collect()?;
-    let names = strs(&agg, "experiment").unwrap_or_default();
+    let names = strs(&agg, EXPERIMENT.name).unwrap_or_default();
     let mut out = Vec::new();
     for (i, experiment) in names.into_iter().enumerate() {
         let when_counted =
@@ -503,12 +518,12 @@ pub fn experiment_metrics(
 /// Residual statistics per (axis, direction) of a frame with `axis, direction, velocity_um_s`
 /// and `fitted_um_s` (null where not fitted).
 fn residual_stats(df: DataFrame) -> Result<DataFrame, ReportError> {
-    let fitted = col("fitted_um_s").is_not_null();
-    let v = col("velocity_um_s").filter(fitted.clone());
-    let res = (col("velocity_um_s") - col("fitted_um_s")).filter(fitted.clone());
+    let fitted = col(vc::FITTED_UM_S.name).is_not_null();
+    let v = col(vc::VELOCITY_UM_S.name).filter(fitted.clone());
+    let res = (col(vc::VELOCITY_UM_S.name) - col(vc::FITTED_UM_S.name)).filter(fitted.clone());
     Ok(df
         .lazy()
-        .group_by_stable([col("axis"), col("direction")])
+        .group_by_stable([col(vc::AXIS.name), col(vc::DIRECTION.name)])
         .agg([
             fitted.cast(DataType::UInt32).sum().alias("fitted_points"),
             res.clone().pow(2.0).mean().sqrt().alias("rmse_um_s"),
@@ -528,15 +543,15 @@ pub fn fit_quality(run: &RunData) -> Result<Vec<FitQuality>, ReportError> {
         return Ok(Vec::new());
     };
     for c in [
-        "axis",
-        "direction",
-        "amplitude_v",
-        "frequency_hz",
-        "velocity_um_s",
+        vc::AXIS.name,
+        vc::DIRECTION.name,
+        vc::AMPLITUDE_V.name,
+        vc::FREQUENCY_HZ.name,
+        vc::VELOCITY_UM_S.name,
     ] {
         if !has(sweep, c) {
             return Err(ReportError::Table {
-                table: "sweep".into(),
+                table: vt::SWEEP_TABLE.name.into(),
                 reason: format!("missing column `{c}`"),
             });
         }
@@ -545,39 +560,39 @@ pub fn fit_quality(run: &RunData) -> Result<Vec<FitQuality>, ReportError> {
         .clone()
         .lazy()
         .with_columns([
-            col("axis").cast(DataType::String),
-            col("direction").cast(DataType::String),
-            col("amplitude_v").cast(DataType::Float64),
-            col("frequency_hz").cast(DataType::Float64),
-            col("velocity_um_s").cast(DataType::Float64),
+            col(vc::AXIS.name).cast(DataType::String),
+            col(vc::DIRECTION.name).cast(DataType::String),
+            col(vc::AMPLITUDE_V.name).cast(DataType::Float64),
+            col(vc::FREQUENCY_HZ.name).cast(DataType::Float64),
+            col(vc::VELOCITY_UM_S.name).cast(DataType::Float64),
         ])
         .collect()?;
     let mut aggs = vec![
         len().alias("points"),
-        col("amplitude_v").n_unique().alias("amplitudes"),
-        col("frequency_hz").n_unique().alias("frequencies"),
-        col("velocity_um_s").max().alias("v_max"),
-        col("velocity_um_s").min().alias("v_min"),
+        col(vc::AMPLITUDE_V.name).n_unique().alias("amplitudes"),
+        col(vc::FREQUENCY_HZ.name).n_unique().alias("frequencies"),
+        col(vc::VELOCITY_UM_S.name).max().alias("v_max"),
+        col(vc::VELOCITY_UM_S.name).min().alias("v_min"),
     ];
-    if has(&sweep, "r2") {
-        aggs.push(not_nan("r2").mean().alias("mean_regression_r2"));
+    if has(&sweep, vc::R2.name) {
+        aggs.push(not_nan(vc::R2.name).mean().alias("mean_regression_r2"));
     }
     let agg = sweep
         .clone()
         .lazy()
-        .group_by_stable([col("axis"), col("direction")])
+        .group_by_stable([col(vc::AXIS.name), col(vc::DIRECTION.name)])
         .agg(aggs)
         .sort(
-            ["axis", "direction"],
+            [vc::AXIS.name, vc::DIRECTION.name],
             SortMultipleOptions::default().with_order_descending_multi([false, true]),
         )
         .collect()?;
     // Fitted values: from the map file when present, else from table `map_residuals`.
     let (stats, source) = if let Some(m) = &run.maps {
-        let axes = strs(&sweep, "axis").unwrap_or_default();
-        let dirs = strs(&sweep, "direction").unwrap_or_default();
-        let a = f64s(&sweep, "amplitude_v").unwrap_or_default();
-        let f = f64s(&sweep, "frequency_hz").unwrap_or_default();
+        let axes = strs(&sweep, vc::AXIS.name).unwrap_or_default();
+        let dirs = strs(&sweep, vc::DIRECTION.name).unwrap_or_default();
+        let a = f64s(&sweep, vc::AMPLITUDE_V.name).unwrap_or_default();
+        let f = f64s(&sweep, vc::FREQUENCY_HZ.name).unwrap_or_default();
         let fitted: Vec<Option<f64>> = (0..sweep.height())
             .map(|i| {
                 let axis: Axis = axes[i].parse().ok()?;
@@ -587,25 +602,33 @@ pub fn fit_quality(run: &RunData) -> Result<Vec<FitQuality>, ReportError> {
                 (a[i] >= map.dead_zone_v()).then(|| map.velocity_um_s(a[i], f[i]))
             })
             .collect();
-        let mut df = sweep.select(["axis", "direction", "velocity_um_s"])?;
-        df.with_column(Series::new("fitted_um_s".into(), fitted).into())?;
+        let mut df = sweep.select([vc::AXIS.name, vc::DIRECTION.name, vc::VELOCITY_UM_S.name])?;
+        df.with_column(Series::new(vc::FITTED_UM_S.name.into(), fitted).into())?;
         (Some(residual_stats(df)?), Some(m.file.clone()))
     } else if let Some(r) = &run.map_residuals {
-        let ok = ["axis", "direction", "velocity_um_s", "fitted_um_s"]
-            .iter()
-            .all(|c| has(r, c));
+        let ok = [
+            vc::AXIS.name,
+            vc::DIRECTION.name,
+            vc::VELOCITY_UM_S.name,
+            vc::FITTED_UM_S.name,
+        ]
+        .iter()
+        .all(|c| has(r, c));
         if ok {
             let df = r
                 .clone()
                 .lazy()
                 .select([
-                    col("axis").cast(DataType::String),
-                    col("direction").cast(DataType::String),
-                    col("velocity_um_s").cast(DataType::Float64),
-                    col("fitted_um_s").cast(DataType::Float64),
+                    col(vc::AXIS.name).cast(DataType::String),
+                    col(vc::DIRECTION.name).cast(DataType::String),
+                    col(vc::VELOCITY_UM_S.name).cast(DataType::Float64),
+                    col(vc::FITTED_UM_S.name).cast(DataType::Float64),
                 ])
                 .collect()?;
-            (Some(residual_stats(df)?), Some("map_residuals".to_string()))
+            (
+                Some(residual_stats(df)?),
+                Some(vt::MAP_RESIDUALS_TABLE.name.to_string()),
+            )
         } else {
             (None, None)
         }
@@ -615,17 +638,17 @@ pub fn fit_quality(run: &RunData) -> Result<Vec<FitQuality>, ReportError> {
     let stat_rows: HashMap<(String, String), usize> = stats
         .as_ref()
         .map(|s| {
-            strs(s, "axis")
+            strs(s, vc::AXIS.name)
                 .unwrap_or_default()
                 .into_iter()
-                .zip(strs(s, "direction").unwrap_or_default())
+                .zip(strs(s, vc::DIRECTION.name).unwrap_or_default())
                 .enumerate()
                 .map(|(i, k)| (k, i))
                 .collect()
         })
         .unwrap_or_default();
-    let axes = strs(&agg, "axis").unwrap_or_default();
-    let dirs = strs(&agg, "direction").unwrap_or_default();
+    let axes = strs(&agg, vc::AXIS.name).unwrap_or_default();
+    let dirs = strs(&agg, vc::DIRECTION.name).unwrap_or_default();
     let mut out = Vec::new();
     for i in 0..agg.height() {
         let (vmax, vmin) = (get_f(&agg, "v_max", i), get_f(&agg, "v_min", i));

@@ -8,7 +8,9 @@
 //! (optional, finer true trajectory), `trials`, `obstacles`, `paths`, `map_residuals`, the
 //! campaign tables `scenarios`, `scenario_obstacles`, `clearance` (per-trial paths and obstacles:
 //! Figs. 7 and 9 draw a campaign's worst trial), and a velocity-map file (`maps.json` or any
-//! `*.json` of format `nanompc-velocity-map`).
+//! `*.json` of format `nanompc-velocity-map`). Every table name and column name it reads comes
+//! from the tables' definitions (`velocity_map::tables`, `mpc::tables`, `geometry::tables`,
+//! `campaign`), never from the script layer.
 
 mod canvas;
 mod error;
@@ -26,6 +28,9 @@ pub use markdown::PaperRow;
 pub use metrics::{ExperimentMetrics, FitQuality, InputBounds, TrialMetrics, BOUND_TOL};
 pub use tables::{LoadedMaps, RunData, DEFAULT_EXPERIMENT};
 
+use crate::geometry::tables::{OBSTACLES_TABLE, PATHS_TABLE};
+use crate::mpc::tables::{STEPS_TABLE, TRIALS_TABLE};
+use crate::velocity_map::tables::{MAP_RESIDUALS_TABLE, SWEEP_TABLE};
 use std::path::{Path, PathBuf};
 
 /// Folder of the figures inside the run folder.
@@ -108,12 +113,21 @@ pub fn build_report_with(
     let run = RunData::load(run_dir)?;
     let mut notes = run.notes.clone();
     let campaign = run.scenario_obstacles.is_some();
-    for (table, needed_for) in [
-        ("sweep", "Fig. 2 and the fit-quality table skipped"),
-        ("steps", "the trial metrics and Figs. 5–10 skipped"),
-        ("trials", "trial outcomes skipped"),
+    for (table, present, needed_for) in [
         (
-            "obstacles",
+            SWEEP_TABLE,
+            run.sweep.is_some(),
+            "Fig. 2 and the fit-quality table skipped",
+        ),
+        (
+            STEPS_TABLE,
+            run.steps.is_some(),
+            "the trial metrics and Figs. 5–10 skipped",
+        ),
+        (TRIALS_TABLE, run.trials.is_some(), "trial outcomes skipped"),
+        (
+            OBSTACLES_TABLE,
+            run.obstacles.is_some(),
             if campaign {
                 "the clearance check of the summary skipped (the campaign's obstacles, per \
                  trial in `scenario_obstacles`, are in Figs. 7, 9 and the robustness section)"
@@ -122,7 +136,8 @@ pub fn build_report_with(
             },
         ),
         (
-            "paths",
+            PATHS_TABLE,
+            run.paths.is_some(),
             if campaign {
                 "the reference paths in Figs. 5 and 8 skipped (a campaign's, from \
                  `scenarios.path_spec`, are drawn in Fig. 7)"
@@ -131,15 +146,8 @@ pub fn build_report_with(
             },
         ),
     ] {
-        let present = match table {
-            "sweep" => run.sweep.is_some(),
-            "steps" => run.steps.is_some(),
-            "trials" => run.trials.is_some(),
-            "obstacles" => run.obstacles.is_some(),
-            _ => run.paths.is_some(),
-        };
         if !present {
-            notes.push(format!("no table `{table}`: {needed_for}"));
+            notes.push(format!("no table `{}`: {needed_for}", table.name));
         }
     }
     let trials = metrics::trial_metrics(&run, &options.bounds)?;
@@ -152,11 +160,11 @@ pub fn build_report_with(
         }
     };
     if run.sweep.is_some() && run.maps.is_none() && run.map_residuals.is_none() {
-        notes.push(
-            "no velocity-map file (maps.json) and no `map_residuals` table: fit residuals and \
-             map curves skipped"
-                .into(),
-        );
+        notes.push(format!(
+            "no velocity-map file (maps.json) and no `{}` table: fit residuals and map curves \
+             skipped",
+            MAP_RESIDUALS_TABLE.name
+        ));
     }
     let mut figures = Vec::new();
     for id in FigureId::ALL {

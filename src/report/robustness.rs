@@ -9,9 +9,10 @@
 use super::canvas::{color, FigureSpec, Line, Markers, Panel, Stroke};
 use super::tables::{f64s, strs, RunData};
 use super::{ImageFormat, ReportError, FIGURES_DIR};
-use crate::script::campaign as ct;
+use crate::campaign::col as cc;
 // Columns of the trial tables (`steps`, `trace`, `trials`).
 use crate::mpc::tables::col as tc;
+use crate::store::{EXPERIMENT, TRIAL};
 use polars::prelude::*;
 use std::collections::HashMap;
 use std::fmt::Write;
@@ -39,7 +40,12 @@ pub fn wilson_interval(k: usize, n: usize) -> (f64, f64) {
 }
 
 /// Scenario columns that are identifiers or text, not varied parameters.
-const NOT_PARAMETERS: &[&str] = &["experiment", "trial", "seed", "path_spec"];
+const NOT_PARAMETERS: &[&str] = &[
+    EXPERIMENT.name,
+    TRIAL.name,
+    cc::SEED.name,
+    cc::PATH_SPEC.name,
+];
 
 /// One trial of the campaign with its outcome and clearance.
 struct Row {
@@ -51,14 +57,6 @@ struct Row {
     index: usize,
 }
 
-fn read(dir: &Path, name: &str) -> Option<DataFrame> {
-    let file = dir.join(format!("{name}.parquet"));
-    let p = if file.exists() { file } else { dir.join(name) };
-    p.exists()
-        .then(|| crate::store::parquet::read_table(&p).ok())
-        .flatten()
-}
-
 fn success(r: &Row) -> bool {
     r.outcome == "completed" && !(r.margin_um < 0.0) && !r.collision
 }
@@ -66,13 +64,13 @@ fn success(r: &Row) -> bool {
 /// The markdown of the robustness section (figures written under `<run>/figures/`), or None when
 /// the run has no campaign.
 pub fn section(dir: &Path, run: &RunData, svg: bool) -> Result<Option<String>, ReportError> {
-    let (Some(scen), Some(trials)) = (read(dir, ct::SCENARIOS), run.trials.as_ref()) else {
+    let (Some(scen), Some(trials)) = (run.scenarios.as_ref(), run.trials.as_ref()) else {
         return Ok(None);
     };
-    let clearance = read(dir, ct::CLEARANCE_TABLE.name);
+    let clearance = run.clearance.as_ref();
     let key = |df: &DataFrame, i: usize| -> Option<(String, i64)> {
-        let e = strs(df, "experiment")?.get(i)?.clone();
-        let t = f64s(df, "trial")?.get(i).copied()? as i64;
+        let e = strs(df, EXPERIMENT.name)?.get(i)?.clone();
+        let t = f64s(df, TRIAL.name)?.get(i).copied()? as i64;
         Some((e, t))
     };
     let mut outcome: HashMap<(String, i64), String> = HashMap::new();
@@ -83,9 +81,9 @@ pub fn section(dir: &Path, run: &RunData, svg: bool) -> Result<Option<String>, R
         }
     }
     let mut margin: HashMap<(String, i64), (f64, bool)> = HashMap::new();
-    if let Some(c) = &clearance {
-        let m = f64s(c, ct::col::MIN_MARGIN_UM.name).unwrap_or_default();
-        let col = f64s(c, ct::col::COLLISION_EXACT.name).unwrap_or_default();
+    if let Some(c) = clearance {
+        let m = f64s(c, cc::MIN_MARGIN_UM.name).unwrap_or_default();
+        let col = f64s(c, cc::COLLISION_EXACT.name).unwrap_or_default();
         for i in 0..c.height() {
             if let Some(k) = key(c, i) {
                 let v = (*m.get(i).unwrap_or(&f64::NAN), col.get(i) == Some(&1.0));
@@ -95,7 +93,7 @@ pub fn section(dir: &Path, run: &RunData, svg: bool) -> Result<Option<String>, R
     }
     let rows: Vec<Row> = (0..scen.height())
         .filter_map(|i| {
-            let k = key(&scen, i)?;
+            let k = key(scen, i)?;
             let (m, c) = margin.get(&k).copied().unwrap_or((f64::NAN, false));
             Some(Row {
                 outcome: outcome.get(&k).cloned().unwrap_or_else(|| "missing".into()),
@@ -217,7 +215,7 @@ pub fn section(dir: &Path, run: &RunData, svg: bool) -> Result<Option<String>, R
         if NOT_PARAMETERS.contains(&name) {
             continue;
         }
-        let Some(v) = f64s(&scen, name) else { continue };
+        let Some(v) = f64s(scen, name) else { continue };
         let mut pairs: Vec<(f64, bool)> = rows
             .iter()
             .map(|r| (v[r.index], success(r)))

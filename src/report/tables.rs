@@ -3,13 +3,14 @@
 //! type. A missing table becomes a note; a table the run has but whose file is missing or
 //! damaged is an error naming the file (a report never silently leaves data out).
 
-// Columns of the geometry tables (`paths`, `obstacles`) and of the campaign tables.
 use super::ReportError;
+// The tables' definitions: campaign (`scenarios`, `scenario_obstacles`, `clearance`), geometry
+// (`paths`, `obstacles`), trials (`steps`, `trace`, `trials`) and fit (`sweep`, `map_residuals`).
+use crate::campaign::{self as ct, col as cc};
 use crate::geometry::tables::{self as gt, col as gc};
-use crate::script::campaign::{self as ct, col as cc};
-// Columns of the trial tables (`steps`, `trace`, `trials`).
-use crate::mpc::tables::col as tc;
-use crate::store::{self, parquet, Manifest};
+use crate::mpc::tables::{self as mt, col as tc};
+use crate::store::{self, parquet, Manifest, EXPERIMENT, TRIAL};
+use crate::velocity_map::tables as vt;
 use crate::velocity_map::{MapFile, MapSet};
 use polars::prelude::*;
 use std::path::{Path, PathBuf};
@@ -144,10 +145,10 @@ fn normalize(
         reason: e.to_string(),
     };
     let mut lf = df.clone().lazy();
-    if has(&df, "experiment") {
-        lf = lf.with_column(col("experiment").cast(DataType::String));
+    if has(&df, EXPERIMENT.name) {
+        lf = lf.with_column(col(EXPERIMENT.name).cast(DataType::String));
     } else if let Some(lookup) = steps
-        .filter(|_| has(&df, "trial"))
+        .filter(|_| has(&df, TRIAL.name))
         .map(experiment_of_trial)
         .transpose()
         .map_err(table_err)?
@@ -155,9 +156,9 @@ fn normalize(
     {
         // Trial numbers are unique across experiments in `steps`: take the experiment from there.
         lf = lf
-            .with_column(col("trial").cast(DataType::Int64))
-            .left_join(lookup.lazy(), col("trial"), col("trial"))
-            .with_column(col("experiment").fill_null(lit(DEFAULT_EXPERIMENT)));
+            .with_column(col(TRIAL.name).cast(DataType::Int64))
+            .left_join(lookup.lazy(), col(TRIAL.name), col(TRIAL.name))
+            .with_column(col(EXPERIMENT.name).fill_null(lit(DEFAULT_EXPERIMENT)));
     } else if steps.is_some() {
         // Rows that cannot be matched to the experiments of `steps` would mix experiments.
         notes.push(format!(
@@ -170,17 +171,17 @@ fn normalize(
             "table `{name}` has no `experiment` column: its rows are grouped as experiment \
              `{DEFAULT_EXPERIMENT}`"
         ));
-        lf = lf.with_column(lit(DEFAULT_EXPERIMENT).alias("experiment"));
+        lf = lf.with_column(lit(DEFAULT_EXPERIMENT).alias(EXPERIMENT.name));
     }
-    if has(&df, "trial") {
-        lf = lf.with_column(col("trial").cast(DataType::Int64));
+    if has(&df, TRIAL.name) {
+        lf = lf.with_column(col(TRIAL.name).cast(DataType::Int64));
     } else {
         notes.push(format!(
             "table `{name}` has no `trial` column: its rows are one trial (0)"
         ));
-        lf = lf.with_column(lit(0i64).alias("trial"));
+        lf = lf.with_column(lit(0i64).alias(TRIAL.name));
     }
-    let mut by = vec![col("experiment"), col("trial")];
+    let mut by = vec![col(EXPERIMENT.name), col(TRIAL.name)];
     if let Some(o) = first_present(&df, order) {
         by.push(col(o));
     }
@@ -197,10 +198,10 @@ fn experiment_of_trial(steps: &DataFrame) -> PolarsResult<Option<DataFrame>> {
     let map = steps
         .clone()
         .lazy()
-        .group_by([col("trial")])
+        .group_by([col(TRIAL.name)])
         .agg([
-            col("experiment").first(),
-            col("experiment").n_unique().alias("__n"),
+            col(EXPERIMENT.name).first(),
+            col(EXPERIMENT.name).n_unique().alias("__n"),
         ])
         .collect()?;
     let counts = map.column("__n")?.cast(&DataType::UInt64)?;
@@ -259,24 +260,27 @@ impl RunData {
             other => ReportError::Store(other),
         })?;
         let mut notes = Vec::new();
-        let sweep = load_table(dir, &manifest, "sweep")?;
-        let mut steps = load_table(dir, &manifest, "steps")?;
-        let mut trace = load_table(dir, &manifest, "trace")?;
-        let mut trials = load_table(dir, &manifest, "trials")?;
-        let obstacles = load_table(dir, &manifest, gt::OBSTACLES_TABLE.name)?;
-        let paths = load_table(dir, &manifest, gt::PATHS_TABLE.name)?;
-        let map_residuals = load_table(dir, &manifest, "map_residuals")?;
-        let scenarios = load_table(dir, &manifest, ct::SCENARIOS)?;
-        let scenario_obstacles = load_table(dir, &manifest, ct::SCENARIO_OBSTACLES_TABLE.name)?;
-        let clearance = load_table(dir, &manifest, ct::CLEARANCE_TABLE.name)?;
+        let load = |def: store::TableDef| load_table(dir, &manifest, def.name);
+        let sweep = load(vt::SWEEP_TABLE)?;
+        let mut steps = load(mt::STEPS_TABLE)?;
+        let mut trace = load(mt::TRACE_TABLE)?;
+        let mut trials = load(mt::TRIALS_TABLE)?;
+        let obstacles = load(gt::OBSTACLES_TABLE)?;
+        let paths = load(gt::PATHS_TABLE)?;
+        let map_residuals = load(vt::MAP_RESIDUALS_TABLE)?;
+        let scenarios = load(ct::SCENARIOS_TABLE)?;
+        let scenario_obstacles = load(ct::SCENARIO_OBSTACLES_TABLE)?;
+        let clearance = load(ct::CLEARANCE_TABLE)?;
         if let Some(df) = steps.take() {
-            steps = normalize(df, "steps", &[tc::K.name, tc::T_S.name], None, &mut notes)?;
+            let order = [tc::K.name, tc::T_S.name];
+            steps = normalize(df, mt::STEPS_TABLE.name, &order, None, &mut notes)?;
         }
         if let Some(df) = trace.take() {
-            trace = normalize(df, "trace", &[tc::T_S.name], steps.as_ref(), &mut notes)?;
+            let (name, order) = (mt::TRACE_TABLE.name, [tc::T_S.name]);
+            trace = normalize(df, name, &order, steps.as_ref(), &mut notes)?;
         }
         if let Some(df) = trials.take() {
-            trials = normalize(df, "trials", &[], steps.as_ref(), &mut notes)?;
+            trials = normalize(df, mt::TRIALS_TABLE.name, &[], steps.as_ref(), &mut notes)?;
         }
         let maps = find_maps(dir, &mut notes);
         Ok(RunData {
@@ -300,7 +304,9 @@ impl RunData {
     /// Experiments in `steps` (sorted), or in `trials` when there are no steps.
     pub fn experiments(&self) -> Vec<String> {
         let df = self.steps.as_ref().or(self.trials.as_ref());
-        let mut out: Vec<String> = df.and_then(|d| strs(d, "experiment")).unwrap_or_default();
+        let mut out: Vec<String> = df
+            .and_then(|d| strs(d, EXPERIMENT.name))
+            .unwrap_or_default();
         out.sort();
         out.dedup();
         out
@@ -319,7 +325,7 @@ impl RunData {
         else {
             return Vec::new();
         };
-        let exp = strs(df, "experiment");
+        let exp = strs(df, EXPERIMENT.name);
         (0..df.height())
             .filter(|&i| exp.as_ref().is_none_or(|e| e[i] == experiment))
             .map(|i| [cx[i], cy[i], rc[i], rs[i]])
@@ -332,7 +338,7 @@ impl RunData {
         let x = f64s(df, gc::X_UM.name)?;
         let y = f64s(df, gc::Y_UM.name)?;
         let s = f64s(df, gc::S_UM.name);
-        let exp = strs(df, "experiment");
+        let exp = strs(df, EXPERIMENT.name);
         let mut pts: Vec<(f64, f64, f64)> = (0..df.height())
             .filter(|&i| exp.as_ref().is_none_or(|e| e[i] == experiment))
             .map(|i| (s.as_ref().map_or(i as f64, |s| s[i]), x[i], y[i]))
@@ -347,7 +353,7 @@ impl RunData {
     /// Path kind of an experiment from the `trials` table (`path` column), if any.
     pub fn path_kind_of(&self, experiment: &str) -> Option<String> {
         let df = self.trials.as_ref()?;
-        let exp = strs(df, "experiment")?;
+        let exp = strs(df, EXPERIMENT.name)?;
         let kind = strs(df, tc::PATH.name)?;
         exp.iter()
             .zip(kind)
@@ -385,7 +391,7 @@ impl RunData {
     pub fn campaign_experiments(&self) -> Vec<String> {
         let named = |df: &Option<DataFrame>| {
             df.as_ref()
-                .and_then(|d| strs(d, "experiment"))
+                .and_then(|d| strs(d, EXPERIMENT.name))
                 .unwrap_or_default()
         };
         let mut own = named(&self.scenario_obstacles);
@@ -401,7 +407,7 @@ impl RunData {
         let Some(df) = self.steps.as_ref().or(self.trials.as_ref()) else {
             return 0;
         };
-        let (Some(exp), Some(t)) = (strs(df, "experiment"), f64s(df, "trial")) else {
+        let (Some(exp), Some(t)) = (strs(df, EXPERIMENT.name), f64s(df, TRIAL.name)) else {
             return 0;
         };
         let mut trials: Vec<i64> = (0..df.height())
@@ -429,7 +435,7 @@ impl RunData {
             &cols[2],
             &cols[3],
             &cols[4],
-            strs(df, "experiment"),
+            strs(df, EXPERIMENT.name),
         ) else {
             return Vec::new();
         };
@@ -444,7 +450,7 @@ impl RunData {
     /// NaN).
     pub fn worst_campaign_trial(&self, experiment: &str) -> Option<(i64, f64)> {
         let rows = |df: &DataFrame, value: &str| -> Vec<(i64, f64)> {
-            let (Some(exp), Some(t)) = (strs(df, "experiment"), f64s(df, "trial")) else {
+            let (Some(exp), Some(t)) = (strs(df, EXPERIMENT.name), f64s(df, TRIAL.name)) else {
                 return Vec::new();
             };
             let v = f64s(df, value).unwrap_or_else(|| vec![f64::NAN; df.height()]);
@@ -473,8 +479,8 @@ impl RunData {
     pub fn scenario_path_of(&self, experiment: &str, trial: i64) -> Option<Vec<(f64, f64)>> {
         let df = self.scenarios.as_ref()?;
         let (exp, t, spec) = (
-            strs(df, "experiment")?,
-            f64s(df, "trial")?,
+            strs(df, EXPERIMENT.name)?,
+            f64s(df, TRIAL.name)?,
             strs(df, cc::PATH_SPEC.name)?,
         );
         let i = (0..df.height()).find(|&i| exp[i] == experiment && t[i] as i64 == trial)?;
@@ -498,15 +504,15 @@ pub fn per_trial(df: &DataFrame, experiment: &str) -> Result<Vec<(i64, DataFrame
     let sub = df
         .clone()
         .lazy()
-        .filter(col("experiment").eq(lit(experiment)))
+        .filter(col(EXPERIMENT.name).eq(lit(experiment)))
         .collect()?;
     if sub.height() == 0 {
         return Ok(Vec::new());
     }
     let mut parts = Vec::new();
-    for part in sub.partition_by_stable(["trial"], true)? {
+    for part in sub.partition_by_stable([TRIAL.name], true)? {
         let trial = part
-            .column("trial")?
+            .column(TRIAL.name)?
             .cast(&DataType::Int64)?
             .i64()?
             .get(0)

@@ -2,7 +2,8 @@
 //! trials 0..n−1 of experiment `name`, each with the options its closure draws from its own
 //! seeded stream, and records every drawn parameter in table `scenarios` (joinable with `trials`
 //! on `experiment, trial`), the obstacles of each scenario in `scenario_obstacles`, and the exact
-//! clearance along the true trajectory in `clearance`.
+//! clearance along the true trajectory in `clearance` (the tables' definitions and the clearance:
+//! `crate::campaign`).
 //!
 //! Invariants: trial `i` is the unit of work `campaign/<name>/<i>`; its options are drawn from the
 //! stream `campaign/<name>/<i>` (the same as `rng("campaign/<name>/<i>")`) and its simulation is
@@ -17,8 +18,11 @@ use super::stage::{derived_seed, StageSpec};
 use super::trial::{self, Experiment, SensorSpec, StageChoice, TrialOutput};
 use super::ScriptModule;
 use crate::axis::{Axis, Direction};
-use crate::geometry::path::{norm, segment_distance, sub, Vec2};
-use crate::mpc::{MpcError, PositionSensor, SensorError, SensorReading, TrialRun};
+use crate::campaign::{
+    clearance_row, exact_clearance, scenario_obstacle_row, true_trajectory, Clearance,
+    CLEARANCE_TABLE, SCENARIOS_TABLE, SCENARIO_OBSTACLES_TABLE,
+};
+use crate::mpc::{MpcError, PositionSensor, SensorError, SensorReading};
 use crate::store::Value;
 use crate::velocity_map::{MapSet, VelocityMap};
 use rand::{RngExt, SeedableRng};
@@ -127,135 +131,6 @@ impl PositionSensor for Degraded<'_> {
         }
         Ok(out)
     }
-}
-
-/// Exact clearance of a true trajectory: the trajectory is the polyline through its samples
-/// (trace every 0.1 s and the control instants, in time order) and each obstacle's ρ is the
-/// segment-to-point distance, so a pass between two samples is not missed.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Clearance {
-    /// Smallest ρ over the trajectory [µm] (NaN without obstacles).
-    pub min_rho_um: f64,
-    /// Smallest ρ − r_s over obstacles and the trajectory [µm] (< 0: the safety disc was entered).
-    pub min_margin_um: f64,
-    /// The same at the samples only [µm].
-    pub min_margin_samples_um: f64,
-    /// Index of the obstacle of `min_margin_um` (−1 without obstacles).
-    pub obstacle: i64,
-    /// Some ρ < r_c (a collision) between or at samples.
-    pub collision: bool,
-}
-
-/// Column definitions of the campaign tables `scenario_obstacles` and `clearance` (the
-/// `scenarios` columns depend on what each campaign draws: [`scenario_row`]).
-pub mod col {
-    /// The obstacle columns are those of `obstacles` (`geometry::tables`).
-    pub use crate::geometry::tables::col::{CX_UM, CY_UM, R_C_UM, R_S_UM};
-    use crate::store::ColumnDef;
-    pub use crate::store::{EXPERIMENT, TRIAL};
-
-    pub const OBSTACLE: ColumnDef = ColumnDef::i64("obstacle");
-    pub const OFFSET_UM: ColumnDef = ColumnDef::f64("offset_um");
-    pub const MIN_RHO_EXACT_UM: ColumnDef = ColumnDef::f64("min_rho_exact_um");
-    pub const MIN_MARGIN_UM: ColumnDef = ColumnDef::f64("min_margin_um");
-    pub const MIN_MARGIN_SAMPLES_UM: ColumnDef = ColumnDef::f64("min_margin_samples_um");
-    pub const NEAREST_OBSTACLE: ColumnDef = ColumnDef::i64("nearest_obstacle");
-    pub const COLLISION_EXACT: ColumnDef = ColumnDef::bool("collision_exact");
-    /// `scenarios`: the reference path of the trial as JSON (a `PathSpec`).
-    pub const PATH_SPEC: ColumnDef = ColumnDef::str("path_spec");
-}
-
-/// `scenarios`: one row per trial, every parameter it ran with ([`scenario_row`]).
-pub const SCENARIOS: &str = "scenarios";
-
-/// `scenario_obstacles`: the obstacles of each trial.
-pub const SCENARIO_OBSTACLES_TABLE: crate::store::TableDef = crate::store::TableDef {
-    name: "scenario_obstacles",
-    columns: &[
-        col::EXPERIMENT,
-        col::TRIAL,
-        col::OBSTACLE,
-        col::CX_UM,
-        col::CY_UM,
-        col::R_C_UM,
-        col::R_S_UM,
-        col::OFFSET_UM,
-    ],
-};
-
-/// `clearance`: the exact clearance of each trial ([`Clearance`]).
-pub const CLEARANCE_TABLE: crate::store::TableDef = crate::store::TableDef {
-    name: "clearance",
-    columns: &[
-        col::EXPERIMENT,
-        col::TRIAL,
-        col::MIN_RHO_EXACT_UM,
-        col::MIN_MARGIN_UM,
-        col::MIN_MARGIN_SAMPLES_UM,
-        col::NEAREST_OBSTACLE,
-        col::COLLISION_EXACT,
-    ],
-};
-
-/// A row of `def`: its columns' names with `values`, in the definition's order.
-fn row_of(def: &crate::store::TableDef, values: Vec<Value>) -> Vec<(String, Value)> {
-    assert_eq!(values.len(), def.columns.len(), "table `{}`", def.name);
-    def.columns
-        .iter()
-        .map(|c| c.name.to_string())
-        .zip(values)
-        .collect()
-}
-
-/// The true trajectory of a trial: trace samples and control instants, in time order.
-fn true_trajectory(run: &TrialRun) -> Vec<(f64, Vec2)> {
-    let mut pts: Vec<(f64, Vec2)> = run
-        .trace
-        .iter()
-        .map(|p| (p.t_s, [p.x_true_um, p.y_true_um]))
-        .chain(
-            run.steps
-                .iter()
-                .map(|s| (s.t_s, [s.x_true_um, s.y_true_um])),
-        )
-        .filter(|(t, p)| t.is_finite() && p[0].is_finite() && p[1].is_finite())
-        .collect();
-    pts.sort_by(|a, b| a.0.total_cmp(&b.0));
-    pts
-}
-
-/// [`Clearance`] of the trajectory `pts` ((t_s, position) in time order) with respect to
-/// `obstacles`.
-pub fn exact_clearance(pts: &[(f64, Vec2)], obstacles: &[crate::geometry::Obstacle]) -> Clearance {
-    let mut c = Clearance {
-        min_rho_um: f64::NAN,
-        min_margin_um: f64::NAN,
-        min_margin_samples_um: f64::NAN,
-        obstacle: -1,
-        collision: false,
-    };
-    for (k, o) in obstacles.iter().enumerate() {
-        let centre = o.center_um();
-        let sampled = pts
-            .iter()
-            .map(|(_, p)| norm(sub(*p, centre)))
-            .fold(f64::INFINITY, f64::min);
-        let exact = pts
-            .windows(2)
-            .map(|w| segment_distance(w[0].1, w[1].1, centre))
-            .fold(sampled, f64::min);
-        if !(exact >= c.min_rho_um) {
-            c.min_rho_um = exact;
-        }
-        if !(exact - o.r_s_um() >= c.min_margin_um) {
-            c.min_margin_um = exact - o.r_s_um();
-            c.obstacle = k as i64;
-        }
-        // f64::min ignores the initial NaN.
-        c.min_margin_samples_um = c.min_margin_samples_um.min(sampled - o.r_s_um());
-        c.collision |= exact < o.r_c_um();
-    }
-    c
 }
 
 /// A map set whose plane maps are `scale` (x+, x−, y+, y−) times those of `maps` (the
@@ -398,19 +273,10 @@ fn scenario_value(v: &Dynamic, key: &str) -> RhaiResult<Value> {
     }
 }
 
-/// The `scenarios` row of one trial: every parameter the trial ran with.
+/// The `scenarios` row of one trial: every parameter the trial ran with (the columns of
+/// [`SCENARIOS_TABLE`], then the closure's `scenario` values sorted by name).
 fn scenario_row(d: &Drawn, trial: u64, seed: u64) -> RhaiResult<Vec<(String, Value)>> {
     let e = &d.exp;
-    let mut row: Vec<(String, Value)> = Vec::new();
-    let mut put = |k: &str, v: Value| row.push((k.to_string(), v));
-    put("experiment", Value::Str(e.name.clone()));
-    put("trial", Value::I64(trial as i64));
-    put("seed", Value::Str(seed.to_string()));
-    put("path_kind", Value::Str(e.path.spec().kind().to_string()));
-    put("path_length_um", Value::F64(e.path.length_um()));
-    let spec = serde_json::to_string(e.path.spec()).expect("path specs serialize");
-    put(col::PATH_SPEC.name, Value::Str(spec));
-    put("desired_speed_um_s", Value::F64(e.mpc.desired_speed_um_s));
     let extra = d.extra.unwrap_or(SensorExtra {
         noise_um: 0.0,
         latency_s: 0.0,
@@ -449,16 +315,7 @@ fn scenario_row(d: &Drawn, trial: u64, seed: u64) -> RhaiResult<Vec<(String, Val
             )
         }
     };
-    put("sensor", Value::Str(sensor.into()));
-    put("scan_mode", Value::I64(mode));
-    put("frame_s", Value::F64(frame_s));
-    put("noise_um", Value::F64(noise + extra.noise_um));
-    put("latency_s", Value::F64(latency + extra.latency_s));
-    put("extra_noise_um", Value::F64(extra.noise_um));
-    put("extra_latency_s", Value::F64(extra.latency_s));
-    put("loss_probability", Value::F64(loss));
     let ob = &e.obstacles;
-    put("n_obstacles", Value::I64(ob.len() as i64));
     let fold = |f: &dyn Fn(&crate::geometry::Obstacle) -> f64, min: bool| {
         ob.iter()
             .map(f)
@@ -468,39 +325,51 @@ fn scenario_row(d: &Drawn, trial: u64, seed: u64) -> RhaiResult<Vec<(String, Val
                 (false, false) => a.max(b),
             })
     };
-    put(
-        "min_offset_um",
-        Value::F64(fold(&|o| e.path.distance_um(o.center_um()), true)),
-    );
-    put("min_r_c_um", Value::F64(fold(&|o| o.r_c_um(), true)));
-    put("max_r_s_um", Value::F64(fold(&|o| o.r_s_um(), false)));
     let overlapping = ob
         .iter()
         .enumerate()
         .any(|(i, a)| ob[i + 1..].iter().any(|b| a.safety_overlaps(b)));
-    put("overlapping", Value::Bool(overlapping));
     let realism = match &e.stage {
         StageChoice::Sim(StageSpec::Physics(p)) => Some(p.realism),
         _ => None,
     };
-    for (k, (_, _, label)) in PLANE_DIRS.iter().enumerate() {
-        put(&format!("gain_{label}"), Value::F64(d.gain_scale[k]));
-    }
-    put(
-        "step_variation_rel",
-        Value::F64(realism.map_or(f64::NAN, |r| r.step_variation_rel)),
-    );
-    put(
-        "drift_rate_sigma_nm_s",
-        Value::F64(realism.map_or(f64::NAN, |r| r.drift_rate_sigma_nm_s)),
-    );
-    for (k, (_, _, label)) in PLANE_DIRS.iter().enumerate() {
-        put(&format!("map_{label}"), Value::F64(d.map_scale[k]));
-    }
+    let spec = serde_json::to_string(e.path.spec()).expect("path specs serialize");
+    let mut values = vec![
+        Value::Str(e.name.clone()),
+        Value::I64(trial as i64),
+        Value::Str(seed.to_string()),
+        Value::Str(e.path.spec().kind().to_string()),
+        Value::F64(e.path.length_um()),
+        Value::Str(spec),
+        Value::F64(e.mpc.desired_speed_um_s),
+        Value::Str(sensor.into()),
+        Value::I64(mode),
+        Value::F64(frame_s),
+        Value::F64(noise + extra.noise_um),
+        Value::F64(latency + extra.latency_s),
+        Value::F64(extra.noise_um),
+        Value::F64(extra.latency_s),
+        Value::F64(loss),
+        Value::I64(ob.len() as i64),
+        Value::F64(fold(&|o| e.path.distance_um(o.center_um()), true)),
+        Value::F64(fold(&|o| o.r_c_um(), true)),
+        Value::F64(fold(&|o| o.r_s_um(), false)),
+        Value::Bool(overlapping),
+    ];
+    // x+, x−, y+, y− (PLANE_DIRS), the order of the `gain_…` and `map_…` columns.
+    values.extend(d.gain_scale.map(Value::F64));
+    values.push(Value::F64(
+        realism.map_or(f64::NAN, |r| r.step_variation_rel),
+    ));
+    values.push(Value::F64(
+        realism.map_or(f64::NAN, |r| r.drift_rate_sigma_nm_s),
+    ));
+    values.extend(d.map_scale.map(Value::F64));
+    let mut row = SCENARIOS_TABLE.row(values);
     let mut keys: Vec<_> = d.scenario.keys().cloned().collect();
     keys.sort();
     for k in keys {
-        if row.iter().any(|(c, _)| c == k.as_str()) {
+        if SCENARIOS_TABLE.column(k.as_str()).is_some() {
             return fail(format!(
                 "campaign(): scenario value `{k}` clashes with a recorded column of that name"
             ));
@@ -528,37 +397,17 @@ fn append_campaign_rows(
             .and_then(|t| t.push_row(row))
             .map_err(lib_err("campaign"))
     };
-    push(&mut s, SCENARIOS, row)?;
+    push(&mut s, SCENARIOS_TABLE.name, row)?;
     for (k, o) in d.exp.obstacles.iter().enumerate() {
-        let c = o.center_um();
-        let row = row_of(
-            &SCENARIO_OBSTACLES_TABLE,
-            vec![
-                Value::Str(name.into()),
-                Value::I64(trial as i64),
-                Value::I64(k as i64),
-                Value::F64(c[0]),
-                Value::F64(c[1]),
-                Value::F64(o.r_c_um()),
-                Value::F64(o.r_s_um()),
-                Value::F64(d.exp.path.distance_um(c)),
-            ],
-        );
+        let offset_um = d.exp.path.distance_um(o.center_um());
+        let row = scenario_obstacle_row(name, trial, k, o, offset_um);
         push(&mut s, SCENARIO_OBSTACLES_TABLE.name, row)?;
     }
-    let row = row_of(
-        &CLEARANCE_TABLE,
-        vec![
-            Value::Str(name.into()),
-            Value::I64(trial as i64),
-            Value::F64(clearance.min_rho_um),
-            Value::F64(clearance.min_margin_um),
-            Value::F64(clearance.min_margin_samples_um),
-            Value::I64(clearance.obstacle),
-            Value::Bool(clearance.collision),
-        ],
-    );
-    push(&mut s, CLEARANCE_TABLE.name, row)
+    push(
+        &mut s,
+        CLEARANCE_TABLE.name,
+        clearance_row(name, trial, clearance),
+    )
 }
 
 /// The trial indices of `n`: an int (0..n−1) or an array of indices (to re-run some alone).
@@ -704,22 +553,21 @@ impl ScriptModule for CampaignModule {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::Obstacle;
 
     #[test]
-    fn a_pass_between_two_samples_counts_exactly() {
-        // Two samples 10 µm apart, on either side of an obstacle centred 20.5 µm off the chord:
-        // each sample is ≈ 21.1 µm away, the closest point of the segment 20.5 µm (r_s = 21).
-        let pts = [(0.0, [-5.0, 0.0]), (0.1, [5.0, 0.0])];
-        let o = Obstacle::new([0.0, 20.5], 18.0, 21.0).unwrap();
-        let c = exact_clearance(&pts, &[o]);
-        assert!((c.min_rho_um - 20.5).abs() < 1e-12);
-        assert!((c.min_margin_um + 0.5).abs() < 1e-12, "{c:?}");
-        assert!(c.min_margin_samples_um > 0.0, "{c:?}");
-        assert_eq!(c.obstacle, 0);
-        assert!(!c.collision);
-        let none = exact_clearance(&pts, &[]);
-        assert!(none.min_rho_um.is_nan() && none.obstacle == -1);
+    fn the_scale_columns_of_scenarios_are_in_plane_dirs_order() {
+        let names = SCENARIOS_TABLE.column_names();
+        for prefix in ["gain", "map"] {
+            let first = names
+                .iter()
+                .position(|n| *n == format!("{prefix}_x_forward"))
+                .unwrap();
+            let labels: Vec<String> = PLANE_DIRS
+                .iter()
+                .map(|(_, _, l)| format!("{prefix}_{l}"))
+                .collect();
+            assert_eq!(names[first..first + 4], labels);
+        }
     }
 
     struct Every(f64, f64);

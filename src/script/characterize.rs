@@ -11,7 +11,8 @@ use crate::characterize::{run_sweep, PositionProbe, SweepPlan, TruthProbe};
 use crate::store::parquet;
 use crate::velocity_map::{
     coefficient_frame, fit_sweep, residual_frame, rows_from_frame, sweep_frame, DegreeSelection,
-    FitSettings, MapFile, MapSet, Provenance, SweepRow,
+    FitSettings, MapFile, MapSet, Provenance, SweepRow, MAP_COEFFICIENTS_TABLE,
+    MAP_RESIDUALS_TABLE, SWEEP_TABLE,
 };
 use polars::prelude::DataFrame;
 use rhai::{Array, Dynamic, Engine, Map};
@@ -19,11 +20,6 @@ use std::ops::ControlFlow;
 use std::path::Path;
 use std::rc::Rc;
 use std::sync::Arc;
-
-/// Table kinds written by this module.
-pub const SWEEP: &str = "sweep";
-pub const MAP_RESIDUALS: &str = "map_residuals";
-pub const MAP_COEFFICIENTS: &str = "map_coefficients";
 
 /// How each sweep point measures positions (each point builds its own probe, seeded per unit).
 #[derive(Debug, Clone, Copy)]
@@ -191,7 +187,7 @@ fn run_sweep_script(session: &SessionRef, plan: Map, opts: Map) -> RhaiResult<i6
         let s = session.borrow();
         (s.interrupt.clone(), s.stop_request.clone())
     };
-    let table = o.text_or("table", "sweep")?;
+    let table = o.text_or("table", SWEEP_TABLE.name)?;
     let units = plan.units().map_err(lib_err("sweep"))?;
     let run_seed = session.borrow().seed;
     session.borrow_mut().set_expected_units(units.len() as u64);
@@ -220,7 +216,7 @@ fn run_sweep_script(session: &SessionRef, plan: Map, opts: Map) -> RhaiResult<i6
             let df = sweep_frame(std::slice::from_ref(&row)).map_err(lib_err("sweep"))?;
             session
                 .borrow_mut()
-                .append_frame(&table, SWEEP, df)
+                .append_frame(&table, SWEEP_TABLE.name, df)
                 .map_err(lib_err("sweep"))?;
             Ok((serde_json::Value::Null, None))
         },
@@ -295,15 +291,14 @@ pub fn read_sweep_file(path: &Path) -> Result<DataFrame, String> {
 }
 
 fn read_sweep_csv(path: &Path) -> Result<DataFrame, String> {
-    use crate::velocity_map::SWEEP_COLUMNS;
-    use polars::prelude::{Column, DataFrame};
+    use crate::store::Dtype;
+    use polars::prelude::Column;
     let expected = || {
-        let names: Vec<&str> = SWEEP_COLUMNS.iter().map(|(n, _)| *n).collect();
         format!(
             "{}: expected a Parquet sweep table, or a CSV file whose header row names its \
              columns ({}); this file is not Parquet",
             path.display(),
-            names.join(", ")
+            SWEEP_TABLE.column_names().join(", ")
         )
     };
     let mut reader = csv::ReaderBuilder::new()
@@ -314,16 +309,17 @@ fn read_sweep_csv(path: &Path) -> Result<DataFrame, String> {
         .headers()
         .map_err(|e| format!("{}, and as CSV: {e}", expected()))?
         .clone();
-    let index = SWEEP_COLUMNS
+    let index = SWEEP_TABLE
+        .columns
         .iter()
-        .map(|(name, _)| {
+        .map(|c| {
             header
                 .iter()
-                .position(|h| h == *name)
-                .ok_or_else(|| format!("{}, and as CSV it has no `{name}` column", expected()))
+                .position(|h| h == c.name)
+                .ok_or_else(|| format!("{}, and as CSV it has no `{}` column", expected(), c.name))
         })
         .collect::<Result<Vec<usize>, String>>()?;
-    let mut cells: Vec<Vec<String>> = vec![Vec::new(); SWEEP_COLUMNS.len()];
+    let mut cells: Vec<Vec<String>> = vec![Vec::new(); SWEEP_TABLE.columns.len()];
     for record in reader.records() {
         let record = record.map_err(|e| format!("{}: CSV: {e}", path.display()))?;
         for (c, &i) in index.iter().enumerate() {
@@ -331,12 +327,15 @@ fn read_sweep_csv(path: &Path) -> Result<DataFrame, String> {
         }
     }
     let height = cells[0].len();
-    let columns = SWEEP_COLUMNS
+    // Labels stay text; every other column is read as a number (counts are checked by
+    // `rows_from_frame`, which names the column and the row).
+    let columns = SWEEP_TABLE
+        .columns
         .iter()
         .zip(cells)
-        .map(|((name, unit), values)| {
-            if unit.starts_with("label") {
-                return Ok(Column::new((*name).into(), values));
+        .map(|(c, values)| {
+            if c.dtype == Dtype::Str {
+                return Ok(c.column(values));
             }
             let numbers = values
                 .iter()
@@ -344,14 +343,15 @@ fn read_sweep_csv(path: &Path) -> Result<DataFrame, String> {
                 .map(|(row, v)| {
                     v.parse::<f64>().map_err(|_| {
                         format!(
-                            "{}: column `{name}`, data row {}: `{v}` is not a number",
+                            "{}: column `{}`, data row {}: `{v}` is not a number",
                             path.display(),
+                            c.name,
                             row + 1
                         )
                     })
                 })
                 .collect::<Result<Vec<f64>, String>>()?;
-            Ok(Column::new((*name).into(), numbers))
+            Ok(Column::new(c.name.into(), numbers))
         })
         .collect::<Result<Vec<Column>, String>>()?;
     DataFrame::new(height, columns).map_err(|e| format!("{}: {e}", path.display()))
@@ -398,10 +398,13 @@ fn fit_script(session: &SessionRef, source: &str, opts: Map) -> RhaiResult<MapHa
     let coefficients =
         coefficient_frame(&outcome.coefficient_rows()).map_err(lib_err("fit_map"))?;
     let mut s = session.borrow_mut();
-    s.append_frame("map_residuals", MAP_RESIDUALS, residuals)
-        .map_err(lib_err("fit_map"))?;
-    s.append_frame("map_coefficients", MAP_COEFFICIENTS, coefficients)
-        .map_err(lib_err("fit_map"))?;
+    for (def, df) in [
+        (MAP_RESIDUALS_TABLE, residuals),
+        (MAP_COEFFICIENTS_TABLE, coefficients),
+    ] {
+        s.append_frame(def.name, def.name, df)
+            .map_err(lib_err("fit_map"))?;
+    }
     Ok(MapHandle {
         maps: Arc::new(outcome.maps),
         file: Arc::new(file),

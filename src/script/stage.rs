@@ -6,15 +6,11 @@ use super::args::{self, fail, lib_err, Options, RhaiResult};
 use super::session::SessionRef;
 use super::{stream_seed, ScriptModule};
 use crate::axis::{Axis, Direction};
-use crate::plant::{self, Drive, PlatformParams, Stage, TrajectorySample};
-use polars::prelude::*;
+use crate::plant::{self, trajectory_frame, Drive, PlatformParams, Stage, TRAJECTORY_TABLE};
 use rhai::{Dynamic, Engine, Map};
 use std::cell::RefCell;
 use std::rc::Rc;
 use std::sync::Arc;
-
-/// Kind recorded for the `trajectory` table.
-pub const TRAJECTORY: &str = "trajectory";
 
 /// How to build a stage: trials and sweep points build their own from this, seeded per unit.
 pub use crate::device::SimSpec as StageSpec;
@@ -42,18 +38,6 @@ pub fn parse_axis(v: &Dynamic, func: &str) -> RhaiResult<Axis> {
 pub fn parse_direction(s: &str, func: &str) -> RhaiResult<Direction> {
     s.parse::<Direction>()
         .or_else(|e| fail(format!("{func}(): {e}")))
-}
-
-/// Rows of the `trajectory` table.
-pub fn trajectory_frame(rows: &[TrajectorySample]) -> PolarsResult<DataFrame> {
-    df!(
-        "t_s" => rows.iter().map(|r| r.t_s).collect::<Vec<_>>(),
-        "axis" => rows.iter().map(|r| r.axis.as_str()).collect::<Vec<_>>(),
-        "x_um" => rows.iter().map(|r| r.x_um).collect::<Vec<_>>(),
-        "amplitude_v" => rows.iter().map(|r| r.amplitude_v).collect::<Vec<_>>(),
-        "frequency_hz" => rows.iter().map(|r| r.frequency_hz).collect::<Vec<_>>(),
-        "direction" => rows.iter().map(|r| r.direction.as_str()).collect::<Vec<_>>(),
-    )
 }
 
 fn position_map(stage: &dyn Stage) -> Map {
@@ -194,7 +178,7 @@ impl ScriptModule for StageModule {
                 let df = trajectory_frame(&rows).map_err(lib_err("drive"))?;
                 let sess = s.upgrade().expect("session");
                 sess.borrow_mut()
-                    .append_frame("trajectory", TRAJECTORY, df)
+                    .append_frame(TRAJECTORY_TABLE.name, TRAJECTORY_TABLE.name, df)
                     .map_err(lib_err("drive"))?;
                 Ok(end)
             }
@@ -227,7 +211,7 @@ impl ScriptModule for StageModule {
                 let df = trajectory_frame(&rows).map_err(lib_err("record"))?;
                 let sess = s.upgrade().expect("session");
                 sess.borrow_mut()
-                    .append_frame("trajectory", TRAJECTORY, df)
+                    .append_frame(TRAJECTORY_TABLE.name, TRAJECTORY_TABLE.name, df)
                     .map_err(lib_err("record"))?;
                 Ok(end)
             }

@@ -14,7 +14,6 @@ use crate::mpc::{
     PositionSensor, TrialOutcome, TrialRun, TrialSummary, Watchdog,
 };
 use crate::velocity_map::{MapFile, MapSet};
-use polars::prelude::*;
 use rhai::{Array, Dynamic, Engine, Map};
 use std::rc::Rc;
 use std::sync::{Arc, OnceLock};
@@ -599,6 +598,7 @@ pub(crate) fn append_run(
     localizations: &[crate::vision::Measurement],
 ) -> RhaiResult<()> {
     use crate::mpc::tables::{self, STEPS_TABLE, TRACE_TABLE, TRIALS_TABLE};
+    use crate::vision::TRIAL_LOCALIZATION_TABLE;
     let steps = tables::steps_frame(exp, &run.steps).map_err(lib_err("trial"))?;
     let trace = tables::trace_frame(exp, &run.trace).map_err(lib_err("trial"))?;
     let summary = tables::trials_frame(exp, &run.summary).map_err(lib_err("trial"))?;
@@ -608,12 +608,9 @@ pub(crate) fn append_run(
         (TRIALS_TABLE.name, summary),
     ];
     if !localizations.is_empty() {
-        let mut df = super::vision::localization_frame(localizations).map_err(lib_err("trial"))?;
-        let n = df.height();
-        df.insert_column(0, Column::new("trial".into(), vec![trial as i64; n]))
-            .and_then(|d| d.insert_column(0, Column::new("experiment".into(), vec![exp; n])))
+        let df = crate::vision::tables::trial_localization_frame(exp, trial, localizations)
             .map_err(lib_err("trial"))?;
-        tables.push(("trial_localization", df));
+        tables.push((TRIAL_LOCALIZATION_TABLE.name, df));
     }
     {
         let mut s = session.borrow_mut();
@@ -631,7 +628,7 @@ pub(crate) fn partition_trial_tables(session: &SessionRef) -> RhaiResult<()> {
     for name in [
         crate::mpc::tables::STEPS_TABLE.name,
         crate::mpc::tables::TRACE_TABLE.name,
-        "trial_localization",
+        crate::vision::TRIAL_LOCALIZATION_TABLE.name,
     ] {
         if s.table_ref(name).is_some() {
             s.set_partition(name, name, "experiment")

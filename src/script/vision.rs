@@ -9,17 +9,14 @@ use super::stage::{derived_seed, StageHandle};
 use super::trial::ObstacleHandle;
 use super::ScriptModule;
 use crate::geometry::Obstacle;
+use crate::vision::tables::{localization_frame, LOCALIZATION_TABLE};
 use crate::vision::{
     detect_obstacles, BitDepth, DetectionConfig, Frame, FrameSource, Localizer, LocalizerConfig,
     Measurement, Particle, ReplayConfig, ReplayFolder, SceneConfig, Sem, SemConfig, Template,
 };
-use polars::prelude::*;
 use rhai::{Array, Dynamic, Engine, Map};
 use std::cell::RefCell;
 use std::rc::Rc;
-
-/// Kind of the `localization` table.
-pub const LOCALIZATION: &str = "localization";
 
 #[derive(Clone)]
 pub struct SemHandle(pub Rc<RefCell<Sem>>);
@@ -38,21 +35,6 @@ pub struct FolderHandle(pub Rc<RefCell<crate::vision::FolderSource>>);
 
 #[derive(Clone)]
 pub struct RecorderHandle(pub Rc<RefCell<crate::vision::FrameRecorder>>);
-
-/// Rows of the `localization` table (columns of `vision::LOCALIZATION_COLUMNS`).
-pub fn localization_frame(rows: &[Measurement]) -> PolarsResult<DataFrame> {
-    df!(
-        "t_s" => rows.iter().map(|m| m.t_s).collect::<Vec<_>>(),
-        "x_px" => rows.iter().map(|m| m.x_px).collect::<Vec<_>>(),
-        "y_px" => rows.iter().map(|m| m.y_px).collect::<Vec<_>>(),
-        "x_um" => rows.iter().map(|m| m.x_um).collect::<Vec<_>>(),
-        "y_um" => rows.iter().map(|m| m.y_um).collect::<Vec<_>>(),
-        "score" => rows.iter().map(|m| m.score).collect::<Vec<_>>(),
-        "status" => rows.iter().map(|m| m.status.as_str()).collect::<Vec<_>>(),
-        "x_true_um" => rows.iter().map(|m| m.x_true_um).collect::<Vec<_>>(),
-        "y_true_um" => rows.iter().map(|m| m.y_true_um).collect::<Vec<_>>(),
-    )
-}
 
 fn measurement_map(m: &Measurement) -> Map {
     let mut out = Map::new();
@@ -160,9 +142,10 @@ fn localize(
             .localize_um(&img.0, predicted)
             .map_err(lib_err("localize"))?;
     let df = localization_frame(std::slice::from_ref(&m)).map_err(lib_err("localize"))?;
+    let table = LOCALIZATION_TABLE.name;
     session
         .borrow_mut()
-        .append_frame("localization", LOCALIZATION, df)
+        .append_frame(table, table, df)
         .map_err(lib_err("localize"))?;
     Ok(measurement_map(&m))
 }

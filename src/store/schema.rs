@@ -2,7 +2,7 @@
 //! one place beside the row type it stores, shared by the writer that builds the frame and by
 //! the readers (the report). The unit of a column is its name's suffix (`unit_of`).
 
-use super::table::unit_of;
+use super::table::{unit_of, Value};
 use polars::prelude::*;
 
 /// Type of a column of a native table.
@@ -22,6 +22,16 @@ impl Dtype {
             Dtype::I64 => DataType::Int64,
             Dtype::Bool => DataType::Boolean,
             Dtype::Str => DataType::String,
+        }
+    }
+
+    /// The type of a row value.
+    pub fn of(value: &Value) -> Dtype {
+        match value {
+            Value::F64(_) => Dtype::F64,
+            Value::I64(_) => Dtype::I64,
+            Value::Bool(_) => Dtype::Bool,
+            Value::Str(_) => Dtype::Str,
         }
     }
 }
@@ -90,6 +100,39 @@ impl TableDef {
         self.columns.iter().map(|c| c.name).collect()
     }
 
+    /// The column named `name`, if the table has it.
+    pub fn column(&self, name: &str) -> Option<&'static ColumnDef> {
+        self.columns.iter().find(|c| c.name == name)
+    }
+
+    /// A row of this table for `TableBuf::push_row`: the columns' names with `values`, which
+    /// must be one per column in table order and of the columns' types (a writer that differs
+    /// from its definition is a bug: this panics naming the table and the column).
+    pub fn row(&self, values: Vec<Value>) -> Vec<(String, Value)> {
+        assert_eq!(
+            values.len(),
+            self.columns.len(),
+            "table `{}`: {} values for {} columns",
+            self.name,
+            values.len(),
+            self.columns.len()
+        );
+        self.columns
+            .iter()
+            .zip(values)
+            .map(|(c, v)| {
+                assert_eq!(
+                    Dtype::of(&v),
+                    c.dtype,
+                    "table `{}`, column `{}`",
+                    self.name,
+                    c.name
+                );
+                (c.name.to_string(), v)
+            })
+            .collect()
+    }
+
     /// The frame of `columns`, which must be this definition's columns in its order and with
     /// its types (else an error naming the table and the first column that differs).
     pub fn frame(&self, columns: Vec<Column>) -> PolarsResult<DataFrame> {
@@ -145,5 +188,19 @@ mod tests {
         assert!(typed.contains("column 1"), "{typed}");
         let short = T.frame(vec![T.columns[0].column(["a"])]).unwrap_err();
         assert!(short.to_string().contains("column 1"), "{short}");
+    }
+
+    #[test]
+    fn a_row_names_the_definition_s_columns_and_refuses_other_types() {
+        let row = T.row(vec![Value::Str("a".into()), Value::F64(1.0)]);
+        assert_eq!(row[0], ("experiment".to_string(), Value::Str("a".into())));
+        assert_eq!(row[1].0, "t_s");
+        assert_eq!(T.column("t_s"), Some(&T.columns[1]));
+        assert_eq!(T.column("x_um"), None);
+        let typed = std::panic::catch_unwind(|| T.row(vec![Value::Str("a".into()), Value::I64(1)]));
+        let e = typed.unwrap_err();
+        let msg = e.downcast_ref::<String>().unwrap();
+        assert!(msg.contains("table `t`, column `t_s`"), "{msg}");
+        assert!(std::panic::catch_unwind(|| T.row(vec![Value::F64(1.0)])).is_err());
     }
 }

@@ -18,7 +18,7 @@ mod inverse;
 mod poly;
 mod rows;
 mod set;
-mod table;
+pub mod tables;
 
 pub use error::{FitError, MapError, MapFileError};
 pub use file::{
@@ -31,9 +31,12 @@ pub use fit::{
 };
 pub use inverse::{OperatingPoint, OperatingRule, INVERSE_SCAN_POINTS};
 pub use poly::{Domain, VelocityMap, MAX_DEGREE};
-pub use rows::{SweepRow, SWEEP_COLUMNS};
+pub use rows::SweepRow;
 pub use set::MapSet;
-pub use table::{coefficient_frame, residual_frame, rows_from_frame, sweep_frame, SweepTableError};
+pub use tables::{
+    coefficient_frame, residual_frame, rows_from_frame, sweep_frame, SweepTableError,
+    MAP_COEFFICIENTS_TABLE, MAP_RESIDUALS_TABLE, SWEEP_TABLE,
+};
 
 /// Default dead-zone threshold [V]: below it the map is zero (paper §III, "below 35 V the
 /// velocity is considered equal to zero").

@@ -1,27 +1,15 @@
-//! The `sweep` table row (one measured operating point) and its validation for fitting: labels,
-//! finite values and ranges, with errors naming the column and the 0-based row index.
+//! The `sweep` table row (one measured operating point; the table's definition is
+//! `tables::SWEEP_TABLE`) and its validation for fitting: labels, finite values and ranges, with
+//! errors naming the column and the 0-based row index.
 
 use super::error::FitError;
+use super::tables::col;
 use crate::axis::{Axis, Direction};
 use serde::{Deserialize, Serialize};
 
-/// Columns of the `sweep` table with their units, in table order.
-pub const SWEEP_COLUMNS: [(&str, &str); 11] = [
-    ("axis", "label x|y|z"),
-    ("direction", "label forward|backward"),
-    ("amplitude_v", "V"),
-    ("frequency_hz", "Hz"),
-    ("repeat", "count (0-based)"),
-    ("velocity_um_s", "µm/s, signed: forward positive"),
-    ("velocity_se_um_s", "µm/s (standard error of the slope)"),
-    ("r2", "1 (R² of the position-vs-time regression)"),
-    ("n_samples", "count (samples used)"),
-    ("window_s", "s (measurement window)"),
-    ("source", "label truth|sem|..."),
-];
-
-/// One row of the `sweep` table: the velocity measured at one operating point and repeat.
-/// Labels are kept as text so that rows read from a file are validated by the fit.
+/// One row of the `sweep` table ([`SWEEP_TABLE`](super::tables::SWEEP_TABLE)): the velocity
+/// measured at one operating point and repeat. Labels are kept as text so that rows read from a
+/// file are validated by the fit.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SweepRow {
     /// "x", "y" or "z".
@@ -70,22 +58,22 @@ pub(crate) fn validate_and_group(rows: &[SweepRow]) -> Result<Vec<Group>, FitErr
     let mut groups: Vec<Group> = Vec::new();
     for (k, r) in rows.iter().enumerate() {
         let axis: Axis = r.axis.parse().map_err(|source| FitError::BadLabel {
-            column: "axis",
+            column: col::AXIS.name,
             row: k,
             source,
         })?;
         let direction: Direction = r.direction.parse().map_err(|source| FitError::BadLabel {
-            column: "direction",
+            column: col::DIRECTION.name,
             row: k,
             source,
         })?;
         for (column, value) in [
-            ("amplitude_v", r.amplitude_v),
-            ("frequency_hz", r.frequency_hz),
-            ("velocity_um_s", r.velocity_um_s),
-            ("velocity_se_um_s", r.velocity_se_um_s),
-            ("r2", r.r2),
-            ("window_s", r.window_s),
+            (col::AMPLITUDE_V.name, r.amplitude_v),
+            (col::FREQUENCY_HZ.name, r.frequency_hz),
+            (col::VELOCITY_UM_S.name, r.velocity_um_s),
+            (col::VELOCITY_SE_UM_S.name, r.velocity_se_um_s),
+            (col::R2.name, r.r2),
+            (col::WINDOW_S.name, r.window_s),
         ] {
             if !value.is_finite() {
                 return Err(FitError::NonFinite {
@@ -96,20 +84,25 @@ pub(crate) fn validate_and_group(rows: &[SweepRow]) -> Result<Vec<Group>, FitErr
             }
         }
         let range_checks: [(&'static str, f64, bool, &str); 4] = [
-            ("amplitude_v", r.amplitude_v, r.amplitude_v >= 0.0, "≥ 0 V"),
             (
-                "frequency_hz",
+                col::AMPLITUDE_V.name,
+                r.amplitude_v,
+                r.amplitude_v >= 0.0,
+                "≥ 0 V",
+            ),
+            (
+                col::FREQUENCY_HZ.name,
                 r.frequency_hz,
                 r.frequency_hz > 0.0,
                 "> 0 Hz",
             ),
             (
-                "velocity_se_um_s",
+                col::VELOCITY_SE_UM_S.name,
                 r.velocity_se_um_s,
                 r.velocity_se_um_s >= 0.0,
                 "≥ 0 µm/s",
             ),
-            ("window_s", r.window_s, r.window_s >= 0.0, "≥ 0 s"),
+            (col::WINDOW_S.name, r.window_s, r.window_s >= 0.0, "≥ 0 s"),
         ];
         for (column, value, ok, allowed) in range_checks {
             if !ok {

@@ -1,7 +1,7 @@
 //! Probe localization on SEM frames: template matching in a search region around the predicted
 //! tip position, sub-pixel refinement of the score peak, full-frame re-acquisition when the score
 //! drops, and a `lost` status below a threshold — a measurement never jumps silently.
-//! Also the rows of the `localization` table.
+//! Also the rows of the `localization` table (defined in `tables.rs`).
 
 use super::frame::Frame;
 use super::matcher::{PureRustMatcher, ScoreMap, SearchRegion, Template, TemplateMatcher};
@@ -96,7 +96,8 @@ impl std::fmt::Display for LocalizationStatus {
     }
 }
 
-/// One tip measurement = one row of the `localization` table (see [`LOCALIZATION_COLUMNS`]).
+/// One tip measurement = one row of the `localization` table
+/// ([`LOCALIZATION_TABLE`](super::tables::LOCALIZATION_TABLE)).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Measurement {
     /// Acquisition time of the image line through the tip [s]: `t_start + y_px · line_period`.
@@ -117,28 +118,6 @@ pub struct Measurement {
 
 /// A row of the `localization` table.
 pub type LocalizationRow = Measurement;
-
-/// Columns of the `localization` table: (name, unit, meaning). `status` is text
-/// (`tracked`, `reacquired`, `lost`); `x_true_um`, `y_true_um` are null when the truth is unknown.
-pub const LOCALIZATION_COLUMNS: [(&str, &str, &str); 9] = [
-    ("t_s", "s", "acquisition time of the tip's image line"),
-    ("x_px", "px", "tip column"),
-    ("y_px", "px", "tip row"),
-    ("x_um", "µm", "tip x in stage coordinates"),
-    ("y_um", "µm", "tip y in stage coordinates"),
-    ("score", "1", "normalized cross-correlation at the peak"),
-    ("status", "", "tracked | reacquired | lost"),
-    (
-        "x_true_um",
-        "µm",
-        "true stage x at the tip's line (simulation)",
-    ),
-    (
-        "y_true_um",
-        "µm",
-        "true stage y at the tip's line (simulation)",
-    ),
-];
 
 /// Tracks the tip over frames with one template and one matcher backend.
 #[derive(Debug)]

@@ -13,6 +13,7 @@
 //!   cross-correlation, OpenCV's `TM_CCOEFF_NORMED`).
 //! * [`localizer`]: tracking with sub-pixel refinement, full-frame re-acquisition, `lost` status,
 //!   and the rows of the `localization` table.
+//! * [`tables`]: the `localization` and `trial_localization` tables (definitions and frames).
 //! * [`obstacles`]: particles detected on a frame as covering discs (centre, r_c).
 //!
 //! Coordinates: image pixel (c, r) has its centre at pixel coordinate (c, r); columns grow with
@@ -33,6 +34,7 @@ pub mod opencv_matcher;
 pub mod scene;
 pub mod sem;
 pub mod source;
+pub mod tables;
 
 #[cfg(feature = "opencv")]
 pub use capture::{CaptureConfig, CaptureSource, CaptureTarget};
@@ -40,7 +42,6 @@ pub use folder::{FolderConfig, FolderSource, Timestamps};
 pub use frame::{BitDepth, Frame};
 pub use localizer::{
     LocalizationRow, LocalizationStatus, Localizer, LocalizerConfig, Measurement, Subpixel,
-    LOCALIZATION_COLUMNS,
 };
 pub use matcher::{PureRustMatcher, ScoreMap, SearchRegion, Template, TemplateMatcher};
 pub use obstacles::{detect_obstacles, CoveringDisc, DetectedObstacle, DetectionConfig};
@@ -52,6 +53,7 @@ pub use source::{
     frame_source_from_toml, FrameRecorder, FrameSource, ReplayConfig, ReplayFolder,
     MICROSCOPE_COMMON_KEYS,
 };
+pub use tables::{LOCALIZATION_TABLE, TRIAL_LOCALIZATION_TABLE};
 
 use crate::plant::PlantError;
 
