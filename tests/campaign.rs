@@ -151,6 +151,18 @@ fn former_stalls_at_the_path_end_and_start_complete() {
     }
 }
 
+/// Former failures of the n = 1000 campaign at the 40° axis-off angle limit (docs/mpc.md,
+/// "fifth pass"): on lines and smooth paths at 40–45°, both axes driven, the avoiding
+/// direction v_c + δ j_c lay on an axis and the other axis ran at its floor speed on a noisy
+/// sign (182 left the path 72 µm, 298 and 967 stalled in case 3). With the limit replaced by
+/// the axis-off ray on the avoidance side they complete, keeping ρ ≥ r_s exactly.
+#[test]
+fn former_axis_off_limit_failures_on_diagonal_paths_complete() {
+    for k in [182, 298, 967] {
+        assert_trial_completes_outside_r_s(k);
+    }
+}
+
 /// The ideal sensor keeps these tests fast; `only=K` re-runs trial K alone.
 const FAST: &[&str] = &["--set", "sensor=ideal", "--set", "n=4"];
 

@@ -254,9 +254,10 @@ pub struct MpcConfig {
     /// `bypass_axis_off` may switch the avoiding axis off (an addition). Moving along one axis
     /// alone runs at this angle to the path: on a diagonal path (45°) the tip left the path by
     /// 40–50 µm along the axis before case 1 brought it back, and missed checkpoints. 90: any
-    /// angle. Default 40°: an exact ±45° path (the zig-zag of tests/trial.rs) keeps both axes
-    /// driven (at 45° and 90° its trial 1 stalls); 20° fails the CI slice, 30–40° pass both; the
-    /// 1000-trial campaign completes 985 at 40°, 984 at 35°, 990 at 90° (docs/mpc.md).
+    /// angle (the default since `bypass_axis_off_side_check`, which answers what the limit
+    /// was kept for: without the check an exact ±45° path, the zig-zag of tests/trial.rs,
+    /// stalls at 45° and 90°). 40° was the default before; 20° fails the CI slice; the
+    /// 1000-trial campaign completes 985 at 40° without the check (docs/mpc.md).
     pub bypass_axis_off_max_angle_deg: f64,
     /// Return towards the path in case 1 (an addition to §VI): with the tip at least this far
     /// [µm] from the path (|PP_s·j_s|) after a bypass (an obstacle passed along the path, P_s
@@ -310,6 +311,15 @@ pub struct MpcConfig {
     /// tip's side of C in the chord frame (trial 15 went round the other side of two discs and
     /// left the path backwards). `false`: the tip's side.
     pub cluster_side_from_path_at_start: bool,
+    /// Axis-off ray on the avoidance side (an addition): `bypass_axis_off` may switch the
+    /// avoiding axis off only when the progress-axis ray passes the governing obstacle's
+    /// centre on the remembered side δ ((q − C)·j_c has the sign of δ at the ray's point q
+    /// closest to C). On a path at ≈ 45° the larger |v_c| component flips between the axes
+    /// from step to step, and the axis whose ray crosses to the other side of C cleared the
+    /// planning radius there too: the tip ran in line with the centre and stalled in case 3
+    /// (the zig-zag of tests/trial.rs at a 45° or 90° angle limit). With the check the angle
+    /// limit is no longer needed. `false`: any ray that clears.
+    pub bypass_axis_off_side_check: bool,
     /// Clarabel iteration limit and tolerances.
     pub solver_max_iter: u32,
     pub solver_tol: f64,
@@ -366,7 +376,7 @@ impl Default for MpcConfig {
             projection_window_from_motion: true,
             avoidance_frame_from_path: true,
             clearance_margin_plan_speed: true,
-            bypass_axis_off_max_angle_deg: 40.0,
+            bypass_axis_off_max_angle_deg: 90.0,
             return_toward_path_offset_um: 5.0,
             avoidance_lead_periods: 1.0,
             short_period_inside_planning_radius: true,
@@ -374,6 +384,7 @@ impl Default for MpcConfig {
             clearance_margin_over_age: true,
             end_approach_past_clear_obstacles: true,
             cluster_side_from_path_at_start: true,
+            bypass_axis_off_side_check: true,
             solver_max_iter: 100,
             solver_tol: 1e-7,
             solver_iterative_refinement: false,
@@ -850,6 +861,7 @@ impl MpcConfig {
             clearance_margin_over_age: false,
             end_approach_past_clear_obstacles: false,
             cluster_side_from_path_at_start: false,
+            bypass_axis_off_side_check: false,
             ..self
         }
     }

@@ -443,6 +443,16 @@ fn ray_clearance_um(p_um: Vec2, e: Vec2, c_um: Vec2) -> f64 {
     norm(sub(cp, scale(e, t)))
 }
 
+/// Whether the ray p + t·e, t ≥ 0, passes the obstacle's centre C on side δ of its frame:
+/// (q − C)·j_c has the sign of δ at the ray's point q closest to C
+/// ([`MpcConfig::bypass_axis_off_side_check`]).
+fn ray_on_side(p_um: Vec2, e: Vec2, o: &ObstacleFrame, delta: f64) -> bool {
+    let c = o.obstacle.center_um();
+    let t = dot(sub(c, p_um), e).max(0.0);
+    let q = add(p_um, scale(e, t));
+    delta * dot(sub(q, c), o.frame_c.normal) > 0.0
+}
+
 /// Avoiding-axis switch-off in cases 2–3 (addition to §VI): sets `dec.axis_on` when
 /// `dec.case` is 2 or 3 and resets `memory` otherwise. The paper drives both axes, so the
 /// avoiding axis keeps moving away from the path at ≥ its minimum speed; here it is stopped
@@ -485,6 +495,12 @@ pub fn bypass_axes(
     }
     let mut e = [0.0; 2];
     e[g] = dv[g].signum();
+    if cfg.bypass_axis_off_side_check && !ray_on_side(p_um, e, o, dec.delta) {
+        // The g-only ray passes C on the side opposite δ: it would carry the tip across the
+        // obstacle's centre line (on a ≈ 45° path, where g flips between the axes).
+        memory.off = None;
+        return;
+    }
     // Clearance of the g-only ray, relative to each obstacle's planning radius at T_h^max.
     let slack_um = obstacles
         .iter()
@@ -669,24 +685,32 @@ mod tests {
         assert_eq!(d.directions, [Direction::Forward, Direction::Backward]);
     }
 
+    /// (δ, axes driven) after `decide` and `bypass_axes` with the tip at `p` in case 2.
+    fn axes_on_in_case_two(
+        cfg: &MpcConfig,
+        path: &Path,
+        obs: &[ObstacleFrame],
+        p: Vec2,
+    ) -> (f64, [bool; 2]) {
+        let fr = path.frame_at(path.project(p).s_um);
+        let mut d = decide(cfg, p, &fr, obs, &mut AvoidanceMemory::default());
+        assert_eq!(d.case, Case::Two);
+        let mut mem = BypassMemory::default();
+        bypass_axes(cfg, &mut d, p, &fr, obs, [[1.5; 2]; 2], [2.0; 2], &mut mem);
+        (d.delta, d.axis_on)
+    }
+
     #[test]
     fn the_avoiding_axis_stays_on_along_a_diagonal_path() {
         // Path at −45° with an obstacle on it; the tip in case 2 before abeam, where moving
         // along x alone clears the planning circle. That motion leaves the path at 45°: with
-        // the 26° limit both axes stay driven; at 90° (the default, no limit) y is switched off.
+        // the 26° limit both axes stay driven; at 90° (the default, no limit) y is switched off
+        // (the x-only ray passes C on the avoidance side, `bypass_axis_off_side_check`).
         let path = Path::line([0.0, 0.0], [300.0, -300.0]).unwrap();
         let obs = vec![Obstacle::new([150.0, -150.0], 18.0, 20.0)
             .unwrap()
             .relative_to(&path)];
-        let p = [120.0, -110.0];
-        let fr = path.frame_at(path.project(p).s_um);
-        let run = |cfg: &MpcConfig| {
-            let mut d = decide(cfg, p, &fr, &obs, &mut AvoidanceMemory::default());
-            assert_eq!(d.case, Case::Two);
-            let mut mem = BypassMemory::default();
-            bypass_axes(cfg, &mut d, p, &fr, &obs, [[1.5; 2]; 2], [2.0; 2], &mut mem);
-            d.axis_on
-        };
+        let run = |cfg: &MpcConfig| axes_on_in_case_two(cfg, &path, &obs, [120.0, -110.0]).1;
         let cfg = MpcConfig {
             bypass_axis_off_max_angle_deg: 26.0,
             ..MpcConfig::default()
@@ -695,6 +719,32 @@ mod tests {
         let old = MpcConfig {
             bypass_axis_off_max_angle_deg: 90.0,
             ..cfg
+        };
+        assert_eq!(run(&old), [true, false]);
+    }
+
+    #[test]
+    fn the_axis_off_ray_must_pass_the_obstacle_on_the_avoidance_side() {
+        // The zig-zag's last segment (tests/trial.rs), here at 44° so that x is the progress
+        // axis: the tip is left of C (δ = +1), v_c + δ j_c points almost along +y, and moving
+        // along x alone clears the planning circle, but below C, on the side opposite δ: with
+        // the side check both axes stay driven.
+        let a = 44f64.to_radians();
+        let path = Path::line([120.0, 0.0], [120.0 + 90.0 * a.cos(), 90.0 * a.sin()]).unwrap();
+        let obs = vec![Obstacle::new([170.0, 40.0], 18.0, 20.0)
+            .unwrap()
+            .relative_to(&path)];
+        let run = |cfg: &MpcConfig| {
+            let (delta, on) = axes_on_in_case_two(cfg, &path, &obs, [131.4, 12.2]);
+            assert_eq!(delta, 1.0);
+            on
+        };
+        let cfg = MpcConfig::default();
+        assert_eq!(run(&cfg), [true, true]);
+        let old = MpcConfig {
+            bypass_axis_off_side_check: false,
+            bypass_axis_off_max_angle_deg: 90.0,
+            ..cfg.clone()
         };
         assert_eq!(run(&old), [true, false]);
     }
