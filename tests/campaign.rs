@@ -151,6 +151,19 @@ fn former_stalls_at_the_path_end_and_start_complete() {
     }
 }
 
+/// Former "path not traversed" trials of the n = 1000 campaign (docs/mpc.md "Robustness
+/// campaign"): after the last disc, case 1 with the paper's d = sign(v_s + δ j_s) and both axes
+/// at their floor speeds ran parallel to the path 12–25 µm beside it (446: a polyline's last
+/// segment at V_d = 1.97 µm/s; 768, 375: sinusoids after clusters of two and three discs) and
+/// missed 2–4 checkpoints after the disc. With the aimed return (d and the driven axes from
+/// w = V_d v_s + PP_s/τ) they complete, keeping ρ ≥ r_s exactly.
+#[test]
+fn former_late_returns_after_the_last_disc_complete() {
+    for k in [446, 768, 375] {
+        assert_trial_completes_outside_r_s(k);
+    }
+}
+
 /// The ideal sensor keeps these tests fast; `only=K` re-runs trial K alone.
 const FAST: &[&str] = &["--set", "sensor=ideal", "--set", "n=4"];
 

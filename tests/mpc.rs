@@ -876,6 +876,7 @@ fn the_paper_literal_controller_stays_available() {
     assert!(!w.projection_window_from_motion);
     assert!(!w.end_approach_past_clear_obstacles && !p.end_approach_past_clear_obstacles);
     assert!(!w.cluster_side_from_path_at_start && !p.cluster_side_from_path_at_start);
+    assert!(w.return_aim_time_s == 0.0 && p.return_aim_time_s == 0.0);
     assert_eq!(w.deadlock_window_s, 0.0);
     assert_eq!(w.goal_radius_um, 5.0);
     assert!(!w.avoidance_frame_from_path && !w.clearance_margin_plan_speed);

@@ -310,6 +310,16 @@ pub struct MpcConfig {
     /// tip's side of C in the chord frame (trial 15 went round the other side of two discs and
     /// left the path backwards). `false`: the tip's side.
     pub cluster_side_from_path_at_start: bool,
+    /// Aimed return after the last disc (an addition to §VI): in case 1 after a bypass (as for
+    /// `return_toward_path_offset_um`, and at least that far from the path), d and the axes
+    /// driven come from the aim w = V_d·v_s + PP_s/τ with τ this value [s] (towards the path
+    /// point P_s while moving along the path at V_d), as in the minor-axis switch-off: axis h
+    /// takes the sign of w_h and is switched off when |w_h| < `axis_off_ratio`·v_min,h. With
+    /// both axes driven at their floor speeds the paper's d = sign(v_s + δ j_s) can run parallel
+    /// to the path 14–25 µm beside it, and the references spaced at V_d along the path pull the
+    /// tip along more than towards it: the checkpoints after the last disc were missed
+    /// (campaign trials 446, 768). 0: off (the paper's d with the return rule above).
+    pub return_aim_time_s: f64,
     /// Clarabel iteration limit and tolerances.
     pub solver_max_iter: u32,
     pub solver_tol: f64,
@@ -374,6 +384,7 @@ impl Default for MpcConfig {
             clearance_margin_over_age: true,
             end_approach_past_clear_obstacles: true,
             cluster_side_from_path_at_start: true,
+            return_aim_time_s: 4.0,
             solver_max_iter: 100,
             solver_tol: 1e-7,
             solver_iterative_refinement: false,
@@ -639,6 +650,12 @@ impl MpcConfig {
             "≥ 0 µm (0: off)".into(),
         )?;
         range(
+            "return_aim_time_s",
+            c.return_aim_time_s,
+            (0.0..=100.0).contains(&c.return_aim_time_s),
+            "0 (off) to 100 s".into(),
+        )?;
+        range(
             "avoidance_lead_periods",
             c.avoidance_lead_periods,
             (0.0..=20.0).contains(&c.avoidance_lead_periods),
@@ -829,7 +846,8 @@ impl MpcConfig {
     /// axis-off angle limit, return towards the path, switching radii from the planning radius,
     /// short period inside the planning radius, period cap in measurement intervals, margin
     /// over the measurement's age, end approach past clear obstacles, side of a cluster from
-    /// the path at the start): the controller as it was before them.
+    /// the path at the start, aimed return after the last disc): the controller as it was
+    /// before them.
     pub fn without_robustness(self) -> MpcConfig {
         MpcConfig {
             obstacle_speed_um_s: 0.0,
@@ -850,6 +868,7 @@ impl MpcConfig {
             clearance_margin_over_age: false,
             end_approach_past_clear_obstacles: false,
             cluster_side_from_path_at_start: false,
+            return_aim_time_s: 0.0,
             ..self
         }
     }

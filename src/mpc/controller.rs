@@ -769,6 +769,8 @@ impl Controller {
             v_min,
             &mut self.switch_memory,
         );
+        // After the last disc: d and the driven axes aimed at the path ahead.
+        upper::aim_return(&cfg, &mut dec, p0, &frame, &on_way, v_min);
         let mut v_now = [0.0; 2];
         for (h, v) in v_now.iter_mut().enumerate() {
             let (a, f) = (self.applied[2 * h], self.applied[2 * h + 1]);

@@ -10,6 +10,9 @@
 //! is still inside the safety disc, and the circle tangent is oriented along the path there,
 //! so a bypass round a corner rejoins the path after the disc, in order.
 //!
+//! After the last disc (case 1 after a bypass, the tip off the path) d and the driven axes can
+//! be aimed at the path ahead ([`aim_return`]) instead of the paper's v_s + δ j_s.
+//!
 //! Several obstacles: the governing obstacle is the one in case 2/3 (ρ ≤ r_h1 and γ·v_b > 0)
 //! with the smallest ρ; the chosen avoidance side is remembered while any obstacle keeps the
 //! tip in case 2/3, so that overlapping safety discs are bypassed on one side instead of
@@ -138,19 +141,9 @@ pub fn decide(
         let delta = case_one_delta(cfg, e);
         let dv = add(frame_s.tangent, scale(frame_s.normal, delta));
         let mut directions = [Direction::from_sign(dv[0]), Direction::from_sign(dv[1])];
-        // After a bypass: an obstacle passed along the path (P_s beyond P_b) and every other
-        // one passed or beyond r_h1 plus the horizon's preview (a return across the path
-        // before an obstacle re-enters case 2 at the same place, and the two alternate; on a
-        // path without obstacles the paper's signs are kept).
-        let preview_um = cfg.horizon_steps as f64 * cfg.th_min_s * cfg.desired_speed_um_s;
-        let passed = |o: &ObstacleFrame| o.s_b_um.is_some_and(|s_b| frame_s.s_um >= s_b);
-        let clear = obstacles.iter().any(passed)
-            && obstacles
-                .iter()
-                .all(|o| passed(o) || o.obstacle.rho_um(p_um) > o.r_h1_um + preview_um);
         if cfg.return_toward_path_offset_um > 0.0
             && e.abs() >= cfg.return_toward_path_offset_um
-            && clear
+            && after_bypass(cfg, p_um, frame_s, obstacles)
         {
             // Far from the path after the obstacles: an axis that v_s + δ j_s barely uses
             // moves towards the path.
@@ -239,6 +232,81 @@ pub fn decide(
         obstacle: Some(oi),
         rho_um: rho,
     }
+}
+
+/// After a bypass: an obstacle passed along the path (P_s beyond P_b) and every other one
+/// passed or beyond r_h1 plus the horizon's preview N·T_h^min·V_d (a return across the path
+/// before an obstacle re-enters case 2 at the same place makes the two alternate; on a path
+/// without obstacles the paper's signs are kept).
+fn after_bypass(
+    cfg: &MpcConfig,
+    p_um: Vec2,
+    frame_s: &FrenetFrame,
+    obstacles: &[ObstacleFrame],
+) -> bool {
+    let preview_um = cfg.horizon_steps as f64 * cfg.th_min_s * cfg.desired_speed_um_s;
+    let passed = |o: &ObstacleFrame| o.s_b_um.is_some_and(|s_b| frame_s.s_um >= s_b);
+    obstacles.iter().any(passed)
+        && obstacles
+            .iter()
+            .all(|o| passed(o) || o.obstacle.rho_um(p_um) > o.r_h1_um + preview_um)
+}
+
+/// The aim w = V_d·v_s + PP_s/τ [µm/s] (along the path at V_d, closing the offset to P_s in
+/// `tau_s`) and each axis' relative demand |w_h| / v_min,h, v_min,h the axis' slowest driven
+/// speed in the direction of w_h (`v_min_um_s[h][0]` forward, `[1]` backward).
+fn aim_demand(
+    cfg: &MpcConfig,
+    frame_s: &FrenetFrame,
+    p_um: Vec2,
+    tau_s: f64,
+    v_min_um_s: [[f64; 2]; 2],
+) -> (Vec2, [f64; 2]) {
+    let pp_s = sub(frame_s.origin_um, p_um);
+    let w = add(
+        scale(frame_s.tangent, cfg.desired_speed_um_s),
+        scale(pp_s, 1.0 / tau_s),
+    );
+    let rel = [0, 1].map(|h| w[h].abs() / v_min_um_s[h][if w[h] < 0.0 { 1 } else { 0 }]);
+    (w, rel)
+}
+
+/// Aimed return after the last disc ([`MpcConfig::return_aim_time_s`], an addition to §VI):
+/// in case 1 after a bypass with the tip at least `return_toward_path_offset_um` off the path,
+/// d and the driven axes come from w = V_d·v_s + PP_s/τ (along the path at V_d, closing the
+/// offset to P_s in τ), as in [`switch_axes`]: axis h takes the sign of w_h and is off when
+/// |w_h| < `axis_off_ratio`·v_min,h (at least one axis stays on). The paper's v_s + δ j_s
+/// lies 45° off the tangent, and with both axes at their floor speeds the tip can run parallel
+/// to the path beside it. `v_min_um_s[h][0]` forward, `[1]` backward, as in [`switch_axes`].
+/// Returns whether the aim was applied.
+pub fn aim_return(
+    cfg: &MpcConfig,
+    dec: &mut UpperDecision,
+    p_um: Vec2,
+    frame_s: &FrenetFrame,
+    obstacles: &[ObstacleFrame],
+    v_min_um_s: [[f64; 2]; 2],
+) -> bool {
+    let pp_s = sub(frame_s.origin_um, p_um);
+    let e = dot(pp_s, frame_s.normal);
+    if cfg.return_aim_time_s <= 0.0
+        || cfg.return_toward_path_offset_um <= 0.0
+        || dec.case != Case::One
+        || e.abs() < cfg.return_toward_path_offset_um
+        || !after_bypass(cfg, p_um, frame_s, obstacles)
+    {
+        return false;
+    }
+    let (w, rel) = aim_demand(cfg, frame_s, p_um, cfg.return_aim_time_s, v_min_um_s);
+    let mut on = [rel[0] >= cfg.axis_off_ratio, rel[1] >= cfg.axis_off_ratio];
+    if !on[0] && !on[1] {
+        // Never both off: keep the axis with the larger relative demand.
+        on[if rel[0] >= rel[1] { 0 } else { 1 }] = true;
+    }
+    dec.directions = [Direction::from_sign(w[0]), Direction::from_sign(w[1])];
+    dec.axis_on = on;
+    dec.direction_vector = w;
+    true
 }
 
 /// Whether obstacle `o` is in case 2/3 at `p` with the frame `frame_s` at its projection P_s:
@@ -403,16 +471,8 @@ pub fn switch_axes(
         dec.axis_on = [true; 2];
         return;
     }
-    // w = V_d v_s + PP_s / τ: along the path at V_d, closing the error to P_s in τ.
-    let pp_s = sub(frame_s.origin_um, p_um);
-    let w = add(
-        scale(frame_s.tangent, cfg.desired_speed_um_s),
-        scale(pp_s, 1.0 / cfg.axis_off_error_time_s),
-    );
-    let mut rel = [0.0; 2];
+    let (_, rel) = aim_demand(cfg, frame_s, p_um, cfg.axis_off_error_time_s, v_min_um_s);
     for h in 0..2 {
-        let v_min = v_min_um_s[h][if w[h] < 0.0 { 1 } else { 0 }];
-        rel[h] = w[h].abs() / v_min;
         let thr = if memory.off[h] {
             cfg.axis_on_ratio
         } else {
@@ -667,6 +727,48 @@ mod tests {
         // Without a bypass (no obstacle) the paper's signs are kept.
         let d = decide(&cfg, p, &fr, &[], &mut AvoidanceMemory::default());
         assert_eq!(d.directions, [Direction::Forward, Direction::Backward]);
+    }
+
+    #[test]
+    fn after_the_last_disc_the_return_aims_at_the_path() {
+        // Campaign trial 446: the last segment heads (−0.48, −0.88), the tip 14 µm to its
+        // right after the bypass at V_d = 1.97 µm/s. The paper's d = (−, −) with both axes at
+        // their floor speeds (2.0 and 3.3 µm/s) runs parallel to the segment; the aim
+        // w = V_d v_s + PP_s/τ points across it, along −x: y is switched off.
+        let path = Path::polyline(vec![
+            [0.0, 0.0],
+            [-60.48, -38.85],
+            [-110.71, -90.26],
+            [-144.89, -153.49],
+        ])
+        .unwrap();
+        let obs = vec![Obstacle::new([-119.02, -95.57], 10.39, 13.97)
+            .unwrap()
+            .relative_to(&path)];
+        let p = [-125.74, -149.35];
+        let fr = path.frame_at(path.project(p).s_um);
+        let cfg = MpcConfig {
+            desired_speed_um_s: 1.97,
+            ..MpcConfig::default()
+        };
+        let v_min = [[2.0, 2.0], [2.7, 3.3]];
+        let mut d = decide(&cfg, p, &fr, &obs, &mut AvoidanceMemory::default());
+        assert_eq!(d.case, Case::One);
+        assert_eq!(d.directions, [Direction::Backward, Direction::Backward]);
+        assert!(aim_return(&cfg, &mut d, p, &fr, &obs, v_min));
+        assert_eq!(d.directions[0], Direction::Backward);
+        assert_eq!(d.axis_on, [true, false], "{d:?}");
+        // The option off, or no bypass before (no obstacle): the paper's d, both axes on.
+        let old = MpcConfig {
+            return_aim_time_s: 0.0,
+            ..cfg.clone()
+        };
+        let mut d = decide(&old, p, &fr, &obs, &mut AvoidanceMemory::default());
+        assert!(!aim_return(&old, &mut d, p, &fr, &obs, v_min));
+        assert_eq!(d.axis_on, [true, true]);
+        let mut d = decide(&cfg, p, &fr, &[], &mut AvoidanceMemory::default());
+        assert!(!aim_return(&cfg, &mut d, p, &fr, &[], v_min));
+        assert_eq!(d.directions, [Direction::Backward, Direction::Backward]);
     }
 
     #[test]
