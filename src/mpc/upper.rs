@@ -472,13 +472,13 @@ pub fn switch_axes(
         return;
     }
     let (_, rel) = aim_demand(cfg, frame_s, p_um, cfg.axis_off_error_time_s, v_min_um_s);
-    for h in 0..2 {
-        let thr = if memory.off[h] {
+    for (off, r) in memory.off.iter_mut().zip(rel) {
+        let thr = if *off {
             cfg.axis_on_ratio
         } else {
             cfg.axis_off_ratio
         };
-        memory.off[h] = rel[h] < thr;
+        *off = r < thr;
     }
     if memory.off[0] && memory.off[1] {
         // Never both: keep the axis with the larger relative demand.
