@@ -7,9 +7,9 @@ use std::time::{Duration, Instant};
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use nanompc::axis::Axis;
+use nanompc::device::testing::{sim_device, AnalyticVelocityModel, KinematicStage};
 use nanompc::device::{Actuator, Clock, SimStage};
 use nanompc::geometry::{Obstacle, Path};
-use nanompc::mpc::testing::{sim_device, AnalyticVelocityModel, KinematicStage};
 use nanompc::mpc::{Controller, IdealSensor, MpcConfig, PositionSensor};
 use nanompc::plant::Drive;
 

@@ -5,49 +5,12 @@
 //! `cargo bench --bench vision -- --warm-up-time 1 --measurement-time 3`
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use nanompc::axis::Axis;
-use nanompc::plant::{Drive, PlantError, Stage};
+use nanompc::device::testing::DriftStage;
 use nanompc::vision::{
     detect_obstacles, DetectionConfig, FrameSource, Localizer, LocalizerConfig, Particle,
     PureRustMatcher, SceneConfig, ScoreMap, SearchRegion, Sem, SemConfig, TemplateMatcher,
 };
 use std::hint::black_box;
-
-/// Bench-only stage moving at constant velocity.
-struct ConstVelocityStage {
-    t_s: f64,
-    v_um_s: [f64; 2],
-}
-
-impl Stage for ConstVelocityStage {
-    fn axes(&self) -> &[Axis] {
-        &Axis::PLANE
-    }
-    fn set_drive(&mut self, _: Axis, _: Drive) -> Result<(), PlantError> {
-        Ok(())
-    }
-    fn stop(&mut self, _: Axis) -> Result<(), PlantError> {
-        Ok(())
-    }
-    fn drive(&self, _: Axis) -> Option<Drive> {
-        None
-    }
-    fn advance(&mut self, dt_s: f64) -> Result<(), PlantError> {
-        self.t_s += dt_s;
-        Ok(())
-    }
-    fn time_s(&self) -> f64 {
-        self.t_s
-    }
-    fn true_position_um(&self) -> Option<[f64; 3]> {
-        // Back and forth within ±30 µm so the probe stays in view however long the bench runs.
-        let ph = (self.t_s / 20.0).sin() * 10.0;
-        Some([self.v_um_s[0] * ph, self.v_um_s[1] * ph, 0.0])
-    }
-    fn max_frequency_hz(&self) -> f64 {
-        1000.0
-    }
-}
 
 fn scene() -> SceneConfig {
     SceneConfig {
@@ -67,10 +30,9 @@ fn benches(c: &mut Criterion) {
             black_box(sem.render_static([1.0, 2.0], t).unwrap())
         })
     });
-    let mut stage = ConstVelocityStage {
-        t_s: 0.0,
-        v_um_s: [3.0, 1.0],
-    };
+    // Back and forth within ±30 µm so the probe stays in view however long the bench runs.
+    let mut stage =
+        DriftStage::new([0.0, 0.0], [1.5, 0.5]).with_swing(std::f64::consts::TAU * 20.0);
     c.bench_function("acquire_610x460_from_stage", |b| {
         b.iter(|| black_box(sem.acquire(&mut stage).unwrap()))
     });

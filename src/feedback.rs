@@ -455,6 +455,11 @@ impl PositionProbe for SemProbe {
     }
 }
 
+/// Why a physical stage cannot be observed by the simulated SEM.
+pub const SIM_MICROSCOPE_NEEDS_TRUTH: &str =
+    "the simulated microscope draws the probe at the true position, which a physical stage does \
+     not have: set [microscope] source to replay, folder or capture";
+
 /// The frame source, localizer and raster timing of a platform's non-simulated microscope
 /// (`[microscope] source = "replay" | "folder" | "capture"`).
 ///
@@ -482,14 +487,7 @@ pub fn live_source(
         height_px: default_sem.height_px,
     };
     let source: BoxedFrameSource = match m {
-        M::Sim { .. } => {
-            return Err(
-                "the simulated microscope draws the probe at the true position, which a \
-                 physical stage does not have: set [microscope] source to replay, folder or \
-                 capture"
-                    .into(),
-            )
-        }
+        M::Sim { .. } => return Err(SIM_MICROSCOPE_NEEDS_TRUTH.into()),
         M::Live {
             table, base_dir, ..
         } => crate::vision::frame_source_from_toml(table, base_dir)

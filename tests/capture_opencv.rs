@@ -4,6 +4,8 @@
 //! `skipped: …`, unless `NANOMPC_REQUIRE_EXTERNAL=1` (CI), where that is a failure.
 #![cfg(feature = "opencv")]
 
+mod common;
+
 use nanompc::feedback::TEMPLATE_SIZE_PX;
 use nanompc::vision::capture::write_video;
 use nanompc::vision::source::LiveConfig;
@@ -15,10 +17,6 @@ use std::path::Path;
 use std::time::Duration;
 
 const FRAME_TIME_S: f64 = 1.3;
-
-fn require_external() -> bool {
-    std::env::var("NANOMPC_REQUIRE_EXTERNAL").is_ok_and(|v| v == "1")
-}
 
 fn sem() -> Sem {
     let cfg = SemConfig {
@@ -58,10 +56,7 @@ fn write_with_any_codec(
         }
     }
     let why = "OpenCV's VideoWriter encodes neither FFV1 nor MJPG here";
-    if require_external() {
-        panic!("NANOMPC_REQUIRE_EXTERNAL=1 but {why}");
-    }
-    println!("skipped: {why}");
+    common::skip_missing(why);
     None
 }
 

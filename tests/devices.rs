@@ -337,6 +337,84 @@ fn physical_platform_refuses_truth_and_names_an_unreachable_controller() {
     assert!(e.contains("127.0.0.1:9"), "{e}");
 }
 
+/// On a physical stage, what only a simulation has is refused before anything moves, with the
+/// platform and what to do: `stage()` without a kind (there is no simulated stage to give) and
+/// a `[microscope] source = "sim"` (the simulated SEM draws the probe at the true position).
+#[test]
+fn physical_platform_refuses_a_simulated_stage_or_microscope() {
+    let d = tempfile::tempdir().unwrap();
+    let lab = "name = \"lab\"\n[stage]\ndriver = \"smaract-mcs\"\naddress = \"127.0.0.1:9\"\n\
+               timeout_ms = 200\nreconnect_attempts = 0\n[stage.axes.x]\nchannel = 0\n\
+               [stage.axes.y]\nchannel = 1\n[microscope]\n";
+    let replay = d.path().join("replay.toml");
+    std::fs::write(
+        &replay,
+        format!("{lab}source = \"replay\"\npath = \"frames\"\n"),
+    )
+    .unwrap();
+    let (c, e, _d1, _) = run_script(
+        "let s = stage();",
+        &["--platform", replay.to_str().unwrap()],
+    );
+    assert_eq!(c, Some(1), "{e}");
+    assert!(e.contains("physical `smaract-mcs` stage"), "{e}");
+    assert!(e.contains("kind: \"physics\" or \"ideal\""), "{e}");
+    // A simulated stage named explicitly is still available (a side simulation).
+    let (c, e, _d2, _) = run_script(
+        "let s = stage(#{ kind: \"physics\" });",
+        &["--platform", replay.to_str().unwrap()],
+    );
+    assert_eq!(c, Some(0), "{e}");
+    let sim_sem = d.path().join("sim_sem.toml");
+    std::fs::write(&sim_sem, format!("{lab}source = \"sim\"\n")).unwrap();
+    let trial = "let q = path(#{ kind: \"line\", start_um: [0.0, 0.0], end_um: [15.0, 0.0] });\n\
+                 trial(#{ path: q, sensor: \"sem\" });";
+    let (c, e, _d3, _) = run_script(trial, &["--platform", sim_sem.to_str().unwrap()]);
+    assert_eq!(c, Some(1), "{e}");
+    assert!(e.contains("physical stage does not have"), "{e}");
+    assert!(e.contains("replay, folder or capture"), "{e}");
+}
+
+/// `realtime = true` in a platform file paces every trial of a sim platform to the wall clock
+/// (the script's `realtime` option says the same per trial): the loop measures its timing
+/// columns instead of writing simulated zeros, and the trajectory is the unpaced one.
+#[test]
+fn a_realtime_platform_paces_its_trials_to_the_wall_clock() {
+    let d = tempfile::tempdir().unwrap();
+    let sim = std::fs::read_to_string(root().join("characterization/platforms/sim.toml")).unwrap();
+    let plat = d.path().join("paced.toml");
+    let params = root().join("characterization/platforms/isir-robotex-sim.toml");
+    let text = sim
+        .replace("name = \"sim\"", "name = \"paced\"\nrealtime = true")
+        .replace(
+            "\"isir-robotex-sim.toml\"",
+            &format!("{:?}", params.to_str().unwrap()),
+        );
+    std::fs::write(&plat, text).unwrap();
+    let short = "let p = path(#{ kind: \"line\", start_um: [0.0, 0.0], end_um: [3.0, 0.0] });\n\
+                 let r = trial(#{ path: p, max_duration_s: 10.0 });\nprint(r.outcome);";
+    let (c0, e0, _d0, run0) = run_script(short, &[]);
+    assert_eq!(c0, Some(0), "{e0}");
+    let (c1, e1, _d1, run1) = run_script(short, &["--platform", plat.to_str().unwrap()]);
+    assert_eq!(c1, Some(0), "{e1}");
+    let (free, paced) = (table(&run0, "steps"), table(&run1, "steps"));
+    let compute =
+        |t: &polars::prelude::DataFrame| -> f64 { common::floats(t, "compute_s").iter().sum() };
+    assert_eq!(compute(&free), 0.0, "simulated time writes no compute time");
+    assert!(
+        compute(&paced) > 0.0,
+        "a paced loop measures its compute time"
+    );
+    // The same trajectory (the paced loop waits in chunks of ≤ 10 ms: equal to rounding).
+    assert_eq!(free.height(), paced.height());
+    for c in ["x_um", "y_um"] {
+        let col = |t: &polars::prelude::DataFrame| common::floats(t, c);
+        for (a, b) in col(&free).iter().zip(col(&paced)) {
+            assert!((a - b).abs() < 1e-6, "{c}: {a} vs {b}");
+        }
+    }
+}
+
 /// Issue 10 item 20 for sweeps: Ctrl-C stops a sweep inside a unit (at the next clock advance),
 /// not only between units. One unit measures for 10⁶ simulated seconds — many minutes of CPU —
 /// so the run can only end promptly with exit 130 if the unit itself sees the interrupt.

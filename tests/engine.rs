@@ -682,10 +682,7 @@ fn external_available(ok: bool, why: &str) -> bool {
     if ok {
         return true;
     }
-    if std::env::var("NANOMPC_REQUIRE_EXTERNAL").as_deref() == Ok("1") {
-        panic!("required external tool missing: {why}");
-    }
-    println!("skipped: {why}");
+    common::skip_missing(why);
     false
 }
 

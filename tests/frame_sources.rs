@@ -4,8 +4,8 @@
 //! localization of folder frames equal to that of the same frames in memory.
 
 use image::{ImageBuffer, Luma};
+use nanompc::device::testing::{AnalyticVelocityModel, KinematicStage};
 use nanompc::feedback::TEMPLATE_SIZE_PX;
-use nanompc::mpc::testing::{AnalyticVelocityModel, KinematicStage};
 use nanompc::plant::Stage;
 use nanompc::vision::folder::is_frame_file;
 use nanompc::vision::source::LiveConfig;

@@ -4,11 +4,13 @@
 
 use std::sync::Arc;
 
+use nanompc::device::testing::{
+    sim_device, AnalyticVelocityModel, FaultySensor, KinematicStage, SensorFault,
+};
 use nanompc::geometry::{Obstacle, Path};
-use nanompc::mpc::testing::{sim_device, AnalyticVelocityModel, KinematicStage};
 use nanompc::mpc::{
     run_closed_loop, AvoidanceDirection, AvoidanceSide, ClosedLoopConfig, Controller, IdealSensor,
-    MpcConfig, PositionSensor, SensorError, SensorReading, StepStatus, TrialOutcome, TrialRun,
+    MpcConfig, SensorReading, StepStatus, TrialOutcome, TrialRun,
 };
 
 /// SEM scan mode 1 frame interval [s].
@@ -602,33 +604,6 @@ fn first_step_moves_along_the_tangent() {
     }
 }
 
-/// A sensor that reports the true position shifted by a constant offset (a calibration error).
-struct BiasedSensor {
-    inner: IdealSensor,
-    bias_um: [f64; 2],
-}
-
-impl PositionSensor for BiasedSensor {
-    fn next_event_s(&self) -> f64 {
-        self.inner.next_event_s()
-    }
-    fn poll(&mut self, t_s: f64) -> Result<Option<SensorReading>, SensorError> {
-        Ok(self.inner.poll(t_s)?.map(|r| match r {
-            SensorReading::Measured {
-                position_um,
-                timestamp_s,
-            } => SensorReading::Measured {
-                position_um: [
-                    position_um[0] + self.bias_um[0],
-                    position_um[1] + self.bias_um[1],
-                ],
-                timestamp_s,
-            },
-            lost => lost,
-        }))
-    }
-}
-
 /// Issue 10 item 1: `completed` needs the TRUE tip within `end_radius_um` of the end point.
 /// The controller follows a measurement 8 µm off the truth, so it reaches the end of the path
 /// by its own account while the true tip is 8 µm away: that is not completed, and the reason
@@ -642,9 +617,11 @@ fn completed_requires_the_true_tip_at_the_end_point() {
         ([0.0, 0.0], TrialOutcome::Completed),
     ] {
         let (mut stage, truth) = sim_device(KinematicStage::new(model.clone(), [0.0, 0.0]));
-        let mut sensor = BiasedSensor {
+        // The measurement shifted by a constant offset (a calibration error).
+        let mut sensor = FaultySensor {
             inner: IdealSensor::new(truth.clone(), FRAME_INTERVAL_S, NOISE_UM, 4).unwrap(),
-            bias_um: bias,
+            after_s: 0.0,
+            fault: SensorFault::Offset(bias),
         };
         let path = Arc::new(Path::line([0.0, 0.0], [60.0, 0.0]).unwrap());
         let mut ctl =
@@ -715,7 +692,6 @@ fn outcome_names() {
 #[test]
 fn an_interrupt_ends_the_trial_at_its_next_event_with_the_axes_stopped() {
     use nanompc::axis::Axis;
-    use nanompc::device::testing::{FaultySensor, SensorFault};
     use nanompc::device::{Actuator, Clock};
     let model = AnalyticVelocityModel::paper_like();
     let flag = Arc::new(std::sync::atomic::AtomicBool::new(false));

@@ -40,10 +40,7 @@ const ZONE_MARGIN: f64 = 2.0;
 static ONE_AT_A_TIME: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 
 fn external_missing(why: &str) -> bool {
-    if std::env::var("NANOMPC_REQUIRE_EXTERNAL").as_deref() == Ok("1") {
-        panic!("NANOMPC_REQUIRE_EXTERNAL=1 but {why}");
-    }
-    println!("skipped: {why}");
+    common::skip_missing(why);
     true
 }
 

@@ -11,10 +11,7 @@ use std::process::Command;
 use std::time::{Duration, Instant};
 
 fn skip_or_fail(why: &str) {
-    if std::env::var("NANOMPC_REQUIRE_EXTERNAL").as_deref() == Ok("1") {
-        panic!("Slurm is required (NANOMPC_REQUIRE_EXTERNAL=1) but {why}");
-    }
-    println!("skipped: {why}");
+    common::skip_missing(&format!("Slurm: {why}"));
 }
 
 /// None when a cluster answers; else why not.

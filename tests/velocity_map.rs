@@ -1,10 +1,11 @@
-//! Integration tests of sweeps and velocity maps: sweep on a test-only kinematic stage → fit →
+//! Integration tests of sweeps and velocity maps: sweep on the crate's kinematic test stage → fit →
 //! accuracy at held-out points; map files; property tests of derivatives and inverses.
 mod common;
 
 use nanompc::axis::{Axis, Direction, VelocityModel};
 use nanompc::characterize::{run_sweep, SweepOrder, SweepPlan, TruthProbe};
-use nanompc::plant::{Drive, PlantError, Stage};
+use nanompc::device::testing::{AnalyticVelocityModel, KinematicStage};
+use nanompc::plant::Stage;
 use nanompc::velocity_map::{
     fit_sweep, sha256_file, Domain, FitSettings, MapFile, MapFileError, MapSet, OperatingRule,
     Provenance, SweepRow, VelocityMap,
@@ -38,183 +39,22 @@ static GLOBAL: CountingAlloc = CountingAlloc;
 /// true-position measurement.
 const HELD_OUT_RMS_FRACTION: f64 = 0.03;
 
-/// Kinematic stage of these tests: v = sign·f·g_d·(a − 10 V)·(1 − 0.01 f) above a 10 V dead
-/// zone (curved in f so that the fitted degree matters), drives applied at once.
-struct TestStage {
-    t_s: f64,
-    pos_um: [f64; 3],
-    drives: [Option<Drive>; 3],
-}
-
-const TRUTH_DEAD_ZONE_V: f64 = 10.0;
-const CURVATURE_PER_HZ: f64 = 0.01;
-
+/// The truth of these tests' stages: the sweeps' analytic plant (v = sign·f·g_d·(a − 10 V)·
+/// (1 − 0.01 f), curved in f so that the fitted degree matters; y maxima at (90 V, 20 Hz) as in
+/// the paper, x +15 / −19 µm/s).
 fn truth_um_s(axis: Axis, d: Direction, a: f64, f: f64) -> f64 {
-    if a <= TRUTH_DEAD_ZONE_V {
-        return 0.0;
-    }
-    // Maxima at (90 V, 20 Hz): y +17.23 / −22.96 µm/s as in the paper, x +15 / −19 µm/s.
-    let max = match (axis, d) {
-        (Axis::Y, Direction::Forward) => 17.23,
-        (Axis::Y, Direction::Backward) => 22.96,
-        (_, Direction::Forward) => 15.0,
-        (_, Direction::Backward) => 19.0,
-    };
-    let norm = 20.0 * 80.0 * (1.0 - CURVATURE_PER_HZ * 20.0);
-    d.sign() * max / norm * f * (a - TRUTH_DEAD_ZONE_V) * (1.0 - CURVATURE_PER_HZ * f)
+    AnalyticVelocityModel::sweep_like().velocity_um_s(axis, d, a, f)
 }
 
-impl Stage for TestStage {
-    fn axes(&self) -> &[Axis] {
-        &Axis::PLANE
-    }
-    fn set_drive(&mut self, axis: Axis, drive: Drive) -> Result<(), PlantError> {
-        self.drives[axis.index()] = Some(drive);
-        Ok(())
-    }
-    fn stop(&mut self, axis: Axis) -> Result<(), PlantError> {
-        self.drives[axis.index()] = None;
-        Ok(())
-    }
-    fn drive(&self, axis: Axis) -> Option<Drive> {
-        self.drives[axis.index()]
-    }
-    fn advance(&mut self, dt_s: f64) -> Result<(), PlantError> {
-        for axis in Axis::PLANE {
-            if let Some(d) = self.drives[axis.index()] {
-                self.pos_um[axis.index()] +=
-                    truth_um_s(axis, d.direction(), d.amplitude_v(), d.frequency_hz()) * dt_s;
-            }
-        }
-        self.t_s += dt_s;
-        Ok(())
-    }
-    fn time_s(&self) -> f64 {
-        self.t_s
-    }
-    fn true_position_um(&self) -> Option<[f64; 3]> {
-        Some(self.pos_um)
-    }
-    fn max_frequency_hz(&self) -> f64 {
-        1000.0
-    }
+/// The sweeps' kinematic test stage (drive changes at period boundaries).
+fn new_stage() -> KinematicStage<AnalyticVelocityModel> {
+    KinematicStage::new(AnalyticVelocityModel::sweep_like(), [0.0, 0.0])
 }
 
-fn new_stage() -> TestStage {
-    TestStage {
-        t_s: 0.0,
-        pos_um: [0.0; 3],
-        drives: [None; 3],
-    }
-}
-
-/// Stick-slip-like test stage with the `Stage` timing contract: a drive change takes effect at
-/// the next period boundary (an idle axis starts at once), a stop at the end of the current
-/// period. Within a period the probe sticks and moves by (|step| + back) with the ramp, then
-/// slips back by `back` at the flyback, so the net step per period is truth/f and the position
-/// shows the per-period "vibration" the paper mentions.
-struct PeriodicStage {
-    t_s: f64,
-    base_um: [f64; 3],
-    axes: [PeriodicAxis; 3],
-}
-
-#[derive(Clone, Copy, Default)]
-struct PeriodicAxis {
-    current: Option<Drive>,
-    /// Some(next) when a change (new drive or stop) waits for the period boundary.
-    pending: Option<Option<Drive>>,
-    phase_s: f64,
-}
-
-/// Slip-back at each flyback [µm].
-const SLIP_BACK_UM: f64 = 0.3;
-
-fn period_step_um(axis: Axis, d: &Drive) -> f64 {
-    truth_um_s(axis, d.direction(), d.amplitude_v(), d.frequency_hz()) / d.frequency_hz()
-}
-
-impl PeriodicStage {
-    fn new() -> PeriodicStage {
-        PeriodicStage {
-            t_s: 0.0,
-            base_um: [0.0; 3],
-            axes: [PeriodicAxis::default(); 3],
-        }
-    }
-}
-
-impl Stage for PeriodicStage {
-    fn axes(&self) -> &[Axis] {
-        &Axis::PLANE
-    }
-    fn set_drive(&mut self, axis: Axis, drive: Drive) -> Result<(), PlantError> {
-        let ax = &mut self.axes[axis.index()];
-        if ax.current.is_none() {
-            ax.current = Some(drive);
-            ax.phase_s = 0.0;
-        } else {
-            ax.pending = Some(Some(drive));
-        }
-        Ok(())
-    }
-    fn stop(&mut self, axis: Axis) -> Result<(), PlantError> {
-        let ax = &mut self.axes[axis.index()];
-        if ax.current.is_some() {
-            ax.pending = Some(None);
-        }
-        Ok(())
-    }
-    fn drive(&self, axis: Axis) -> Option<Drive> {
-        let ax = &self.axes[axis.index()];
-        match ax.pending {
-            Some(next) => next,
-            None => ax.current,
-        }
-    }
-    fn advance(&mut self, dt_s: f64) -> Result<(), PlantError> {
-        for axis in Axis::PLANE {
-            let i = axis.index();
-            let mut remaining = dt_s;
-            while remaining > 0.0 {
-                let ax = &mut self.axes[i];
-                let Some(d) = ax.current else { break };
-                let to_end = d.period_s() - ax.phase_s;
-                if remaining < to_end {
-                    ax.phase_s += remaining;
-                    break;
-                }
-                remaining -= to_end;
-                ax.phase_s = 0.0;
-                self.base_um[i] += period_step_um(axis, &d);
-                if let Some(next) = ax.pending.take() {
-                    ax.current = next;
-                }
-            }
-        }
-        self.t_s += dt_s;
-        Ok(())
-    }
-    fn time_s(&self) -> f64 {
-        self.t_s
-    }
-    fn true_position_um(&self) -> Option<[f64; 3]> {
-        let mut p = self.base_um;
-        for axis in Axis::PLANE {
-            let ax = &self.axes[axis.index()];
-            if let Some(d) = ax.current {
-                let step = period_step_um(axis, &d);
-                if step != 0.0 {
-                    let stick = step + step.signum() * SLIP_BACK_UM;
-                    p[axis.index()] += stick * ax.phase_s / d.period_s();
-                }
-            }
-        }
-        Some(p)
-    }
-    fn max_frequency_hz(&self) -> f64 {
-        1000.0
-    }
+/// The same stage with a stick-slip "staircase": within a period the probe sticks and moves
+/// by (|step| + 0.3 µm) with the ramp, then slips back by 0.3 µm at the flyback.
+fn staircase_stage() -> KinematicStage<AnalyticVelocityModel> {
+    new_stage().with_slip_back(0.3)
 }
 
 fn sweep_rows_on<S: Stage + Send + 'static>(stage: S, seed: u64) -> Vec<SweepRow> {
@@ -291,7 +131,7 @@ fn sweep_fit_matches_truth_at_held_out_points() {
 
 #[test]
 fn staircase_stage_with_period_boundaries_meets_accuracy() {
-    let rows = sweep_rows_on(PeriodicStage::new(), 12);
+    let rows = sweep_rows_on(staircase_stage(), 12);
     check_held_out(&rows);
 }
 

@@ -3,8 +3,8 @@
 //! `accuracy_report`).
 mod common;
 
-use nanompc::axis::Axis;
-use nanompc::plant::{Drive, PlantError, Stage};
+use nanompc::device::testing::DriftStage;
+use nanompc::plant::Stage;
 use nanompc::vision::localizer::Subpixel;
 use nanompc::vision::{
     detect_obstacles, BitDepth, DetectionConfig, FrameRecorder, FrameSource, LocalizationStatus,
@@ -14,61 +14,6 @@ use nanompc::vision::{
 use proptest::prelude::*;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-
-/// Test-only stage: the tip moves at constant velocity from `p0_um`, ignoring drives.
-struct ConstVelocityStage {
-    t_s: f64,
-    p0_um: [f64; 2],
-    v_um_s: [f64; 2],
-    advances: usize,
-}
-
-impl ConstVelocityStage {
-    fn new(p0_um: [f64; 2], v_um_s: [f64; 2]) -> Self {
-        ConstVelocityStage {
-            t_s: 0.0,
-            p0_um,
-            v_um_s,
-            advances: 0,
-        }
-    }
-    fn at(&self, t_s: f64) -> [f64; 2] {
-        [
-            self.p0_um[0] + self.v_um_s[0] * t_s,
-            self.p0_um[1] + self.v_um_s[1] * t_s,
-        ]
-    }
-}
-
-impl Stage for ConstVelocityStage {
-    fn axes(&self) -> &[Axis] {
-        &Axis::ALL
-    }
-    fn set_drive(&mut self, _axis: Axis, _drive: Drive) -> Result<(), PlantError> {
-        Ok(())
-    }
-    fn stop(&mut self, _axis: Axis) -> Result<(), PlantError> {
-        Ok(())
-    }
-    fn drive(&self, _axis: Axis) -> Option<Drive> {
-        None
-    }
-    fn advance(&mut self, dt_s: f64) -> Result<(), PlantError> {
-        self.t_s += dt_s;
-        self.advances += 1;
-        Ok(())
-    }
-    fn time_s(&self) -> f64 {
-        self.t_s
-    }
-    fn true_position_um(&self) -> Option<[f64; 3]> {
-        let p = self.at(self.t_s);
-        Some([p[0], p[1], 0.0])
-    }
-    fn max_frequency_hz(&self) -> f64 {
-        1000.0
-    }
-}
 
 /// Acceptance bound of the issue: static probe, σ = 0.05, RMS error ≤ 0.1 px.
 const STATIC_RMS_LIMIT_PX: f64 = 0.1;
@@ -188,8 +133,9 @@ fn static_probe_rms_error_within_limit_at_sigma_005() {
 #[test]
 fn acquire_scans_line_by_line_and_ends_at_frame_end() {
     let mut sem = sem_with_sigma(0.05, 1);
-    let mut stage = ConstVelocityStage::new([10.0, -5.0], [3.0, 1.0]);
-    stage.t_s = 2.0;
+    let mut stage = DriftStage::new([10.0, -5.0], [3.0, 1.0]);
+    stage.advance(2.0).unwrap();
+    stage.advances = 0;
     let f = sem.acquire(&mut stage).unwrap();
     assert_eq!((f.width(), f.height()), (610, 460));
     assert_eq!(f.t_start_s(), 2.0);
@@ -215,7 +161,7 @@ fn sparse_stage_sampling_interpolates_the_trajectory() {
         ..SemConfig::default()
     };
     let mut sem = Sem::new(cfg, SceneConfig::default()).unwrap();
-    let mut stage = ConstVelocityStage::new([1.0, 2.0], [3.0, -4.0]);
+    let mut stage = DriftStage::new([1.0, 2.0], [3.0, -4.0]);
     let f = sem.acquire(&mut stage).unwrap();
     // Lines 0, 50, …, 450 and 459: 11 samples (10 advances) plus the advance to the frame end.
     assert_eq!(stage.advances, 11);
@@ -232,7 +178,7 @@ fn sparse_stage_sampling_interpolates_the_trajectory() {
 fn moving_probe_is_measured_at_its_line_time() {
     // 20 µm/s along x: 26 µm per frame, so the tip line's time matters.
     let mut sem = sem_with_sigma(0.05, 2);
-    let mut stage = ConstVelocityStage::new([-20.0, 0.0], [20.0, 0.0]);
+    let mut stage = DriftStage::new([-20.0, 0.0], [20.0, 0.0]);
     let template = sem.probe_template(TEMPLATE_PX, TEMPLATE_PX).unwrap();
     let mut loc = Localizer::new(template, LocalizerConfig::default()).unwrap();
     let f = sem.acquire(&mut stage).unwrap();
@@ -393,7 +339,7 @@ fn obstacle_margin_and_exclusion() {
 fn replayed_recording_localizes_like_the_original() {
     let dir = tempfile::tempdir().unwrap();
     let mut sem = sem_with_sigma(0.05, 4);
-    let mut stage = ConstVelocityStage::new([0.0, 0.0], [3.0, -2.0]);
+    let mut stage = DriftStage::new([0.0, 0.0], [3.0, -2.0]);
     let template = sem.probe_template(TEMPLATE_PX, TEMPLATE_PX).unwrap();
     let mut rec = FrameRecorder::create(&dir.path().join("rec"), BitDepth::Sixteen).unwrap();
     let mut live = Localizer::new(template.clone(), LocalizerConfig::default()).unwrap();
@@ -410,7 +356,7 @@ fn replayed_recording_localizes_like_the_original() {
     };
     let mut replay = ReplayFolder::open(&dir.path().join("rec"), cfg).unwrap();
     let mut loc = Localizer::new(template, LocalizerConfig::default()).unwrap();
-    let mut other = ConstVelocityStage::new([0.0, 0.0], [0.0, 0.0]);
+    let mut other = DriftStage::new([0.0, 0.0], [0.0, 0.0]);
     for w in &want {
         let f = replay.acquire(&mut other).unwrap();
         let m = loc.localize(&f, None).unwrap();
@@ -514,7 +460,7 @@ fn templates_round_trip_through_png() {
 fn same_seeds_give_identical_measurements() {
     let run = || {
         let mut sem = sem_with_sigma(0.08, 9);
-        let mut stage = ConstVelocityStage::new([0.0, 0.0], [3.0, 0.0]);
+        let mut stage = DriftStage::new([0.0, 0.0], [3.0, 0.0]);
         let t = sem.probe_template(TEMPLATE_PX, TEMPLATE_PX).unwrap();
         let mut loc = Localizer::new(t, LocalizerConfig::default()).unwrap();
         (0..3)
@@ -581,41 +527,10 @@ fn other_scale_and_size_give_stage_coordinates() {
     assert!((m.y_px - (120.0 - 14.6 / 2.0)).abs() < 0.25);
 }
 
-/// A stage without position truth (like hardware).
-struct BlindStage(f64);
-
-impl Stage for BlindStage {
-    fn axes(&self) -> &[Axis] {
-        &Axis::PLANE
-    }
-    fn set_drive(&mut self, _: Axis, _: Drive) -> Result<(), PlantError> {
-        Ok(())
-    }
-    fn stop(&mut self, _: Axis) -> Result<(), PlantError> {
-        Ok(())
-    }
-    fn drive(&self, _: Axis) -> Option<Drive> {
-        None
-    }
-    fn advance(&mut self, dt_s: f64) -> Result<(), PlantError> {
-        self.0 += dt_s;
-        Ok(())
-    }
-    fn time_s(&self) -> f64 {
-        self.0
-    }
-    fn true_position_um(&self) -> Option<[f64; 3]> {
-        None
-    }
-    fn max_frequency_hz(&self) -> f64 {
-        1000.0
-    }
-}
-
 #[test]
 fn simulated_sem_needs_a_stage_with_truth() {
     let mut sem = sem_with_sigma(0.05, 7);
-    let e = sem.acquire(&mut BlindStage(0.0)).unwrap_err();
+    let e = sem.acquire(&mut DriftStage::without_truth()).unwrap_err();
     assert!(matches!(e, VisionError::NoTruePosition), "{e}");
 }
 
@@ -629,7 +544,7 @@ fn dropped_frames_are_reported_lost_not_jumped() {
     let mut sem = Sem::new(cfg, SceneConfig::default()).unwrap();
     let t = sem.probe_template(TEMPLATE_PX, TEMPLATE_PX).unwrap();
     let mut loc = Localizer::new(t, LocalizerConfig::default()).unwrap();
-    let mut stage = ConstVelocityStage::new([0.0, 0.0], [3.0, 0.0]);
+    let mut stage = DriftStage::new([0.0, 0.0], [3.0, 0.0]);
     let (mut lost, mut valid) = (0, 0);
     for _ in 0..20 {
         let m = loc
@@ -803,7 +718,7 @@ fn accuracy_report() {
         let mut sem = Sem::new(cfg, SceneConfig::default()).unwrap();
         let t = sem.probe_template(TEMPLATE_PX, TEMPLATE_PX).unwrap();
         let mut loc = Localizer::new(t, LocalizerConfig::default()).unwrap();
-        let mut stage = ConstVelocityStage::new([-30.0 * v[0], -30.0 * v[1]], v);
+        let mut stage = DriftStage::new([-30.0 * v[0], -30.0 * v[1]], v);
         let (mut e, mut lost) = (Vec::new(), 0);
         for _ in 0..46 {
             let f = sem.acquire(&mut stage).unwrap();

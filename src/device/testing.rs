@@ -109,15 +109,18 @@ struct AxisState {
 
 /// Ideal kinematic X–Y stage: each axis moves at the model velocity of its active drive; new
 /// drives take effect at the next period boundary (idle axes start at once). Optional seeded
-/// per-period step-size variation (relative σ) imitates model error.
+/// per-period step-size variation (relative σ) imitates model error, and an optional slip-back
+/// gives the true position the stick-slip "staircase" within each period.
 pub struct KinematicStage<M: VelocityModel> {
     model: M,
+    /// Position at the mean velocity (the staircase's midline when slip-back is on).
     position_um: [f64; 3],
     axes: [AxisState; 2],
     time_s: f64,
     step_variation: f64,
     rng: ChaCha8Rng,
     max_frequency_hz: f64,
+    slip_back_um: f64,
 }
 
 const PLANE: [Axis; 2] = [Axis::X, Axis::Y];
@@ -137,7 +140,16 @@ impl<M: VelocityModel> KinematicStage<M> {
             step_variation: 0.0,
             rng: ChaCha8Rng::seed_from_u64(0),
             max_frequency_hz: 1000.0,
+            slip_back_um: 0.0,
         }
+    }
+
+    /// Stick-slip within a period: the probe sticks and moves by |step| + `slip_back_um` along
+    /// the ramp, then slips back by `slip_back_um` at the flyback, so the net step per period
+    /// is still v/f while the true position shows the per-period "vibration" of the paper.
+    pub fn with_slip_back(mut self, slip_back_um: f64) -> Self {
+        self.slip_back_um = slip_back_um;
+        self
     }
 
     /// Per-period uniform relative step-size variation in [−v, v], seeded.
@@ -255,11 +267,113 @@ impl<M: VelocityModel> Stage for KinematicStage<M> {
     }
 
     fn true_position_um(&self) -> Option<[f64; 3]> {
-        Some(self.position_um)
+        let mut p = self.position_um;
+        if self.slip_back_um > 0.0 {
+            for (h, a) in self.axes.iter().enumerate() {
+                let (Some(d), v) = (a.active, self.velocity(h)) else {
+                    continue;
+                };
+                if v != 0.0 {
+                    // Fraction of the period elapsed: the ramp has gained slip_back·phase
+                    // on top of the mean motion, lost again at the flyback.
+                    let phase = 1.0 - (a.next_boundary_s - self.time_s) / d.period_s();
+                    p[h] += v.signum() * self.slip_back_um * phase;
+                }
+            }
+        }
+        Some(p)
     }
 
     fn max_frequency_hz(&self) -> f64 {
         self.max_frequency_hz
+    }
+}
+
+/// A stage whose tip drifts at a constant velocity from `p0_um`, whatever it is driven with
+/// (or swings back and forth, [`DriftStage::with_swing`]); counts its clock advances (what a
+/// frame's line-by-line rendering asks of the stage). Without truth
+/// ([`DriftStage::without_truth`]) it stands for hardware, where the simulated SEM cannot render.
+pub struct DriftStage {
+    t_s: f64,
+    p0_um: [f64; 2],
+    v_um_s: [f64; 2],
+    swing_period_s: Option<f64>,
+    truth: bool,
+    /// Calls to `advance` so far.
+    pub advances: usize,
+}
+
+impl DriftStage {
+    pub fn new(p0_um: [f64; 2], v_um_s: [f64; 2]) -> Self {
+        DriftStage {
+            t_s: 0.0,
+            p0_um,
+            v_um_s,
+            swing_period_s: None,
+            truth: true,
+            advances: 0,
+        }
+    }
+
+    /// Back and forth instead of on and on: p(t) = p0 + v·(T/2π)·sin(2πt/T), so the tip starts
+    /// at `v_um_s` and stays within ±|v|·T/2π of `p0_um` however long it runs (benches).
+    pub fn with_swing(mut self, period_s: f64) -> Self {
+        self.swing_period_s = Some(period_s);
+        self
+    }
+
+    /// A still stage that reports no true position (like hardware).
+    pub fn without_truth() -> Self {
+        DriftStage {
+            truth: false,
+            ..DriftStage::new([0.0, 0.0], [0.0, 0.0])
+        }
+    }
+
+    /// The tip at time `t_s` [µm].
+    pub fn at(&self, t_s: f64) -> [f64; 2] {
+        // Time-like factor: t for the drift, (T/2π)·sin(2πt/T) for the swing.
+        let tau_s = match self.swing_period_s {
+            None => t_s,
+            Some(period_s) => {
+                let k = period_s / std::f64::consts::TAU;
+                k * (t_s / k).sin()
+            }
+        };
+        [
+            self.p0_um[0] + self.v_um_s[0] * tau_s,
+            self.p0_um[1] + self.v_um_s[1] * tau_s,
+        ]
+    }
+}
+
+impl Stage for DriftStage {
+    fn axes(&self) -> &[Axis] {
+        &Axis::PLANE
+    }
+    fn set_drive(&mut self, _axis: Axis, _drive: Drive) -> Result<(), PlantError> {
+        Ok(())
+    }
+    fn stop(&mut self, _axis: Axis) -> Result<(), PlantError> {
+        Ok(())
+    }
+    fn drive(&self, _axis: Axis) -> Option<Drive> {
+        None
+    }
+    fn advance(&mut self, dt_s: f64) -> Result<(), PlantError> {
+        self.t_s += dt_s;
+        self.advances += 1;
+        Ok(())
+    }
+    fn time_s(&self) -> f64 {
+        self.t_s
+    }
+    fn true_position_um(&self) -> Option<[f64; 3]> {
+        let p = self.at(self.t_s);
+        self.truth.then_some([p[0], p[1], 0.0])
+    }
+    fn max_frequency_hz(&self) -> f64 {
+        1000.0
     }
 }
 
@@ -352,6 +466,8 @@ pub enum SensorFault {
     Silence,
     /// Sets this flag (Ctrl-C or a stop request at a known time).
     Raise(Arc<AtomicBool>),
+    /// Every measurement is shifted by this offset [µm] (a calibration error).
+    Offset([f64; 2]),
 }
 
 /// Wraps a sensor and injects a fault from clock time `after_s` on.
@@ -382,6 +498,16 @@ impl<S: PositionSensor> PositionSensor for FaultySensor<S> {
                 flag.store(true, Ordering::SeqCst);
                 r
             }
+            SensorFault::Offset(bias_um) => r.map(|r| match r {
+                SensorReading::Measured {
+                    position_um,
+                    timestamp_s,
+                } => SensorReading::Measured {
+                    position_um: [position_um[0] + bias_um[0], position_um[1] + bias_um[1]],
+                    timestamp_s,
+                },
+                lost => lost,
+            }),
         })
     }
 }
@@ -425,6 +551,33 @@ mod tests {
         let expect = 0.3 * v1 + 0.3 * v2;
         assert!((st.true_position_um().unwrap()[0] - expect).abs() < 1e-9);
         assert!(st.set_drive(Axis::Z, d1).is_err());
+    }
+
+    #[test]
+    fn slip_back_makes_a_staircase_with_the_mean_step_per_period() {
+        let m = AnalyticVelocityModel::paper_like();
+        let mut st = KinematicStage::new(m.clone(), [0.0, 0.0]).with_slip_back(0.3);
+        let d = Drive::new(50.0, 10.0, Direction::Backward, 1000.0).unwrap();
+        st.set_drive(Axis::X, d).unwrap();
+        let step = m.velocity_um_s(Axis::X, Direction::Backward, 50.0, 10.0) / 10.0;
+        // Half-way through the first period: half the step plus half the slip-back ahead.
+        st.advance(0.05).unwrap();
+        let x = st.true_position_um().unwrap()[0];
+        assert!((x - (0.5 * step - 0.5 * 0.3)).abs() < 1e-12, "{x}");
+        // After three flybacks: three whole steps, plus a fifth of the fourth period's ramp.
+        st.advance(0.27).unwrap();
+        let x = st.true_position_um().unwrap()[0];
+        assert!((x - (3.2 * step - 0.2 * 0.3)).abs() < 1e-9, "{x}");
+    }
+
+    #[test]
+    fn drift_stage_moves_without_drives_and_hides_truth_on_request() {
+        let mut st = DriftStage::new([1.0, 2.0], [3.0, -4.0]);
+        st.advance(0.5).unwrap();
+        st.advance(0.5).unwrap();
+        assert_eq!(st.advances, 2);
+        assert_eq!(st.true_position_um(), Some([4.0, -2.0, 0.0]));
+        assert_eq!(DriftStage::without_truth().true_position_um(), None);
     }
 }
 

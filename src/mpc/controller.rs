@@ -1334,7 +1334,7 @@ impl Controller {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mpc::testing::AnalyticVelocityModel;
+    use crate::device::testing::AnalyticVelocityModel;
 
     /// Pure floating-point tolerance of the propagated estimate [µm].
     const EST_TOL_UM: f64 = 1e-9;

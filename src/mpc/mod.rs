@@ -9,8 +9,6 @@ pub mod config;
 pub mod controller;
 pub mod qp;
 pub mod tables;
-/// The crate's test doubles (moved to [`crate::device::testing`]).
-pub use crate::device::testing;
 pub mod upper;
 
 pub use closed_loop::{

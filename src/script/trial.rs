@@ -418,6 +418,18 @@ pub(crate) fn experiment(session: &SessionRef, opts: &Map, func: &str) -> RhaiRe
     };
     mpc.validate().map_err(lib_err(func))?;
     fit_controller_to_maps(&mut mpc, &maps, &name, func)?;
+    if on_device
+        && matches!(
+            platform.microscope,
+            crate::device::MicroscopeConfig::Sim { .. }
+        )
+    {
+        return fail(format!(
+            "{func}(): {}: {}",
+            platform.describe(),
+            crate::feedback::SIM_MICROSCOPE_NEEDS_TRUTH
+        ));
+    }
     if on_device && o.text_or("sensor", "ideal")? == "ideal" {
         return fail(format!(
             "{func}(): sensor `ideal` reads the true position, which {} with stage driver `{}` \

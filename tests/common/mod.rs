@@ -9,6 +9,18 @@ use polars::prelude::DataFrame;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+/// An external tool a test needs (an OpenCV codec, Chromium + chromedriver, a Slurm cluster) is
+/// missing: under `NANOMPC_REQUIRE_EXTERNAL=1` (`.ci/run`) that is a failure; otherwise the test
+/// is skipped with `skipped: WHY` written straight to the process's standard error, which the
+/// test harness does not capture (a `println!` of a passing test is never shown).
+pub fn skip_missing(why: &str) {
+    if std::env::var("NANOMPC_REQUIRE_EXTERNAL").as_deref() == Ok("1") {
+        panic!("NANOMPC_REQUIRE_EXTERNAL=1 but {why}");
+    }
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr(), "skipped: {why}");
+}
+
 /// The repository root.
 pub fn root() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))
