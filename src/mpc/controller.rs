@@ -630,7 +630,8 @@ impl Controller {
         let Some((p0, age)) = self.estimate_um(now_s) else {
             let proj = self.path.project_near(self.path.start_um(), 0.0, 0.0, 1.0);
             let frame = self.path.frame_at(0.0);
-            let dec = upper::decide(&self.cfg, proj.point_um, &frame, &[], &mut self.memory);
+            let dec = upper::Situation::new(&self.cfg, proj.point_um, &frame, &[])
+                .decide(&mut self.memory);
             return self.safe_stop(
                 k,
                 now_s,
@@ -742,7 +743,8 @@ impl Controller {
                 .filter(|(_, &c)| !c)
                 .map(|(f, _)| *f),
         );
-        let mut dec = upper::decide(&cfg, p0, &frame, &on_way, &mut self.memory);
+        let situation = upper::Situation::new(&cfg, p0, &frame, &on_way);
+        let mut dec = situation.decide(&mut self.memory);
         let n = self.cfg.horizon_steps;
         // Minor-axis switch-off against each axis' slowest driven speed (map at the floor).
         let mut v_min = [[0.0; 2]; 2];
@@ -760,32 +762,15 @@ impl Controller {
                     .max(1e-6);
             }
         }
-        upper::switch_axes(
-            &cfg,
-            &mut dec,
-            p0,
-            &frame,
-            &on_way,
-            v_min,
-            &mut self.switch_memory,
-        );
+        situation.switch_axes(&mut dec, v_min, &mut self.switch_memory);
         // After the last disc: d and the driven axes aimed at the path ahead.
-        upper::aim_return(&cfg, &mut dec, p0, &frame, &on_way, v_min);
+        situation.aim_return(&mut dec, v_min);
         let mut v_now = [0.0; 2];
         for (h, v) in v_now.iter_mut().enumerate() {
             let (a, f) = (self.applied[2 * h], self.applied[2 * h + 1]);
             *v = self.sample(h, dec.directions[h], a, f).velocity_um_s;
         }
-        upper::bypass_axes(
-            &cfg,
-            &mut dec,
-            p0,
-            &frame,
-            &on_way,
-            v_min,
-            v_now,
-            &mut self.bypass_memory,
-        );
+        situation.bypass_axes(&mut dec, v_min, v_now, &mut self.bypass_memory);
         if self.cfg.avoidance_period_max_intervals > 0.0 && dec.case != upper::Case::One {
             // §VI case 2/3 T_h capped at k measurement intervals (T_h^min before an interval is
             // known): the estimate is corrected at least every k frames near an obstacle.
