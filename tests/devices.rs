@@ -3,10 +3,11 @@
 
 mod common;
 
-use common::{root, table};
+use common::{floats, root, table};
 use nanompc::axis::Axis;
 use nanompc::device::testing::{
-    sim_device, AnalyticVelocityModel, FailingStage, FaultySensor, KinematicStage, SensorFault,
+    sim_device, AnalyticVelocityModel, FaultySensor, FaultyStage, KinematicStage, SensorFault,
+    StageFault,
 };
 use nanompc::device::{Actuator, Clock, ClockKind, Interruptible, Positioner, SimStage};
 use nanompc::geometry::Path;
@@ -152,8 +153,7 @@ fn lost_frames_and_silence_abort() {
 #[test]
 fn device_error_aborts_and_stop_goes_to_every_axis() {
     let (sim, truth) = stage();
-    let mut st = FailingStage::new(sim, 7.0);
-    let stops = st.stops.clone();
+    let mut st = FaultyStage::new(sim, StageFault::DisconnectAfter { after_s: 7.0 });
     let mut sensor = IdealSensor::new(truth.clone(), 1.3, 0.1, 4).unwrap();
     let r = run(
         &mut st,
@@ -169,11 +169,66 @@ fn device_error_aborts_and_stop_goes_to_every_axis() {
         "{}",
         r.summary.reason
     );
-    let stops = stops.lock().unwrap();
     for a in [Axis::X, Axis::Y] {
-        assert!(stops.contains(&a), "no stop sent to {a}: {stops:?}");
+        assert!(st.stop_count(a) > 0, "no stop sent to {a}");
     }
     assert!(!r.steps.is_empty());
+}
+
+/// A deadline overrun (issue 11): on a paced (wall-clock) simulation every `set_drive` takes
+/// 50 ms, so the first control step is applied ≥ 50 ms after its instant, beyond `deadline_s` =
+/// 20 ms. The watchdog ends the trial `aborted` with the overrun's reason, the last two commands
+/// are the safe stop to x and y, and the steps so far are kept.
+#[test]
+fn a_deadline_overrun_aborts_with_a_stop_to_every_axis() {
+    let (sim, truth) = stage();
+    let mut st = FaultyStage::new(
+        sim.paced_to_wall_clock(),
+        StageFault::SlowDrive {
+            delay: std::time::Duration::from_millis(50),
+        },
+    );
+    let mut sensor = IdealSensor::new(truth.clone(), 0.2, 0.0, 6).unwrap();
+    let r = run(
+        &mut st,
+        Some(truth.as_ref()),
+        &mut sensor,
+        Watchdog {
+            deadline_s: Some(0.02),
+            ..Watchdog::default()
+        },
+    );
+    assert_eq!(r.summary.outcome, TrialOutcome::Aborted);
+    assert!(
+        r.summary
+            .reason
+            .starts_with("deadline overrun at step 0: applied"),
+        "{}",
+        r.summary.reason
+    );
+    assert!(
+        r.summary.reason.ends_with("(deadline_s = 0.02 s)"),
+        "{}",
+        r.summary.reason
+    );
+    assert_eq!(r.summary.deadline_misses, 1);
+    // The step that overran is in the table, with its measured compute time (≥ one slow call).
+    assert_eq!(r.steps.len(), 1);
+    let last = &r.steps[0];
+    assert!(last.deadline_miss && last.compute_s >= 0.05, "{last:?}");
+    // The safe stop: a stop to every axis after the last step's commands.
+    let stops = st.stops.lock().unwrap().clone();
+    assert!(stops.len() >= 2, "{stops:?}");
+    assert_eq!(stops[stops.len() - 2..], [Axis::X, Axis::Y], "{stops:?}");
+    for a in [Axis::X, Axis::Y] {
+        assert!(st.stop_count(a) >= 1, "no stop to {a}");
+    }
+    assert!(all_stopped(&st));
+    assert!(r.summary.stop_latency_s.is_finite() && r.summary.stop_latency_s >= 0.0);
+    println!(
+        "deadline overrun: trigger to stop commands {:.3} ms (paced simulation, test double)",
+        r.summary.stop_latency_s * 1e3
+    );
 }
 
 #[test]
@@ -302,6 +357,101 @@ fn sim_platform_file_gives_the_embedded_platform_tables() {
     for c in ["compute_s", "frame_age_s", "late_s", "deadline_miss"] {
         assert!(steps.column(c).is_ok(), "steps has no {c}");
     }
+}
+
+/// The shipped sim platform with its `[microscope]` table replaced by `microscope` (TOML), in
+/// `dir`.
+fn sim_platform_with(dir: &std::path::Path, microscope: &str) -> PathBuf {
+    let shipped =
+        std::fs::read_to_string(root().join("characterization/platforms/sim.toml")).unwrap();
+    let i = shipped.find("[microscope]").expect("a [microscope] table");
+    let text = format!(
+        "{}{microscope}",
+        shipped[..i].replace(
+            "parameters = \"isir-robotex-sim.toml\"",
+            &format!(
+                "parameters = {:?}",
+                root()
+                    .join("characterization/platforms/isir-robotex-sim.toml")
+                    .display()
+                    .to_string()
+            )
+        )
+    );
+    let p = dir.join("platform.toml");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+/// Median spacing of the frames a trial's SEM localized [s].
+fn frame_period_s(run: &std::path::Path) -> f64 {
+    let t = floats(&table(run, "trial_localization"), "t_s");
+    assert!(t.len() >= 3, "{t:?}");
+    let mut d: Vec<f64> = t.windows(2).map(|w| w[1] - w[0]).collect();
+    d.sort_by(f64::total_cmp);
+    d[d.len() / 2]
+}
+
+const SEM_TRIAL: &str = r#"
+let p = path(#{ kind: "line", start_um: [0.0, 0.0], end_um: [15.0, 0.0] });
+let r = trial(#{ path: p, sensor: "sem", max_duration_s: 60.0 OPTS });
+print(r.outcome);
+"#;
+
+/// Issue 11 audit: a sim platform's `[microscope] scan_mode` is the default of `trial()`'s
+/// simulated SEM (mode 2: 2.40 s per frame); the script's `scan_mode` still wins (mode 1: 1.3 s).
+#[test]
+fn a_sim_platform_scan_mode_sets_the_frame_period_of_trials() {
+    let d = tempfile::tempdir().unwrap();
+    let plat = sim_platform_with(d.path(), "[microscope]\nsource = \"sim\"\nscan_mode = 2\n");
+    let p = plat.to_str().unwrap();
+    let mode2 = nanompc::vision::SemConfig {
+        scan_mode: 2,
+        ..Default::default()
+    }
+    .effective_frame_time_s();
+    assert!((mode2 - 2.40).abs() < 0.01, "{mode2}");
+    for (opts, want) in [("", mode2), (", scan_mode: 1", 1.3)] {
+        let (c, e, _d, run) = run_script(&SEM_TRIAL.replace(" OPTS", opts), &["--platform", p]);
+        assert_eq!(c, Some(0), "{e}");
+        let got = frame_period_s(&run);
+        assert!(
+            (got - want).abs() < 0.05,
+            "options `{opts}`: frames every {got} s, want {want} s"
+        );
+    }
+}
+
+/// A recorded or live microscope cannot image a simulated stage: `trial()` with the SEM and
+/// `sweep()` with source "sem" on such a platform's sim stage are refused, naming the platform
+/// file, the key and the allowed value (the ideal sensor, which uses no microscope, still runs).
+#[test]
+fn a_live_microscope_on_a_sim_stage_is_refused_for_the_sem() {
+    let d = tempfile::tempdir().unwrap();
+    let plat = sim_platform_with(
+        d.path(),
+        "[microscope]\nsource = \"replay\"\npath = \"frames\"\n",
+    );
+    let p = plat.to_str().unwrap();
+    let sweep = "sweep(#{ axes: [\"x\"], directions: [\"forward\"], frequencies_hz: [10.0], \
+                 amplitudes_v: [60.0] }, #{ source: \"sem\" });";
+    for (what, script) in [
+        ("trial", SEM_TRIAL.replace(" OPTS", "")),
+        ("sweep", sweep.into()),
+    ] {
+        let (c, e, _d, _) = run_script(&script, &["--platform", p]);
+        assert_ne!(c, Some(0), "{what}: {e}");
+        for part in [
+            format!("{what}(): platform file {p}: [microscope] source:"),
+            "`replay` cannot image the simulated stage".into(),
+            "the allowed value is \"sim\"".into(),
+        ] {
+            assert!(e.contains(&part), "{what}: no `{part}` in {e}");
+        }
+    }
+    // The ideal sensor does not use the microscope.
+    let (c, e, _d, _) = run_script(SHORT_TRIAL, &["--platform", p]);
+    assert_eq!(c, Some(0), "{e}");
 }
 
 #[test]

@@ -11,8 +11,11 @@
 
 mod common;
 
-use common::emulated::{emulator, emulator_with_truth, platform_file, stops, wait_for_frames};
-use common::{floats, position_at, root, strings, table, truth_log};
+use common::emulated::{
+    assert_more_stops_on_each_channel, emulator, emulator_with, emulator_with_truth, platform_file,
+    stops, wait_for_frames,
+};
+use common::{bools, floats, position_at, root, strings, table, truth_log};
 use nanompc::campaign::exact_clearance;
 use nanompc::geometry::{Obstacle, Path as RefPath};
 use nanompc::instrument::Emulator;
@@ -60,6 +63,31 @@ fn run_dir(dir: &Path) -> PathBuf {
         .expect("a run folder")
         .unwrap()
         .path()
+}
+
+/// An aborted trial's run in `dir`: exit code 1, outcome `aborted`, the reason starting with
+/// `prefix`, a finite `stop_latency_s` (printed as `what`'s, not asserted). Returns the run
+/// folder and the reason.
+fn assert_aborted(
+    dir: &Path,
+    (code, err): (Option<i32>, String),
+    prefix: &str,
+    what: &str,
+) -> (PathBuf, String) {
+    assert_eq!(code, Some(1), "{err}");
+    assert!(err.contains("aborted"), "{err}");
+    let run = run_dir(dir);
+    let trials = table(&run, "trials");
+    assert_eq!(strings(&trials, "outcome"), ["aborted"]);
+    let reason = strings(&trials, "reason")[0].clone();
+    assert!(reason.starts_with(prefix), "{reason}");
+    let latency_s = floats(&trials, "stop_latency_s")[0];
+    assert!(latency_s.is_finite() && latency_s >= 0.0, "{latency_s}");
+    println!(
+        "{what}: trigger to the return of the stops {:.2} ms (emulator)",
+        latency_s * 1e3
+    );
+    (run, reason)
 }
 
 /// Waits until the controller received a few step bursts (the trial is moving).
@@ -137,7 +165,7 @@ fn a_trial_and_a_sweep_run_through_the_driver_the_emulator_and_a_folder_source()
         assert!(v * sign > 0.0, "{d} moved at {v} µm/s:\n{sweep}");
     }
     // Every axis got a stop at the end (the run's devices are closed with a stop).
-    assert!(stops(&emu) > stops_before);
+    assert_more_stops_on_each_channel(&emu, stops_before);
     let p = emu.true_position_um();
     assert!(p.iter().all(|c| c.is_finite()));
     emu.shutdown();
@@ -156,15 +184,95 @@ fn the_controller_vanishing_mid_trial_aborts_with_the_device_error() {
     // Kill the controller once the trial has started moving.
     wait_until_moving(&emu);
     emu.shutdown();
-    let (code, err) = finish(child);
-    assert_eq!(code, Some(1), "{err}");
-    assert!(err.contains("aborted"), "{err}");
-    let run = run_dir(d.path());
-    let trials = table(&run, "trials");
-    assert_eq!(strings(&trials, "outcome"), ["aborted"]);
-    let reason = &strings(&trials, "reason")[0];
-    assert!(reason.starts_with("device error:"), "{reason}");
-    assert!(floats(&trials, "stop_latency_s")[0].is_finite());
+    // Nothing listens any more: the safe stop runs the reconnect policy (3 refused retries,
+    // 100 + 200 + 400 ms of back-off) before it gives up, so its latency is that policy's length.
+    assert_aborted(
+        d.path(),
+        finish(child),
+        "device error:",
+        "controller vanished",
+    );
+}
+
+/// Issue 11 audit: the link drops mid-trial (`drop_after_s`; later connections are served, so
+/// the driver reconnects): the trial ends `aborted` with the device error, both channels get
+/// stops on the new link after the drop, the tables are readable, exit code 1.
+#[test]
+fn a_link_drop_mid_trial_aborts_and_stops_both_channels_after_reconnecting() {
+    const DROP_S: f64 = 12.0;
+    let d = tempfile::tempdir().unwrap();
+    let frames = d.path().join("frames");
+    std::fs::create_dir_all(&frames).unwrap();
+    let emu = emulator_with(&frames, 7, None, |c| c.drop_after_s = Some(DROP_S));
+    wait_for_frames(&emu, 1);
+    let plat = platform_file(d.path(), &emu, &frames);
+    let long = TRIAL.replace("end_um: [20.0, 0.0]", "end_um: [200.0, 0.0]");
+    let (run, reason) = assert_aborted(
+        d.path(),
+        finish(spawn_run(d.path(), &long, &plat)),
+        "device error:",
+        "link drop",
+    );
+    assert!(reason.contains("disconnected"), "{reason}");
+    assert_eq!(emu.dropped_connections(), 1, "the run's link was dropped");
+    let log = emu.commands();
+    let moving = log
+        .iter()
+        .filter(|c| c.connection == 1 && c.line.starts_with(":MST"))
+        .count();
+    assert!(
+        moving >= 3,
+        "the trial was moving before the drop ({moving} bursts)"
+    );
+    // Stops after the drop, per channel, all on a later connection (the reconnection).
+    let after: Vec<_> = log.iter().filter(|c| c.t_s >= DROP_S).collect();
+    for ch in 0..2 {
+        let s: Vec<_> = after
+            .iter()
+            .filter(|c| c.line == format!(":S{ch}"))
+            .collect();
+        assert!(s.len() >= 2, "channel {ch}: {s:?}");
+        assert!(s
+            .iter()
+            .all(|c| c.connection >= 2 && c.reply == format!(":E{ch},0")));
+        println!(
+            "link drop: first stop on channel {ch} {:.1} ms after the drop (emulator clock)",
+            (s[0].t_s - DROP_S) * 1e3
+        );
+    }
+    // The tables up to the abort are kept.
+    let steps = table(&run, "steps");
+    assert!(steps.height() >= 1, "{steps}");
+    assert!(floats(&steps, "t_s").iter().all(|t| t.is_finite()));
+    assert!(table(&run, "trace").height() >= 1);
+}
+
+/// Issue 11 audit: a deadline overrun on the emulated platform. Every command takes ≥ 150 ms
+/// (`latency`), so the first control step's two commands are applied ≥ 300 ms after its instant,
+/// beyond `deadline_s` = 0.2 s: `aborted` with the overrun, a stop on both channels.
+#[test]
+fn a_deadline_overrun_on_the_emulated_platform_aborts_with_both_channels_stopped() {
+    let d = tempfile::tempdir().unwrap();
+    let frames = d.path().join("frames");
+    std::fs::create_dir_all(&frames).unwrap();
+    let emu = emulator_with(&frames, 8, None, |c| c.latency = Duration::from_millis(150));
+    wait_for_frames(&emu, 1);
+    let plat = platform_file(d.path(), &emu, &frames);
+    let script = TRIAL.replace(
+        "max_duration_s: 60.0",
+        "max_duration_s: 60.0, deadline_s: 0.2",
+    );
+    let before = stops(&emu);
+    let (run, _) = assert_aborted(
+        d.path(),
+        finish(spawn_run(d.path(), &script, &plat)),
+        "deadline overrun at step 0",
+        "deadline overrun, 150 ms per command",
+    );
+    assert_more_stops_on_each_channel(&emu, before);
+    let steps = table(&run, "steps");
+    assert_eq!(bools(&steps, "deadline_miss"), [true]);
+    assert!(floats(&steps, "compute_s")[0] >= 0.3);
 }
 
 #[test]
@@ -207,15 +315,10 @@ fn frames_that_stop_arriving_abort_the_trial_with_every_axis_stopped() {
     };
     let long = TRIAL.replace("end_um: [20.0, 0.0]", "end_um: [200.0, 0.0]");
     let stops_before = stops(&emu);
-    let (code, err) = finish(spawn_run(d.path(), &long, &plat));
+    let result = finish(spawn_run(d.path(), &long, &plat));
     copier.join().unwrap();
-    assert_eq!(code, Some(1), "{err}");
-    let run = run_dir(d.path());
-    let trials = table(&run, "trials");
-    assert_eq!(strings(&trials, "outcome"), ["aborted"]);
-    let reason = &strings(&trials, "reason")[0];
-    assert!(reason.starts_with("lost frames:"), "{reason}");
-    assert!(stops(&emu) > stops_before, "stops sent to the controller");
+    assert_aborted(d.path(), result, "lost frames:", "lost frames");
+    assert_more_stops_on_each_channel(&emu, stops_before);
     emu.shutdown();
 }
 

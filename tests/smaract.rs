@@ -545,3 +545,340 @@ fn binary_emulator_serves_the_protocol_writes_frames_and_its_truth_log() {
         }
     }
 }
+
+// ---- the reconnect policy, through a counting proxy ---------------------------------------
+
+/// A TCP proxy in front of an emulator: it records the instant of every connection attempt,
+/// closes the next `refuse` new connections at once (a controller that is not there; `u32::MAX`:
+/// all of them) and forwards the others; [`Proxy::cut`] closes the forwarded connections (a
+/// link drop). Its accept thread lives until the test process ends.
+struct Proxy {
+    addr: String,
+    attempts: std::sync::Arc<std::sync::Mutex<Vec<Instant>>>,
+    refuse: std::sync::Arc<std::sync::atomic::AtomicU32>,
+    live: std::sync::Arc<std::sync::Mutex<Vec<std::net::TcpStream>>>,
+}
+
+impl Proxy {
+    fn start(upstream: std::net::SocketAddr) -> Proxy {
+        use std::sync::atomic::Ordering;
+        let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        let proxy = Proxy {
+            addr: listener.local_addr().unwrap().to_string(),
+            attempts: Default::default(),
+            refuse: Default::default(),
+            live: Default::default(),
+        };
+        let (attempts, refuse, live) = (
+            proxy.attempts.clone(),
+            proxy.refuse.clone(),
+            proxy.live.clone(),
+        );
+        std::thread::spawn(move || {
+            for client in listener.incoming() {
+                let Ok(client) = client else { continue };
+                attempts.lock().unwrap().push(Instant::now());
+                let r = refuse.load(Ordering::SeqCst);
+                if r > 0 {
+                    if r != u32::MAX {
+                        refuse.store(r - 1, Ordering::SeqCst);
+                    }
+                    drop(client);
+                    continue;
+                }
+                let server = std::net::TcpStream::connect(upstream).unwrap();
+                for (from, to) in [(&client, &server), (&server, &client)] {
+                    let (mut from, mut to) = (from.try_clone().unwrap(), to.try_clone().unwrap());
+                    std::thread::spawn(move || {
+                        let _ = std::io::copy(&mut from, &mut to);
+                        let _ = to.shutdown(std::net::Shutdown::Both);
+                        let _ = from.shutdown(std::net::Shutdown::Both);
+                    });
+                }
+                live.lock().unwrap().extend([client, server]);
+            }
+        });
+        proxy
+    }
+
+    fn attempts(&self) -> Vec<Instant> {
+        self.attempts.lock().unwrap().clone()
+    }
+
+    /// Closes every forwarded connection; the next `refuse` connections are closed at once.
+    fn cut(&self, refuse: u32) {
+        self.refuse
+            .store(refuse, std::sync::atomic::Ordering::SeqCst);
+        for s in self.live.lock().unwrap().drain(..) {
+            let _ = s.shutdown(std::net::Shutdown::Both);
+        }
+    }
+}
+
+/// A driver through `proxy` with `attempts` reconnect attempts and a first back-off of 100 ms.
+fn through(proxy: &Proxy, attempts: u32) -> SmaractStage {
+    let mut cfg = SmaractConfig::new(proxy.addr.clone());
+    cfg.timeout_ms = 2000;
+    cfg.reconnect_attempts = attempts;
+    cfg.reconnect_backoff_ms = 100;
+    SmaractStage::connect(cfg).unwrap()
+}
+
+/// Issue 11 audit: a controller that stays away costs each failing call exactly 1 +
+/// `reconnect_attempts` connection attempts (counted by the listener), `reconnect_backoff_ms`
+/// apart and doubling (100, 200, 400 ms: lower bounds, with 20 % for scheduling).
+#[test]
+fn the_reconnect_policy_makes_one_plus_reconnect_attempts_tries_with_doubling_backoff() {
+    let emu = emulator(EmulatorConfig::new(12));
+    let proxy = Proxy::start(emu.local_addr());
+    let mut stage = through(&proxy, 3);
+    assert_eq!(proxy.attempts().len(), 1);
+    proxy.cut(u32::MAX);
+    let e = stage.controller_status(Axis::X).unwrap_err();
+    assert!(matches!(e, DeviceError::Disconnected { .. }), "{e}");
+    let tries = proxy.attempts();
+    assert_eq!(
+        tries.len(),
+        1 + 4,
+        "the failing call's error path: 1 + 3 attempts"
+    );
+    for (i, w) in tries[1..].windows(2).enumerate() {
+        let gap = w[1] - w[0];
+        let backoff = Duration::from_millis(100 << i);
+        assert!(
+            gap >= backoff * 4 / 5,
+            "attempt {}: {gap:?} after the previous",
+            i + 2
+        );
+    }
+    // Every later call runs the policy once more (and only once: nothing to stop through).
+    for call in 1..=2 {
+        let e = Actuator::set_drive(&mut stage, Axis::Y, drive(60.0, 20.0, Direction::Forward))
+            .unwrap_err();
+        assert!(matches!(e, DeviceError::Disconnected { .. }), "{e}");
+        assert_eq!(proxy.attempts().len(), 1 + 4 + 4 * call);
+    }
+    assert!(!stage.is_connected());
+    assert_eq!(emu.connections(), 1);
+}
+
+/// Issue 11 audit: a controller that comes back between attempts is reconnected by the policy
+/// (here the third attempt), every channel is stopped on the new link, and the call that saw the
+/// failure still returns its error.
+#[test]
+fn a_controller_back_between_attempts_is_reconnected_and_stopped() {
+    let emu = emulator(EmulatorConfig::new(13));
+    let proxy = Proxy::start(emu.local_addr());
+    let mut stage = through(&proxy, 3);
+    Actuator::set_drive(&mut stage, Axis::X, drive(60.0, 20.0, Direction::Forward)).unwrap();
+    proxy.cut(2);
+    let e = stage.controller_status(Axis::X).unwrap_err();
+    assert!(matches!(e, DeviceError::Disconnected { .. }), "{e}");
+    assert_eq!(
+        proxy.attempts().len(),
+        1 + 3,
+        "two refused, the third forwarded"
+    );
+    assert!(stage.is_connected());
+    assert_eq!((stage.reconnects(), emu.connections()), (1, 2));
+    let second = lines_of(&emu.commands(), 2);
+    for ch in 0..3 {
+        assert!(second.contains(&format!(":S{ch}")), "{second:?}");
+    }
+    assert!(stage.status(Axis::X).unwrap().requested.is_none());
+    wait_until("x to rest", 10.0, || {
+        stage.controller_status(Axis::X).unwrap().is_idle()
+    });
+    assert_eq!(proxy.attempts().len(), 4);
+}
+
+// ---- the binary's fault injection ----------------------------------------------------------
+
+/// `nanompc emulate smaract --listen 127.0.0.1:0 ARGS…`, killed when dropped.
+struct EmulatorProcess {
+    child: std::process::Child,
+    addr: String,
+}
+
+impl EmulatorProcess {
+    fn spawn(args: &[&str]) -> EmulatorProcess {
+        let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_nanompc"))
+            .current_dir(common_root())
+            .args(["emulate", "smaract", "--listen", "127.0.0.1:0"])
+            .args(args)
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut first = String::new();
+        std::io::BufReader::new(child.stdout.take().unwrap())
+            .read_line(&mut first)
+            .unwrap();
+        let addr = first
+            .trim()
+            .strip_prefix("listening on ")
+            .unwrap_or_else(|| panic!("unexpected first line {first:?}"))
+            .to_string();
+        EmulatorProcess { child, addr }
+    }
+
+    fn driver(&self) -> SmaractStage {
+        let mut cfg = SmaractConfig::new(self.addr.clone());
+        cfg.timeout_ms = 2000;
+        cfg.reconnect_backoff_ms = 10;
+        SmaractStage::connect(cfg).unwrap()
+    }
+}
+
+impl Drop for EmulatorProcess {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn common_root() -> std::path::PathBuf {
+    std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+#[test]
+fn binary_latency_delays_every_reply() {
+    let emu = EmulatorProcess::spawn(&["--latency-ms", "60"]);
+    let mut stage = emu.driver();
+    let mut took = Vec::new();
+    for _ in 0..5 {
+        let t0 = Instant::now();
+        assert!(stage.controller_status(Axis::Y).unwrap().is_idle());
+        took.push(t0.elapsed());
+    }
+    println!("replies with --latency-ms 60: {took:?}");
+    assert!(
+        took.iter().all(|t| *t >= Duration::from_millis(60)),
+        "{took:?}"
+    );
+}
+
+#[test]
+fn binary_error_rate_one_refuses_every_step_command() {
+    let emu = EmulatorProcess::spawn(&["--error-rate", "1"]);
+    let mut stage = emu.driver();
+    for axis in [Axis::X, Axis::Y] {
+        match stage.burst(axis, &drive(50.0, 10.0, Direction::Forward), 1.0) {
+            Err(DeviceError::Controller {
+                code,
+                text,
+                channel,
+                command,
+                ..
+            }) => {
+                assert_eq!((code, channel), (150, axis.index() as i64));
+                assert_eq!(text, "command not processable");
+                assert_eq!(command, format!(":MST{},10,2048,10", axis.index()));
+            }
+            other => panic!("expected controller error 150, got {other:?}"),
+        }
+    }
+    // Other commands are served; the link survives.
+    assert!(stage.controller_status(Axis::X).unwrap().is_idle());
+}
+
+#[test]
+fn binary_drop_after_disconnects_once_then_the_driver_reconnects() {
+    let emu = EmulatorProcess::spawn(&["--drop-after-s", "2"]);
+    let mut stage = emu.driver();
+    let t0 = Instant::now();
+    let e = loop {
+        match stage.controller_status(Axis::X) {
+            Ok(s) => assert!(s.is_idle()),
+            Err(e) => break e,
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "no drop (was the driver connected 2 s after the emulator started?)"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(matches!(e, DeviceError::Disconnected { .. }), "{e}");
+    // The error path reconnected (the drop is once: later connections are served).
+    assert!(stage.is_connected());
+    assert_eq!(stage.reconnects(), 1);
+    for _ in 0..3 {
+        assert!(stage.controller_status(Axis::Y).unwrap().is_idle());
+    }
+    assert_eq!(stage.reconnects(), 1);
+}
+
+#[test]
+fn binary_platform_file_sets_the_emulated_physics() {
+    let d = tempfile::tempdir().unwrap();
+    let shipped = common_root().join("characterization/platforms/isir-robotex-sim.toml");
+    let text = std::fs::read_to_string(&shipped).unwrap();
+    let slow = d.path().join("slow.toml");
+    let changed = text.replace("max_frequency_hz = 1000.0", "max_frequency_hz = 100.0");
+    assert_ne!(changed, text, "the shipped file sets max_frequency_hz");
+    std::fs::write(&slow, changed).unwrap();
+    let fast = drive(50.0, 200.0, Direction::Forward);
+    // The shipped file (as the embedded default) accepts 200 Hz …
+    for args in [vec![], vec!["--platform", shipped.to_str().unwrap()]] {
+        let emu = EmulatorProcess::spawn(&args);
+        let mut stage = emu.driver();
+        let c = stage.burst(Axis::X, &fast, 0.05).unwrap();
+        assert_eq!(c.frequency_hz, 200);
+    }
+    // … a platform with max_frequency_hz = 100 refuses it with error 7.
+    let emu = EmulatorProcess::spawn(&["--platform", slow.to_str().unwrap()]);
+    let mut stage = emu.driver();
+    match stage.burst(Axis::X, &fast, 0.05) {
+        Err(DeviceError::Controller { code, text, .. }) => {
+            assert_eq!((code, text.as_str()), (7, "invalid parameter"));
+        }
+        other => panic!("expected controller error 7, got {other:?}"),
+    }
+    stage
+        .burst(Axis::X, &drive(50.0, 100.0, Direction::Forward), 0.05)
+        .unwrap();
+    // A file that cannot be read ends the emulator with an error naming it.
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_nanompc"))
+        .args([
+            "emulate",
+            "smaract",
+            "--listen",
+            "127.0.0.1:0",
+            "--platform",
+        ])
+        .arg(d.path().join("missing.toml"))
+        .output()
+        .unwrap();
+    assert_ne!(o.status.code(), Some(0));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("missing.toml"), "{err}");
+}
+
+/// `--error-rate 0.5`: which step commands are refused is drawn from `--seed`: the same seed
+/// gives the same sequence, another seed another one, and the count of refusals over 200
+/// commands lies within 5 σ of the binomial mean (100 ± 35).
+#[test]
+fn binary_error_rate_is_a_seeded_draw_per_step_command() {
+    const N: usize = 200;
+    let refusals = |seed: &str| -> Vec<bool> {
+        let emu = EmulatorProcess::spawn(&["--error-rate", "0.5", "--seed", seed]);
+        let mut stage = emu.driver();
+        let d = drive(50.0, 1000.0, Direction::Forward);
+        (0..N)
+            .map(|_| match stage.burst(Axis::X, &d, 0.001) {
+                Ok(_) => false,
+                Err(DeviceError::Controller { code: 150, .. }) => true,
+                Err(e) => panic!("{e}"),
+            })
+            .collect()
+    };
+    let a = refusals("7");
+    let k = a.iter().filter(|&&r| r).count();
+    println!("--error-rate 0.5 --seed 7: {k} of {N} step commands refused");
+    let sigma = (N as f64 * 0.25).sqrt();
+    assert!(
+        (k as f64 - N as f64 / 2.0).abs() <= 5.0 * sigma,
+        "{k} refusals of {N}"
+    );
+    assert_eq!(refusals("7"), a, "the same seed, the same refusals");
+    assert_ne!(refusals("8"), a, "another seed, other refusals");
+}

@@ -162,6 +162,39 @@ impl Platform {
         }
     }
 
+    /// The scan mode of the platform's simulated SEM (`[microscope] source = "sim"`,
+    /// `scan_mode`): the default of a unit's simulated SEM when the script gives none. `None`
+    /// for a recorded or live microscope.
+    pub fn sim_scan_mode(&self) -> Option<u8> {
+        match self.microscope {
+            MicroscopeConfig::Sim { scan_mode } => Some(scan_mode),
+            MicroscopeConfig::Live { .. } => None,
+        }
+    }
+
+    /// Checks that the platform's microscope can watch its simulated stage, for a unit that
+    /// images that stage (`sensor: "sem"`, `source: "sem"`): a `replay`, `folder` or `capture`
+    /// microscope shows other frames than the simulation's, so it is refused (naming the file,
+    /// the key and the allowed value) instead of being silently replaced by the simulated SEM.
+    pub fn check_sim_microscope(&self) -> Result<(), PlatformError> {
+        match &self.microscope {
+            MicroscopeConfig::Sim { .. } => Ok(()),
+            MicroscopeConfig::Live { source, .. } => Err(PlatformError::Setting {
+                path: match &self.path {
+                    Some(p) => p.display().to_string(),
+                    None => self.describe(),
+                },
+                section: "microscope",
+                key: "source".into(),
+                reason: format!(
+                    "`{source}` cannot image the simulated stage ([stage] driver = \"sim\"): \
+                     with a simulated stage the allowed value is \"sim\" (the simulated SEM); \
+                     replay, folder and capture need a physical stage (driver = \"smaract-mcs\")"
+                ),
+            }),
+        }
+    }
+
     /// Reads a platform file.
     pub fn from_file(path: &Path) -> Result<Platform, PlatformError> {
         let text = std::fs::read_to_string(path).map_err(|e| PlatformError::File {

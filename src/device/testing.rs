@@ -393,42 +393,67 @@ pub fn sim_device<S: Stage + Send + 'static>(stage: S) -> (SimStage, TruthHandle
     (sim, truth)
 }
 
-/// A device that fails: wraps a [`SimStage`] and, from clock time `fail_after_s` on, answers
-/// every call except `stop` with [`DeviceError::Disconnected`] (an emulator killed mid-trial).
-/// Every stop command sent is recorded (also after the failure: a driver still tries).
-pub struct FailingStage {
+/// What [`FaultyStage`] does.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum StageFault {
+    /// From clock time `after_s` on, every call except `stop` fails with
+    /// [`DeviceError::Disconnected`] (an emulator killed mid-trial).
+    DisconnectAfter { after_s: f64 },
+    /// Every `set_drive` blocks for `delay` of wall time before it succeeds (a slow or
+    /// congested link: the call returns, late).
+    SlowDrive { delay: std::time::Duration },
+}
+
+/// A faulty device: wraps a [`SimStage`] and injects a [`StageFault`]. Every stop command sent
+/// is recorded (also after a failure: a driver still tries).
+pub struct FaultyStage {
     pub inner: SimStage,
-    pub fail_after_s: f64,
+    pub fault: StageFault,
     /// Axes a stop was sent to, in order.
     pub stops: Arc<Mutex<Vec<Axis>>>,
 }
 
-impl FailingStage {
-    pub fn new(inner: SimStage, fail_after_s: f64) -> FailingStage {
-        FailingStage {
+impl FaultyStage {
+    pub fn new(inner: SimStage, fault: StageFault) -> FaultyStage {
+        FaultyStage {
             inner,
-            fail_after_s,
+            fault,
             stops: Arc::new(Mutex::new(Vec::new())),
         }
     }
 
+    /// Stops sent to `axis` so far.
+    pub fn stop_count(&self, axis: Axis) -> usize {
+        self.stops
+            .lock()
+            .expect("stops")
+            .iter()
+            .filter(|&&a| a == axis)
+            .count()
+    }
+
     fn check(&self) -> Result<(), DeviceError> {
-        if self.inner.now_s() >= self.fail_after_s {
-            return Err(DeviceError::Disconnected {
-                device: "failing test stage".into(),
-                reason: "connection reset".into(),
-            });
+        match self.fault {
+            StageFault::DisconnectAfter { after_s } if self.inner.now_s() >= after_s => {
+                Err(DeviceError::Disconnected {
+                    device: "failing test stage".into(),
+                    reason: "connection reset".into(),
+                })
+            }
+            _ => Ok(()),
         }
-        Ok(())
     }
 }
 
-impl Actuator for FailingStage {
+impl Actuator for FaultyStage {
     fn axes(&self) -> &[Axis] {
         self.inner.axes()
     }
     fn set_drive(&mut self, axis: Axis, drive: Drive) -> Result<(), DeviceError> {
         self.check()?;
+        if let StageFault::SlowDrive { delay } = self.fault {
+            std::thread::sleep(delay);
+        }
         self.inner.set_drive(axis, drive)
     }
     fn stop(&mut self, axis: Axis) -> Result<(), DeviceError> {
@@ -444,7 +469,7 @@ impl Actuator for FailingStage {
     }
 }
 
-impl Clock for FailingStage {
+impl Clock for FaultyStage {
     fn now_s(&self) -> f64 {
         self.inner.now_s()
     }

@@ -179,6 +179,9 @@ pub struct SmaractStage {
     axes: Vec<Axis>,
     held: [Option<Held>; 3],
     sent: [Option<Sent>; 3],
+    /// The last [`Self::ensure_link`] found the controller unreachable after the whole
+    /// reconnect policy (the error path then does not run the policy a second time).
+    unreachable: bool,
 }
 
 impl SmaractStage {
@@ -204,6 +207,7 @@ impl SmaractStage {
             clock0: Instant::now(),
             held: [None; 3],
             sent: [None; 3],
+            unreachable: false,
         };
         stage.ensure_link()?;
         Ok(stage)
@@ -331,6 +335,7 @@ impl SmaractStage {
 
     /// Opens the link if it is down: up to 1 + `reconnect_attempts` tries with doubling backoff.
     fn ensure_link(&mut self) -> Result<(), DeviceError> {
+        self.unreachable = false;
         if self.link.is_some() {
             return Ok(());
         }
@@ -355,6 +360,7 @@ impl SmaractStage {
                 Err(e) => last = Some(e),
             }
         }
+        self.unreachable = true;
         Err(last.expect("at least one attempt"))
     }
 
@@ -428,10 +434,22 @@ impl SmaractStage {
         result
     }
 
-    /// [`Self::request`], and on any error a stop to every channel before returning it.
+    /// [`Self::request`], and on any error a stop to every channel before returning it —
+    /// unless the request found the controller unreachable after the whole reconnect policy:
+    /// then nothing can reach a channel, and running the policy again would only delay the
+    /// error (each failing call makes at most 1 + `reconnect_attempts` connection attempts).
     fn command(&mut self, cmd: &Command) -> Result<Reply, DeviceError> {
-        self.request(cmd)
-            .inspect_err(|_| self.stop_every_channel_quietly())
+        self.request(cmd).inspect_err(|_| {
+            if self.unreachable {
+                self.held = [None; 3];
+                tracing::error!(
+                    "{}: unreachable; no stop could be sent (bursts end by themselves)",
+                    self.device
+                );
+            } else {
+                self.stop_every_channel_quietly()
+            }
+        })
     }
 
     fn stop_every_channel_quietly(&mut self) {
@@ -448,6 +466,14 @@ impl SmaractStage {
         let channels: Vec<u32> = self.cfg.axes.values().map(|c| c.channel).collect();
         let mut first = None;
         for channel in channels {
+            if self.link.is_none() {
+                // A (re)connection stops every configured channel itself; one run of the
+                // reconnect policy for all of them.
+                return match self.ensure_link() {
+                    Ok(()) => Ok(()),
+                    Err(e) => Err(first.unwrap_or(e)),
+                };
+            }
             if let Err(e) = self.request(&Command::Stop { channel }) {
                 first.get_or_insert(e);
             }
@@ -638,6 +664,7 @@ mod tests {
             clock0: Instant::now(),
             held: [None; 3],
             sent: [None; 3],
+            unreachable: false,
         }
     }
 

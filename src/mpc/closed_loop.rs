@@ -668,9 +668,14 @@ fn fmt_um(v: f64) -> String {
     format!("{v:.2}")
 }
 
-fn apply(stage: &mut dyn Positioner, step: &ControlStep) -> Result<(), MpcError> {
+/// Sends the step's commands; returns, per axis, the measured instant the stage received its
+/// command on the stage's clock: the middle of the call (send and acknowledgement), i.e. half
+/// the measured round trip after sending. (In simulated time: the control instant.)
+fn apply(stage: &mut dyn Positioner, step: &ControlStep) -> Result<[f64; 2], MpcError> {
+    let mut received_s = [0.0; 2];
     for (h, axis) in [Axis::X, Axis::Y].into_iter().enumerate() {
         let c = step.command[h];
+        let sent_s = stage.now_s();
         if c.stopped {
             stage.stop(axis)?;
         } else {
@@ -682,8 +687,9 @@ fn apply(stage: &mut dyn Positioner, step: &ControlStep) -> Result<(), MpcError>
             )?;
             stage.set_drive(axis, d)?;
         }
+        received_s[h] = 0.5 * (sent_s + stage.now_s());
     }
-    Ok(())
+    Ok(received_s)
 }
 
 /// Runs one closed-loop trial from the stage's current state (its clock and position). The
@@ -859,14 +865,18 @@ fn closed_loop(
                 c.stopped = true;
             }
         }
-        if let Err(e) = apply(stage, &step) {
-            match classify(e) {
+        match apply(stage, &step) {
+            // On a wall clock the drives count from their measured receipt (simulated time
+            // stands still while commands are sent: nothing to correct).
+            Ok(received_s) if wall => controller.drives_received_at(received_s),
+            Ok(_) => {}
+            Err(e) => match classify(e) {
                 Break::Abort(r, at) => {
                     abort = Some((r, at));
                     break;
                 }
                 Break::Error(e) => return Err(e),
-            }
+            },
         }
         // Simulated time stands still while the controller computes (its wall time is in
         // `step_us`), so a simulated loop's tables do not depend on the machine.

@@ -140,6 +140,9 @@ pub struct Controller {
     last_meas: Option<(f64, Vec2)>,
     /// Per axis: (time from which, velocity) of the commanded drives.
     segments: [VecDeque<(f64, f64)>; 2],
+    /// The last commit: (control instant, per-axis delay to the period boundary) [s], until
+    /// [`Controller::drives_received_at`] moves it to the measured receipt.
+    last_commit: Option<(f64, [f64; 2])>,
     memory: AvoidanceMemory,
     k: u64,
     v_reach_um_s: f64,
@@ -335,6 +338,7 @@ impl Controller {
             s_prev: None,
             last_meas: None,
             segments: [VecDeque::with_capacity(16), VecDeque::with_capacity(16)],
+            last_commit: None,
             memory: AvoidanceMemory::default(),
             k: 0,
             v_reach_um_s: v_reach,
@@ -1241,12 +1245,14 @@ impl Controller {
     /// drive takes effect at the next period boundary, on average half a period later.
     /// `off[h]`: axis h is not driven (stopped below the dead zone).
     fn commit(&mut self, now_s: f64, inputs: [f64; 4], dirs: [Direction; 2], off: [bool; 2]) {
+        let mut delays = [0.0; 2];
         for h in 0..2 {
             let latency = if self.axis_stopped[h] {
                 0.0
             } else {
                 0.5 / self.applied[2 * h + 1].max(1e-3)
             };
+            delays[h] = latency;
             let v = if off[h] {
                 0.0
             } else {
@@ -1264,6 +1270,32 @@ impl Controller {
         self.applied = inputs;
         self.directions = dirs;
         self.axis_stopped = off;
+        self.last_commit = Some((now_s, delays));
+    }
+
+    /// The measured instants [s] (x, y) at which the stage received the drives of the last step,
+    /// on a wall clock: the velocity segments of that step then start at the receipt plus the
+    /// delay to the period boundary instead of at the control instant plus that delay (the
+    /// compute time and the command's way to the controller are measured, not assumed; the
+    /// boundary delay — half the previous period on average — stays a model, as the phase of
+    /// a running sawtooth is not reported). An instant before the control instant counts as
+    /// the control instant; at most once per step. In simulated time the caller does not call
+    /// this (the receipt is the control instant).
+    pub fn drives_received_at(&mut self, received_s: [f64; 2]) {
+        let Some((t_ctrl, delays)) = self.last_commit.take() else {
+            return;
+        };
+        for h in 0..2 {
+            let from = t_ctrl + delays[h];
+            let to = received_s[h].max(t_ctrl) + delays[h];
+            // Later segments cannot exist (the step's commit pushed the last one), so moving the
+            // last start later keeps the segments in time order.
+            if let Some(last) = self.segments[h].back_mut() {
+                if last.0 == from && to.is_finite() {
+                    last.0 = to;
+                }
+            }
+        }
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -1452,6 +1484,43 @@ mod tests {
             assert!(cmd.amplitude_v >= 35.0 && cmd.amplitude_v <= 80.0);
             assert!(cmd.frequency_hz >= 5.0 && cmd.frequency_hz <= 20.0);
         }
+    }
+
+    /// On a wall clock the drives take effect from their measured receipt (plus the boundary
+    /// delay), not from the control instant: the estimate lags by exactly the receipt delay.
+    #[test]
+    fn drives_count_from_their_measured_receipt() {
+        let run = |received: Option<[f64; 2]>| {
+            let mut c = controller(&[]);
+            c.observe(SensorReading::Measured {
+                position_um: [1.0, 2.0],
+                timestamp_s: 0.5,
+            });
+            let out = c.step(1.0);
+            if let Some(r) = received {
+                c.drives_received_at(r);
+                // Only once per step.
+                c.drives_received_at([9.0, 9.0]);
+            }
+            (out.velocity_um_s, c.estimate_um(3.0).unwrap().0)
+        };
+        let (v, assumed) = run(None);
+        let (_, at_instant) = run(Some([1.0, 0.5]));
+        assert_eq!(
+            assumed, at_instant,
+            "a receipt at (or before) the instant changes nothing"
+        );
+        let (_, measured) = run(Some([1.25, 1.1]));
+        // Restart from rest: no boundary delay, so the drives run from 1.25 s and 1.1 s.
+        assert!(
+            (measured[0] - (1.0 + 1.75 * v[0])).abs() < EST_TOL_UM,
+            "{measured:?}"
+        );
+        assert!(
+            (measured[1] - (2.0 + 1.9 * v[1])).abs() < EST_TOL_UM,
+            "{measured:?}"
+        );
+        assert!((assumed[0] - measured[0] - 0.25 * v[0]).abs() < EST_TOL_UM);
     }
 
     #[test]

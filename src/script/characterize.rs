@@ -155,6 +155,8 @@ fn run_sweep_script(session: &SessionRef, plan: Map, opts: Map) -> RhaiResult<i6
     plan.validate().map_err(lib_err("sweep"))?;
     let o = Options::new(&opts, "sweep", SWEEP_OPTIONS)?;
     let source = o.text_or("source", "truth")?;
+    let platform = session.borrow().devices.platform();
+    let platform_sim_stage = o.raw("stage").is_none() && platform.sim_stage().is_some();
     let probe = match source.as_str() {
         "truth" => ProbeSpec::Truth {
             rate_hz: o.num_or("rate_hz", 10.0, 1e-3, 1e5, "Hz")?,
@@ -162,7 +164,7 @@ fn run_sweep_script(session: &SessionRef, plan: Map, opts: Map) -> RhaiResult<i6
             loss_probability: o.num_or("loss_probability", 0.0, 0.0, 0.99, "")?,
         },
         "sem" => ProbeSpec::Sem {
-            scan_mode: o.count_or("scan_mode", 1, 9)?.max(1) as u8,
+            scan_mode: super::trial::sim_sem_scan_mode(&o, &platform, platform_sim_stage, "sweep")?,
         },
         other => {
             return fail(format!(
@@ -170,7 +172,6 @@ fn run_sweep_script(session: &SessionRef, plan: Map, opts: Map) -> RhaiResult<i6
             ))
         }
     };
-    let platform = session.borrow().devices.platform();
     // None: the platform's physical stage (opened once, units one after another).
     let stage: Option<StageSpec> = match o.raw("stage") {
         Some(v) => match v.clone().try_cast::<StageHandle>() {

@@ -313,6 +313,26 @@ fn strict<T: serde::de::DeserializeOwned + serde::Serialize + Default>(
     serde_json::from_value(json).map_err(|e| format!("{func}(): {what}: {e}").into())
 }
 
+/// The scan mode of a unit's simulated SEM: the script's `scan_mode`, else the platform's
+/// `[microscope] scan_mode` (1 for a recorded or live microscope). On the platform's own
+/// simulated stage the platform's microscope must be the simulated SEM
+/// ([`crate::device::Platform::check_sim_microscope`]); a script's own `stage` goes with the
+/// simulated SEM. (Shared by `trial()` and `sweep()`.)
+pub(crate) fn sim_sem_scan_mode(
+    o: &Options,
+    platform: &crate::device::Platform,
+    platform_stage: bool,
+    func: &str,
+) -> RhaiResult<u8> {
+    if platform_stage {
+        platform
+            .check_sim_microscope()
+            .map_err(|e| format!("{func}(): {e}"))?;
+    }
+    let default = platform.sim_scan_mode().unwrap_or(1) as usize;
+    Ok(o.count_or("scan_mode", default, 9)?.max(1) as u8)
+}
+
 const TRIAL_OPTIONS: &[&str] = &[
     "experiment",
     "path",
@@ -387,6 +407,7 @@ pub(crate) fn experiment(session: &SessionRef, opts: &Map, func: &str) -> RhaiRe
     };
     let realtime = o.bool_or("realtime", platform.realtime)?;
     let on_device = matches!(stage, StageChoice::Run);
+    let platform_sim_stage = o.raw("stage").is_none() && !on_device;
     let sensor = match o.text_or("sensor", "ideal")?.as_str() {
         "ideal" => {
             let interval_s = o.num_or("interval_s", 1.3, 1e-3, 1e3, "s")?;
@@ -398,7 +419,7 @@ pub(crate) fn experiment(session: &SessionRef, opts: &Map, func: &str) -> RhaiRe
             }
         }
         "sem" => SensorSpec::Sem {
-            scan_mode: o.count_or("scan_mode", 1, 9)?.max(1) as u8,
+            scan_mode: sim_sem_scan_mode(&o, &platform, platform_sim_stage, func)?,
             tip_offset_px: centred_tip_offset_px(&path, &obstacles),
             sample_every_lines: o.count_or("sample_every_lines", 4, 460)?.max(1),
             dropout_probability: o.num_or("loss_probability", 0.0, 0.0, 0.99, "")?,

@@ -16,6 +16,16 @@ pub fn emulator(frames: &Path, seed: u64) -> Emulator {
 
 /// [`emulator`], logging its true trajectory to `truth` (every 10 ms and at every command).
 pub fn emulator_with_truth(frames: &Path, seed: u64, truth: Option<&Path>) -> Emulator {
+    emulator_with(frames, seed, truth, |_| {})
+}
+
+/// [`emulator_with_truth`] with the configuration changed by `change` (fault injection).
+pub fn emulator_with(
+    frames: &Path,
+    seed: u64,
+    truth: Option<&Path>,
+    change: impl FnOnce(&mut EmulatorConfig),
+) -> Emulator {
     let mut cfg = EmulatorConfig::new(seed);
     cfg.truth_log = truth.map(|path| TruthLogConfig {
         path: path.to_path_buf(),
@@ -27,6 +37,7 @@ pub fn emulator_with_truth(frames: &Path, seed: u64, truth: Option<&Path>) -> Em
         scene: SceneConfig::default(),
         keep: 50,
     });
+    change(&mut cfg);
     Emulator::start("127.0.0.1:0", cfg).expect("emulator starts on loopback")
 }
 
@@ -63,7 +74,18 @@ pub fn wait_for_frames(emu: &Emulator, n: u64) {
     }
 }
 
-/// Stop commands (`:S<ch>`) the emulator received on channels 0 and 1.
-pub fn stops(emu: &Emulator) -> u64 {
-    emu.stop_count(0) + emu.stop_count(1)
+/// Stop commands (`:S<ch>`) the emulator received on channels 0 (x) and 1 (y).
+pub fn stops(emu: &Emulator) -> [u64; 2] {
+    [emu.stop_count(0), emu.stop_count(1)]
+}
+
+/// Every channel of x and y got more stops than `before`.
+pub fn assert_more_stops_on_each_channel(emu: &Emulator, before: [u64; 2]) {
+    let after = stops(emu);
+    for ch in 0..2 {
+        assert!(
+            after[ch] > before[ch],
+            "channel {ch}: stops {before:?} → {after:?}"
+        );
+    }
 }
