@@ -14,14 +14,16 @@
     ws: null, controller: false, frame: null, meta: null, pendingMeta: null, frames: 0,
     zoom: 1, pan: [0, 0], fitted: false,
     points: [], zones: [], proposals: [], undo: [],
-    drag: null, cursorUm: null,
-    run: null, steps: [], limits: null, defaults: null,
+    drag: null, cursorUm: null, idleTip: null,
+    run: null, steps: [], limits: null, defaults: null, plotData: {},
   };
 
   // --- coordinates -------------------------------------------------------------------------
   const cal = () => S.meta || { origin_um: [-305, -230], scale_um_per_px: 1, width_px: 610, height_px: 460 };
-  const umToImg = (p) => { const c = cal(); return [(p[0] - c.origin_um[0]) / c.scale_um_per_px, (p[1] - c.origin_um[1]) / c.scale_um_per_px]; };
-  const imgToUm = (q) => { const c = cal(); return [c.origin_um[0] + q[0] * c.scale_um_per_px, c.origin_um[1] + q[1] * c.scale_um_per_px]; };
+  // Image coordinates: pixel i of the frame is drawn over [i, i + 1); the calibration's
+  // origin_um is the stage position of the centre of pixel (0, 0), i.e. of image point 0.5.
+  const umToImg = (p) => { const c = cal(); return [(p[0] - c.origin_um[0]) / c.scale_um_per_px + 0.5, (p[1] - c.origin_um[1]) / c.scale_um_per_px + 0.5]; };
+  const imgToUm = (q) => { const c = cal(); return [c.origin_um[0] + (q[0] - 0.5) * c.scale_um_per_px, c.origin_um[1] + (q[1] - 0.5) * c.scale_um_per_px]; };
   const imgToScreen = (q) => [q[0] * S.zoom + S.pan[0], q[1] * S.zoom + S.pan[1]];
   const screenToImg = (s) => [(s[0] - S.pan[0]) / S.zoom, (s[1] - S.pan[1]) / S.zoom];
   const umToScreen = (p) => imgToScreen(umToImg(p));
@@ -43,21 +45,37 @@
     ctx.arc(cx, cy, Math.max(r, 0.5), 0, 2 * Math.PI); ctx.stroke(); ctx.setLineDash([]);
   }
 
-  function pathPreview() {
-    const P = S.points;
-    if (P.length < 2 || !$("smooth").checked) return P;
-    // Catmull-Rom preview of the smooth path (the engine's `path_points(.., true)` is exact).
+  // The engine's smooth path (`Path::smooth`, src/geometry/path.rs): consecutive duplicates
+  // dropped, phantom end points by reflection, one centripetal Catmull–Rom segment (α = 0.5)
+  // per pair of points, each sampled at least every SAMPLE_STEP_UM of chord. The samples lie
+  // on the engine's curve (it resamples the same curve at uniform arclength).
+  const SAMPLE_STEP_UM = 0.5;
+  const sub2 = (a, b) => [a[0] - b[0], a[1] - b[1]];
+  const dist = (a, b) => Math.hypot(a[0] - b[0], a[1] - b[1]);
+  function catmullRom(p0, p1, p2, p3, u) {
+    const knot = (a, b) => Math.max(Math.sqrt(dist(a, b)), 1e-9);
+    const t0 = 0, t1 = t0 + knot(p0, p1), t2 = t1 + knot(p1, p2), t3 = t2 + knot(p2, p3);
+    const t = t1 + u * (t2 - t1);
+    const lerp = (a, b, ta, tb) => { const w = (t - ta) / (tb - ta); return [a[0] * (1 - w) + b[0] * w, a[1] * (1 - w) + b[1] * w]; };
+    const a1 = lerp(p0, p1, t0, t1), a2 = lerp(p1, p2, t1, t2), a3 = lerp(p2, p3, t2, t3);
+    return lerp(lerp(a1, a2, t0, t2), lerp(a2, a3, t1, t3), t1, t2);
+  }
+  function smoothPath(points) {
+    const P = [];
+    for (const p of points) if (!P.length || dist(p, P[P.length - 1]) > 1e-9) P.push(p);
+    if (P.length < 2) return P;
+    const m = P.length;
+    const ext = (i) => i < 0 ? sub2([2 * P[0][0], 2 * P[0][1]], P[1])
+      : i >= m ? sub2([2 * P[m - 1][0], 2 * P[m - 1][1]], P[m - 2]) : P[i];
     const out = [];
-    for (let i = 0; i < P.length - 1; i++) {
-      const p0 = P[Math.max(i - 1, 0)], p1 = P[i], p2 = P[i + 1], p3 = P[Math.min(i + 2, P.length - 1)];
-      for (let t = 0; t < 1; t += 0.05) {
-        const t2 = t * t, t3 = t2 * t;
-        out.push([0, 1].map((k) => 0.5 * (2 * p1[k] + (-p0[k] + p2[k]) * t + (2 * p0[k] - 5 * p1[k] + 4 * p2[k] - p3[k]) * t2 + (-p0[k] + 3 * p1[k] - 3 * p2[k] + p3[k]) * t3)));
-      }
+    for (let seg = 0; seg < m - 1; seg++) {
+      const [p0, p1, p2, p3] = [ext(seg - 1), ext(seg), ext(seg + 1), ext(seg + 2)];
+      const n = Math.max(1, Math.ceil(dist(p2, p1) / SAMPLE_STEP_UM));
+      for (let i = seg === 0 ? 0 : 1; i <= n; i++) out.push(catmullRom(p0, p1, p2, p3, i / n));
     }
-    out.push(P[P.length - 1]);
     return out;
   }
+  const pathPreview = () => (S.points.length >= 2 && $("smooth").checked) ? smoothPath(S.points) : S.points;
 
   function polyline(pts, stroke, width, dash) {
     if (pts.length < 2) return;
@@ -116,7 +134,7 @@
     // Localized tip.
     const tip = S.meta && S.meta.tip;
     if (tip) {
-      const s = imgToScreen([tip.x_px, tip.y_px]);
+      const s = imgToScreen([tip.x_px + 0.5, tip.y_px + 0.5]);
       const col = tip.lost ? "#ff1744" : "#00e5ff";
       circle(s[0], s[1], 9, col, null, 2);
       ctx.strokeStyle = col; ctx.beginPath(); ctx.moveTo(s[0] - 14, s[1]); ctx.lineTo(s[0] + 14, s[1]); ctx.moveTo(s[0], s[1] - 14); ctx.lineTo(s[0], s[1] + 14); ctx.stroke();
@@ -141,12 +159,18 @@
   const mode = () => document.querySelector("input[name=mode]:checked").value;
 
   // --- mouse -------------------------------------------------------------------------------
-  const evPos = (e) => { const r = canvas.getBoundingClientRect(); return [(e.clientX - r.left) * canvas.width / r.width, (e.clientY - r.top) * canvas.height / r.height]; };
+  // Canvas pixels of a mouse event: the drawing fills the content box (inside the border).
+  const evPos = (e) => {
+    const r = canvas.getBoundingClientRect();
+    return [(e.clientX - r.left - canvas.clientLeft) * canvas.width / canvas.clientWidth,
+      (e.clientY - r.top - canvas.clientTop) * canvas.height / canvas.clientHeight];
+  };
   const near = (a, b, px) => Math.hypot(a[0] - b[0], a[1] - b[1]) <= px;
 
   canvas.addEventListener("contextmenu", (e) => e.preventDefault());
   canvas.addEventListener("mousedown", (e) => {
     canvas.focus();
+    S.pointer = { down: [e.clientX, e.clientY], up: null };
     const s = evPos(e), um = screenToUm(s);
     if (e.button === 2 || e.button === 1 || mode() === "pan") { S.drag = { kind: "pan", last: s }; return; }
     if (e.button !== 0) return;
@@ -182,12 +206,14 @@
     }
     changed();
   });
-  window.addEventListener("mouseup", () => {
+  window.addEventListener("mouseup", (e) => {
+    if (S.pointer) S.pointer.up = [e.clientX, e.clientY];
     const d = S.drag; S.drag = null;
     if (d && d.kind === "zone-radius" && S.zones[d.i].r_c_um < 1) { S.zones.splice(d.i, 1); S.undo.pop(); changed(); }
   });
   canvas.addEventListener("wheel", (e) => {
     e.preventDefault();
+    S.wheelAt = [e.clientX, e.clientY];
     const s = evPos(e), q = screenToImg(s);
     S.zoom = Math.min(20, Math.max(0.2, S.zoom * (e.deltaY < 0 ? 1.15 : 1 / 1.15)));
     S.pan = [s[0] - q[0] * S.zoom, s[1] - q[1] * S.zoom];
@@ -235,12 +261,51 @@
       scan_mode: parseInt($("scan").value, 10), speed: $("speed").value,
     };
   }
+  // The run fields and the plan keys they hold; the server's `defaults` (hello, /api/status)
+  // fill them: the page keeps no copy of the controller's defaults.
+  const FIELDS = [
+    ["vd", "desired_speed_um_s"], ["horizon", "horizon_steps"], ["thmin", "th_min_s"], ["thmax", "th_max_s"],
+    ["side", "avoidance_side"], ["bypass", "bypass_axis_off"], ["sensor", "sensor"], ["scan", "scan_mode"], ["speed", "speed"],
+  ];
+  function applyDefaults(d) {
+    for (const [id, key] of FIELDS) {
+      if (d[key] === undefined || d[key] === null) continue;
+      const el = $(id);
+      if (el.type === "checkbox") el.checked = !!d[key]; else el.value = String(d[key]);
+    }
+  }
   function send(obj) { if (S.ws && S.ws.readyState === 1) S.ws.send(JSON.stringify(obj)); else say("not connected", true); }
   function stop() { if (S.run) send({ type: "stop" }); }
+  // A trial starts where the tip stands. A path whose first point is farther than this from
+  // the tip's measured position is not found from there (on hardware the run ends at once as
+  // `stalled`): Start asks first and offers to begin the path at the tip.
+  const TIP_START_WARN_UM = 5;
+  function startGap() {
+    const t = S.idleTip;
+    if (!t || !S.points.length) return null;
+    const tip = [t.x_um, t.y_um], d = dist(S.points[0], tip);
+    return d > TIP_START_WARN_UM ? { d, tip } : null;
+  }
+  function showStartWarning(g) {
+    $("startwarn").hidden = !g;
+    document.body.dataset.startWarning = g ? fmt(g.d) : "";
+    if (g) $("startwarntext").textContent = `P1 is ${fmt(g.d)} µm from the tip (measured at (${fmt(g.tip[0])}, ${fmt(g.tip[1])}) µm). ` +
+      `A trial starts where the tip is; farther than ${TIP_START_WARN_UM} µm from the path's start it does not find the path (on hardware it ends at once as stalled).`;
+  }
+  function begin() { showStartWarning(null); S.steps = []; send({ type: "start", plan: plan() }); }
   $("start").onclick = () => {
     if (S.points.length < 2) return say("draw at least two path points", true);
-    S.steps = []; send({ type: "start", plan: plan() });
+    const g = startGap();
+    if (g) return showStartWarning(g);
+    begin();
   };
+  $("fromtip").onclick = () => {
+    const g = startGap();
+    if (g) { snapshot(); S.points.unshift([round3(g.tip[0]), round3(g.tip[1])]); changed(); }
+    begin();
+  };
+  $("anyway").onclick = begin;
+  $("cancelstart").onclick = () => showStartWarning(null);
   $("stop").onclick = stop;
   $("claim").onclick = () => send({ type: "claim" });
 
@@ -260,8 +325,28 @@
     setRole(S.controller);
   }
 
+  // The end of a run replaces the last step's drive values: outcome, reason (table `trials`)
+  // and the axes stopped.
+  async function showEnd(m) {
+    const outcome = (m.outcomes || []).join(", ") || m.status;
+    let reasons = [];
+    try {
+      const r = await fetch(withToken("/api/runs/" + encodeURIComponent(m.run_id)));
+      if (r.ok) reasons = (await r.json()).trials.map((t) => t.reason).filter((x) => x);
+    } catch (e) { /* the reason stays unknown */ }
+    const reason = reasons.join("; ") || m.error || (outcome === "completed" ? "end of the path reached" : "–");
+    const last = S.steps[S.steps.length - 1];
+    const ok = outcome === "completed";
+    $("stepinfo").textContent = `${ok ? "ENDED" : "STOPPED"}: run ${m.run_id} ${outcome.toUpperCase()}, all axes stopped\nreason: ${reason}` +
+      (last ? `\nlast step k ${last.k}  t ${fmt(last.t_s)} s  est (${fmt(last.x_um)}, ${fmt(last.y_um)}) µm` : "");
+    $("stepinfo").className = "mono ended " + (ok ? "ok" : "bad");
+    document.body.dataset.reason = reason;
+    document.body.dataset.ended = m.run_id;
+  }
+
   // --- live plots --------------------------------------------------------------------------
   function plot(cv, series, hlines, label) {
+    S.plotData[cv.id] = { label, series: series.map((x) => x.v), hlines: hlines.map((h) => h.v) };
     const g = cv.getContext("2d"), W = cv.width, H = cv.height, L = 34, B = 14;
     g.fillStyle = "#15181b"; g.fillRect(0, 0, W, H);
     const xs = S.steps.map((r) => r.t_s);
@@ -274,13 +359,14 @@
     const t0 = xs.length ? xs[0] : 0, t1 = xs.length > 1 ? xs[xs.length - 1] : t0 + 1;
     const X = (t) => L + (t - t0) / (t1 - t0 || 1) * (W - L - 4), Y = (v) => H - B - (v - lo) / (hi - lo) * (H - B - 12);
     g.font = "10px sans-serif"; g.fillStyle = "#9aa0a6";
-    g.fillText(label, L + 2, 10); g.fillText(fmt(hi, 0), 2, Y(hi) + 8); g.fillText(fmt(lo, 0), 2, Y(lo));
+    const d = hi - lo < 10 ? 1 : 0;
+    g.fillText(label, L + 2, 10); g.fillText(fmt(hi, d), 2, Y(hi) + 8); g.fillText(fmt(lo, d), 2, Y(lo));
     g.fillText(fmt(t0, 0) + " s", L, H - 2); g.fillText(fmt(t1, 0) + " s", W - 40, H - 2);
     for (const h of hlines) { g.strokeStyle = h.c; g.setLineDash([4, 3]); g.beginPath(); g.moveTo(L, Y(h.v)); g.lineTo(W - 4, Y(h.v)); g.stroke(); g.setLineDash([]); }
     for (const s of series) {
-      g.strokeStyle = s.c; g.lineWidth = 1.5; g.beginPath(); let on = false;
+      g.strokeStyle = s.c; g.lineWidth = 1.5; g.setLineDash(s.d || []); g.beginPath(); let on = false;
       s.v.forEach((v, i) => { if (v === null || !isFinite(v)) { on = false; return; } const x = X(xs[i]), y = Y(v); on ? g.lineTo(x, y) : g.moveTo(x, y); on = true; });
-      g.stroke();
+      g.stroke(); g.setLineDash([]);
     }
   }
   const COLORS = ["#ffd740", "#69f0ae", "#40c4ff", "#ff80ab"];
@@ -291,12 +377,26 @@
     const truth = S.steps.some((r) => (r.rho_true_um || []).some((v) => v !== null && isFinite(v)));
     const key = truth ? "rho_true_um" : "rho_um";
     plot($("rhoplot"), zones.map((z, j) => ({ v: S.steps.map((r) => (r[key] || [])[j] ?? null), c: COLORS[j % 4] })),
-      zones.map((z, j) => ({ v: z.r_s_um, c: COLORS[j % 4] })), `ρ to each zone (${truth ? "true" : "measured"}; dashed: r_s) [µm]`);
+      zones.map((z, j) => ({ v: z.r_s_um, c: COLORS[j % 4] })), zones.length ? `ρ ${truth ? "true" : "measured"} [µm], dashed: r_s` : "ρ [µm]: no zone");
     const l = S.limits || {};
     plot($("aplot"), [{ v: S.steps.map((r) => r.stopped[0] ? null : r.amplitude_v[0]), c: "#ff8a80" }, { v: S.steps.map((r) => r.stopped[1] ? null : r.amplitude_v[1]), c: "#82b1ff" }],
-      l.amplitude_min_v ? [{ v: l.amplitude_min_v[0], c: "#ff8a80" }, { v: l.amplitude_max_v[0], c: "#777" }, { v: l.amplitude_min_v[1], c: "#82b1ff" }] : [], "a_x (red), a_y (blue) vs (15) [V]");
+      l.amplitude_min_v ? [{ v: l.amplitude_min_v[0], c: "#ff8a80" }, { v: l.amplitude_max_v[0], c: "#777" }, { v: l.amplitude_min_v[1], c: "#82b1ff" }] : [], "a [V] x red, y blue; (15)");
     plot($("fplot"), [{ v: S.steps.map((r) => r.stopped[0] ? null : r.frequency_hz[0]), c: "#ff8a80" }, { v: S.steps.map((r) => r.stopped[1] ? null : r.frequency_hz[1]), c: "#82b1ff" }],
-      l.frequency_min_hz ? [{ v: l.frequency_min_hz[0], c: "#777" }, { v: l.frequency_max_hz[0], c: "#777" }] : [], "f_x (red), f_y (blue) vs (15) [Hz]");
+      l.frequency_min_hz ? [{ v: l.frequency_min_hz[0], c: "#777" }, { v: l.frequency_max_hz[0], c: "#777" }] : [], "f [Hz] x red, y blue; (15)");
+    // The rate bounds of (15): |Δa| ≤ max_amplitude_step_v, |Δf| ≤ max_frequency_step_hz per
+    // control step, as fractions of their bound (dashed: ±1). Δ between consecutive steps with
+    // the axis running (the closed loop's own check); none across a stop.
+    const da = l.max_amplitude_step_v, df = l.max_frequency_step_hz;
+    const rate = (key, h, bound) => S.steps.map((r, i) => {
+      const p = S.steps[i - 1];
+      if (!p || !bound || r.stopped[h] || p.stopped[h] || p.trial !== r.trial) return null;
+      return (r[key][h] - p[key][h]) / bound;
+    });
+    plot($("rateplot"), [
+      { v: rate("amplitude_v", 0, da), c: "#ff8a80" }, { v: rate("amplitude_v", 1, da), c: "#82b1ff" },
+      { v: rate("frequency_hz", 0, df), c: "#ff8a80", d: [3, 2] }, { v: rate("frequency_hz", 1, df), c: "#82b1ff", d: [3, 2] },
+    ], da ? [{ v: 1, c: "#777" }, { v: -1, c: "#777" }] : [],
+    da ? `Δa/${da} V, Δf/${df} Hz (dotted) per step` : "Δa, Δf per step");
   }
 
   // --- socket ------------------------------------------------------------------------------
@@ -314,6 +414,8 @@
         const meta = S.pendingMeta; S.pendingMeta = null;
         const bmp = await createImageBitmap(ev.data);
         S.frame = bmp; S.meta = meta; S.frames += 1;
+        // Where the next trial starts: the tip of the microscope's idle view.
+        if (meta && meta.source === "idle" && !S.run) S.idleTip = meta.tip && !meta.tip.lost ? meta.tip : null;
         document.body.dataset.frames = S.frames;
         if (!S.fitted) { S.fitted = true; fitView(); }
         const t = meta && meta.tip;
@@ -326,7 +428,10 @@
       switch (m.type) {
         case "frame": S.pendingMeta = m; break;
         case "hello":
-          S.defaults = m.defaults; S.limits = m.limits; setRole(m.controller); setRun(m.running);
+          S.limits = m.limits;
+          // The server's defaults fill the run fields once (a reconnect keeps the operator's edits).
+          if (!S.defaults) applyDefaults(m.defaults || {});
+          S.defaults = m.defaults; setRole(m.controller); setRun(m.running);
           S.microscope = (m.microscope && m.microscope.source) || "sim";
           document.body.dataset.microscope = S.microscope;
           // A platform's own microscope: the simulated SEM's choices do not apply.
@@ -339,18 +444,22 @@
           break;
         case "control": setRole(m.controller); break;
         case "started":
-          S.steps = []; S.lastPlan = m; setRun(m); say("run " + m.run_id + " started"); break;
+          S.steps = []; S.lastPlan = m; S.idleTip = null; setRun(m); say("run " + m.run_id + " started");
+          $("stepinfo").textContent = "run " + m.run_id + " started, waiting for the first control step";
+          $("stepinfo").className = "mono"; break;
         case "step":
           S.steps.push(m); document.body.dataset.steps = S.steps.length;
           $("stepinfo").textContent = `k ${m.k}  t ${fmt(m.t_s)} s  case ${m.case}  T_h ${fmt(m.th_s, 2)} s  ${m.qp_status}\n` +
             `est (${fmt(m.x_um)}, ${fmt(m.y_um)})  true (${fmt(m.x_true_um)}, ${fmt(m.y_true_um)}) µm  err ${fmt(m.err_um, 2)} µm\n` +
-            `a ${fmt(m.amplitude_v[0])} / ${fmt(m.amplitude_v[1])} V  f ${fmt(m.frequency_hz[0])} / ${fmt(m.frequency_hz[1])} Hz` +
-            (m.stopped[0] && m.stopped[1] ? "  STOPPED" : "");
+            ["x", "y"].map((a, h) => m.stopped[h] ? `${a} stopped` : `${a} a ${fmt(m.amplitude_v[h])} V f ${fmt(m.frequency_hz[h])} Hz`).join("   ");
+          $("stepinfo").className = "mono";
           plots(); draw(); break;
         case "finished":
           setRun(null); document.body.dataset.runState = "finished";
           document.body.dataset.outcome = (m.outcomes || []).join(",");
-          say(`run ${m.run_id} ${m.status}: ${(m.outcomes || []).join(", ") || "no trial"}${m.error ? "\n" + m.error : ""}`, m.status !== "completed");
+          showEnd(m);
+          say(`run ${m.run_id} (${m.status}): trial ${(m.outcomes || []).join(", ") || "none"}${m.error ? "\n" + m.error : ""}`,
+            m.status !== "completed" || (m.outcomes || []).some((o) => o !== "completed"));
           loadRuns(); break;
         case "stopping": say("stopping " + m.run_id + " …"); break;
         case "accepted": break;
@@ -371,6 +480,7 @@
       tr.insertCell().textContent = run.run_id;
       const st = tr.insertCell(); st.textContent = run.status; st.className = "st-" + run.status;
       tr.insertCell().textContent = run.duration_s === null ? "–" : fmt(run.duration_s, 1) + " s";
+      tr.dataset.run = run.run_id;
       tr.onclick = () => showRun(run.run_id);
     }
     $("runs").textContent = ""; $("runs").appendChild(t);
@@ -379,7 +489,7 @@
   async function showRun(id) {
     const r = await fetch(withToken("/api/runs/" + encodeURIComponent(id)));
     const j = await r.json();
-    const d = $("detail"); d.textContent = "";
+    const d = $("detail"); d.textContent = ""; d.dataset.run = id; delete d.dataset.report;
     if (!r.ok) { d.textContent = j.error; return; }
     const h = document.createElement("div");
     h.className = "mono";
@@ -396,8 +506,8 @@
     if (j.has_plan) { const a = document.createElement("a"); a.href = fileUrl(id, "plan.rhai"); a.textContent = "plan.rhai"; a.target = "_blank"; links.appendChild(a); links.append(" "); }
     for (const tb of j.tables) for (const f of tb.files) { const a = document.createElement("a"); a.href = fileUrl(id, f); a.textContent = f; links.appendChild(a); links.append(" "); }
     d.appendChild(links);
-    const rep = document.createElement("button"); rep.textContent = "Report (metrics + figures)"; d.appendChild(rep);
-    const out = document.createElement("div"); d.appendChild(out);
+    const rep = document.createElement("button"); rep.id = "report"; rep.textContent = "Report (metrics + figures)"; d.appendChild(rep);
+    const out = document.createElement("div"); out.id = "figures"; d.appendChild(out);
     const figs = (list) => { for (const f of list) { const img = document.createElement("img"); img.src = fileUrl(id, f); img.alt = f; out.appendChild(img); } };
     rep.onclick = async () => {
       rep.disabled = true; out.textContent = "building the report…";
@@ -406,6 +516,7 @@
       if (!rr.ok) { out.textContent = jj.error; return; }
       const pre = document.createElement("div"); pre.className = "mono"; pre.textContent = jj.summary + (jj.notes.length ? "\n" + jj.notes.join("\n") : ""); out.appendChild(pre);
       figs(jj.figures);
+      d.dataset.report = id;
     };
     figs(j.figures);
   }
@@ -415,13 +526,28 @@
   // the canvas centre (CSS pixels), and the current drawing.
   window.workspace = {
     umToCanvasOffset: (x, y) => {
-      const s = umToScreen([x, y]), r = canvas.getBoundingClientRect();
-      return [s[0] * r.width / canvas.width - r.width / 2, s[1] * r.height / canvas.height - r.height / 2];
+      const s = umToScreen([x, y]), w = canvas.clientWidth, h = canvas.clientHeight;
+      return [s[0] * w / canvas.width - w / 2, s[1] * h / canvas.height - h / 2];
     },
     drawing: () => ({ points: S.points, zones: S.zones }),
     // The localized tip of the latest frame (null before the first or when not found).
     tip: () => (S.meta && S.meta.tip) || null,
+    // The tip of the latest idle frame since the last run (where the next trial starts).
+    idleTip: () => S.idleTip || null,
+    proposals: () => S.proposals,
+    // Viewport coordinates of the last press on the live view and of its release.
+    pointer: () => S.pointer || null,
+    wheel: () => S.wheelAt || null,
     plan,
+    // The drawn path as previewed (the engine's curve when smooth) [µm].
+    preview: () => pathPreview(),
+    // The latest frame's calibration and the view (zoom, pan in canvas pixels).
+    calibration: () => cal(),
+    view: () => ({ zoom: S.zoom, pan: S.pan.slice(), canvas_px: [canvas.width, canvas.height] }),
+    defaults: () => S.defaults,
+    lastStep: () => S.steps[S.steps.length - 1] || null,
+    // What each live plot shows: its label, series and bound lines.
+    plots: () => S.plotData,
   };
 
   changed(); plots(); connect(); loadRuns();

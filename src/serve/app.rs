@@ -740,10 +740,16 @@ fn limits_json(l: &InputLimits) -> Value {
     })
 }
 
+/// The run settings a plan gets when it leaves them out (the page fills its fields with them).
 fn plan_defaults() -> Value {
     let m = crate::mpc::MpcConfig::default();
+    // The plan's own serde defaults (sensor, scan mode, speed), from the smallest plan.
+    let p: Plan = serde_json::from_value(json!({ "points_um": [] })).expect("a plan with defaults");
     json!({
-        "desired_speed_um_s": m.desired_speed_um_s,
+        "sensor": p.sensor,
+        "scan_mode": p.scan_mode,
+        "speed": p.speed,
+        "desired_speed_um_s": p.desired_speed_um_s,
         "horizon_steps": m.horizon_steps,
         "th_min_s": m.th_min_s,
         "th_max_s": m.th_max_s,
