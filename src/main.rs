@@ -162,7 +162,7 @@ fn cmd_serve(platform: Option<PathBuf>, listen: std::net::SocketAddr, data: Path
         data_dir: data,
         platform,
         token,
-        idle_scan_mode: 1,
+        ..nanompc::serve::Config::local(0, "")
     })?;
     println!("nanompc workspace: {}", server.url());
     let (tx, rx) = std::sync::mpsc::channel();

@@ -1,13 +1,16 @@
 //! The workspace server's HTTP and WebSocket API without a browser: status codes, the token,
-//! loopback/origin checks, path traversal out of the data folder, size limits, malformed
-//! messages, control by one client, stop and loss of the controlling connection, and the
-//! reproducibility of a served run from its plan script.
+//! loopback/origin checks, path traversal out of the data folder, size limits (including the
+//! socket's close above 1 MiB), malformed messages, control by one client, stop and loss of
+//! the controlling connection (closed, or silent past the client timeout), slow and stalled
+//! clients that never delay a run, obstacle detection on the idle view, trial outcomes in the
+//! runs list, the `nanompc serve` process itself, and the reproducibility of a served run from
+//! its plan script (re-run, and resumed after the server was killed).
 
 mod common;
 
 use common::{assert_plan_reruns_to_same_tables, floats, strings, table};
 use futures_util::{SinkExt, StreamExt};
-use nanompc::serve::{Config, Server};
+use nanompc::serve::{Config, Server, SocketTiming};
 use nanompc::store::{Run, RunSpec, RunStatus};
 use serde_json::{json, Value};
 use std::io::{Read, Write};
@@ -140,6 +143,20 @@ async fn send(ws: &mut Ws, v: Value) {
     ws.send(Message::Text(v.to_string().into())).await.unwrap();
 }
 
+/// A socket client of the server at `a` and its `hello`.
+async fn joined(a: SocketAddr) -> (Ws, Value) {
+    let mut ws = connect(a, "").await.unwrap();
+    let hello = until(&mut ws, "hello", is("hello")).await;
+    (ws, hello)
+}
+
+/// Sends `start` with `plan`; returns the run id of the `started` reply.
+async fn start(ws: &mut Ws, plan: Value) -> String {
+    send(ws, json!({"type": "start", "plan": plan})).await;
+    let started = until(ws, "started", is("started")).await;
+    started["run_id"].as_str().unwrap().to_string()
+}
+
 /// A trial plan: four points along x, one zone on the path (like the paper's obstacle line).
 fn plan(sensor: &str, speed: &str) -> Value {
     json!({
@@ -149,6 +166,18 @@ fn plan(sensor: &str, speed: &str) -> Value {
         "sensor": sensor,
         "speed": speed,
     })
+}
+
+/// Run `id` in `GET /api/runs`.
+fn listed_run(a: SocketAddr, id: &str) -> Value {
+    let runs = get(a, "/api/runs").json();
+    runs["runs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|r| r["run_id"] == id)
+        .cloned()
+        .unwrap_or_else(|| panic!("{id} not in {runs}"))
 }
 
 fn run_dir_of(data: &Path, id: &str) -> PathBuf {
@@ -362,6 +391,10 @@ fn files_cannot_leave_the_data_folder() {
         .any(|r| r["run_id"] == id.as_str()));
     let d = get(a, &format!("/api/runs/{id}")).json();
     assert_eq!(d["status"], "completed");
+    // A run without trials lists no outcomes.
+    let listed = listed_run(a, &id);
+    assert_eq!(listed["outcomes"], json!({}));
+    assert_eq!(listed["last_trial"], Value::Null);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -407,8 +440,7 @@ async fn size_limits_and_malformed_input_get_errors() {
         "{script}"
     );
 
-    let mut ws = connect(a, "").await.unwrap();
-    until(&mut ws, "hello", is("hello")).await;
+    let (mut ws, _) = joined(a).await;
     for msg in [
         "not json".to_string(),
         "{\"type\": \"launch\"}".into(),
@@ -440,16 +472,10 @@ async fn one_client_controls_stop_ends_the_run_aborted_and_garbage_never_stops_i
     let data = tempfile::tempdir().unwrap();
     let s = server(data.path(), None);
     let a = s.addr();
-    let mut boss = connect(a, "").await.unwrap();
-    assert_eq!(
-        until(&mut boss, "hello", is("hello")).await["controller"],
-        true
-    );
-    let mut viewer = connect(a, "").await.unwrap();
-    assert_eq!(
-        until(&mut viewer, "hello", is("hello")).await["controller"],
-        false
-    );
+    let (mut boss, hello) = joined(a).await;
+    assert_eq!(hello["controller"], true);
+    let (mut viewer, hello) = joined(a).await;
+    assert_eq!(hello["controller"], false);
     send(&mut viewer, json!({"type": "claim"})).await;
     assert_eq!(
         until(&mut viewer, "control", is("control")).await["controller"],
@@ -513,6 +539,14 @@ async fn one_client_controls_stop_ends_the_run_aborted_and_garbage_never_stops_i
     );
     assert_eq!(strings(&trials, "reason"), vec!["stop requested"]);
     assert!(dir.join("plan.rhai").is_file() && dir.join("plan.json").is_file());
+    // The runs list tells the aborted trial from the completed run.
+    let listed = listed_run(a, &id);
+    assert_eq!(listed["status"], "completed");
+    assert_eq!(listed["outcomes"], json!({"aborted": 1}), "{listed}");
+    assert_eq!(
+        listed["last_trial"],
+        json!({"outcome": "aborted", "reason": "stop requested"})
+    );
     // Details and the same report as `nanompc report`.
     let d = get(a, &format!("/api/runs/{id}")).json();
     assert_eq!(d["trials"][0]["outcome"], "aborted");
@@ -531,10 +565,8 @@ async fn losing_the_controlling_connection_stops_the_run() {
     let data = tempfile::tempdir().unwrap();
     let s = server(data.path(), None);
     let a = s.addr();
-    let mut viewer = connect(a, "").await.unwrap();
-    until(&mut viewer, "hello", is("hello")).await; // the viewer controls first ...
-    let mut boss = connect(a, "").await.unwrap();
-    until(&mut boss, "hello", is("hello")).await;
+    let (viewer, _) = joined(a).await; // the viewer controls first ...
+    let (mut boss, _) = joined(a).await;
     drop(viewer); // ... and leaves; the second page takes control.
     let mut got = false;
     for _ in 0..100 {
@@ -546,17 +578,8 @@ async fn losing_the_controlling_connection_stops_the_run() {
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     assert!(got, "control passes on when the controller leaves");
-    let mut watcher = connect(a, "").await.unwrap();
-    until(&mut watcher, "hello", is("hello")).await;
-    send(
-        &mut boss,
-        json!({"type": "start", "plan": plan("ideal", "x1")}),
-    )
-    .await;
-    let id = until(&mut boss, "started", is("started")).await["run_id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let (mut watcher, _) = joined(a).await;
+    let id = start(&mut boss, plan("ideal", "x1")).await;
     until(&mut boss, "a step", is("step")).await;
     drop(boss);
     let fin = until(&mut watcher, "finished", is("finished")).await;
@@ -573,17 +596,8 @@ async fn a_served_run_completes_and_its_plan_reruns_to_the_same_tables() {
     let data = tempfile::tempdir().unwrap();
     let s = server(data.path(), None);
     let a = s.addr();
-    let mut ws = connect(a, "").await.unwrap();
-    until(&mut ws, "hello", is("hello")).await;
-    send(
-        &mut ws,
-        json!({"type": "start", "plan": plan("ideal", "max")}),
-    )
-    .await;
-    let id = until(&mut ws, "started", is("started")).await["run_id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let (mut ws, _) = joined(a).await;
+    let id = start(&mut ws, plan("ideal", "max")).await;
     let fin = until(&mut ws, "finished", is("finished")).await;
     assert_eq!(fin["outcomes"], json!(["completed"]), "{fin}");
     let dir = data.path().join(&id);
@@ -596,16 +610,11 @@ async fn a_served_run_completes_and_its_plan_reruns_to_the_same_tables() {
         .get(0)
         .unwrap();
     assert!(min_rho >= 14.0, "min rho {min_rho} below r_s");
-    // Listed like any run.
-    let runs = get(a, "/api/runs").json();
-    let listed = runs["runs"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|r| r["run_id"] == id.as_str())
-        .cloned()
-        .unwrap();
+    // Listed like any run, with its trial's outcome.
+    let listed = listed_run(a, &id);
     assert_eq!(listed["status"], "completed");
+    assert_eq!(listed["outcomes"], json!({"completed": 1}), "{listed}");
+    assert_eq!(listed["last_trial"]["outcome"], "completed", "{listed}");
     // `nanompc run <run>/plan.rhai` gives the same tables.
     let out = tempfile::tempdir().unwrap();
     assert_plan_reruns_to_same_tables(&dir, out.path());
@@ -618,9 +627,7 @@ async fn a_platform_file_selects_the_devices_of_every_plan() {
     let data = tempfile::tempdir().unwrap();
     let plat = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("characterization/platforms/sim.toml");
-    let mut cfg = Config::local(0, data.path());
-    cfg.platform = Some(plat.clone());
-    let s = Server::start(cfg).unwrap();
+    let s = start_on(data.path(), plat.clone()).unwrap();
     let a = s.addr();
     let status = get(a, "/api/status").json();
     assert_eq!(
@@ -636,10 +643,31 @@ async fn a_platform_file_selects_the_devices_of_every_plan() {
     // A file that is neither a platform nor physics parameters is refused at start.
     let bad = data.path().join("bad.toml");
     std::fs::write(&bad, "[stage]\ndriver = \"warp\"\n").unwrap();
-    let mut cfg = Config::local(0, data.path());
-    cfg.platform = Some(bad);
-    let e = Server::start(cfg).err().expect("refused").to_string();
+    let e = start_on(data.path(), bad)
+        .err()
+        .expect("refused")
+        .to_string();
     assert!(e.contains("warp"), "{e}");
+}
+
+/// `Server::start` with `--platform plat`.
+fn start_on(data: &Path, plat: PathBuf) -> Result<Server, nanompc::serve::ServeError> {
+    let mut cfg = Config::local(0, data);
+    cfg.platform = Some(plat);
+    Server::start(cfg)
+}
+
+/// Writes platform file `plat`: the simulated stage, the microscope a frame folder `folder`
+/// (relative to the file) at 1 µm/px.
+fn folder_platform(plat: &Path, folder: &str) {
+    std::fs::write(
+        plat,
+        format!(
+            "[stage]\ndriver = \"sim\"\n[microscope]\nsource = \"folder\"\npath = \"{folder}\"\n\
+             scale_um_per_px = 1.0\n"
+        ),
+    )
+    .unwrap();
 }
 
 /// A platform whose microscope is a recording (`source = "replay"`): between runs the live view
@@ -663,9 +691,7 @@ async fn the_idle_view_shows_the_platform_microscope() {
          path = \"rec\"\nscale_um_per_px = 1.0\norigin_um = [-305.0, -230.0]\n",
     )
     .unwrap();
-    let mut cfg = Config::local(0, data.path());
-    cfg.platform = Some(plat);
-    let s = Server::start(cfg).unwrap();
+    let s = start_on(data.path(), plat).unwrap();
     let status = get(s.addr(), "/api/status").json();
     assert_eq!(status["microscope"]["source"], "replay", "{status}");
     let mut ws = connect(s.addr(), "").await.unwrap();
@@ -694,15 +720,532 @@ async fn the_idle_view_shows_the_platform_microscope() {
     assert!(status["microscope"]["error"].is_null(), "{status}");
     // A platform whose microscope cannot open is refused at start, naming the problem.
     let bad = dir.path().join("bad.toml");
-    std::fs::write(
-        &bad,
-        "[stage]\ndriver = \"sim\"\n[microscope]\nsource = \"folder\"\npath = \"nowhere\"\n\
-         scale_um_per_px = 1.0\n",
-    )
-    .unwrap();
-    let mut cfg = Config::local(0, data.path());
-    cfg.platform = Some(bad);
-    let e = Server::start(cfg).err().expect("refused").to_string();
+    folder_platform(&bad, "nowhere");
+    let e = start_on(data.path(), bad)
+        .err()
+        .expect("refused")
+        .to_string();
     assert!(e.contains("does not exist"), "{e}");
     s.shutdown();
+}
+
+/// A server with its own socket timing (pings, client timeout).
+fn server_timed(data: &Path, ping: Duration, timeout: Duration) -> Server {
+    let mut cfg = Config::local(0, data);
+    cfg.socket = SocketTiming {
+        ping_interval: ping,
+        client_timeout: timeout,
+    };
+    Server::start(cfg).unwrap()
+}
+
+/// A socket client whose receive buffer is small (4 KiB asked), so that a client that reads
+/// slowly or not at all pushes back on the server after a few messages, not megabytes.
+async fn connect_small_buffer(addr: SocketAddr) -> Ws {
+    let sock = tokio::net::TcpSocket::new_v4().unwrap();
+    sock.set_recv_buffer_size(4096).unwrap();
+    let tcp = sock.connect(addr).await.unwrap();
+    let (ws, _) = tokio_tungstenite::client_async(
+        format!("ws://{addr}/ws"),
+        tokio_tungstenite::MaybeTlsStream::Plain(tcp),
+    )
+    .await
+    .unwrap();
+    ws
+}
+
+/// The id of a `started` message.
+fn run_id(started: &Value) -> String {
+    started["run_id"].as_str().unwrap().to_string()
+}
+
+/// Reads until `finished` (sleeping `delay` after each message): (lagged messages, events
+/// they skipped, steps received).
+async fn read_to_finished(ws: &mut Ws, delay: Duration) -> (u64, u64, u64) {
+    let (mut lagged, mut skipped, mut steps) = (0, 0, 0);
+    loop {
+        let m = tokio::time::timeout(WAIT, ws.next())
+            .await
+            .expect("messages keep coming")
+            .expect("still connected")
+            .expect("socket error");
+        if let Message::Text(t) = m {
+            let v: Value = serde_json::from_str(t.as_str()).unwrap();
+            match v["type"].as_str() {
+                Some("lagged") => {
+                    lagged += 1;
+                    skipped += v["skipped"].as_u64().unwrap();
+                }
+                Some("step") => steps += 1,
+                Some("finished") => return (lagged, skipped, steps),
+                _ => {}
+            }
+        }
+        tokio::time::sleep(delay).await;
+    }
+}
+
+/// The issue's "a slow browser drops frames, never delays control": during a simulated-SEM run
+/// at full speed (≈ 40 frames of ≈ 280 KB PNG) one client reads nothing until the run has
+/// ended and another reads one message per 50 ms, both with a 4 KiB receive buffer and an
+/// event buffer of 4 per client. The run completes, the reading controller gets every step and
+/// frames, the API answers during the run; the stalled client (whose sends blocked once the
+/// socket buffers, ≤ 4 MiB, were full) is told it `lagged`, every step either reaching a slow
+/// client or counted as skipped; and the run's tables equal those of the same plan run from
+/// the command line without any client (simulated time: a delayed control step would change
+/// them).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stalled_and_slow_clients_drop_data_and_never_delay_the_run() {
+    let data = tempfile::tempdir().unwrap();
+    let mut cfg = Config::local(0, data.path());
+    // A long client timeout: the stalled client stays connected for the whole run.
+    cfg.socket = SocketTiming {
+        ping_interval: Duration::from_secs(1),
+        client_timeout: WAIT,
+    };
+    cfg.event_buffer = 4;
+    let s = Server::start(cfg).unwrap();
+    let a = s.addr();
+    let (mut boss, hello) = joined(a).await;
+    assert_eq!(hello["controller"], true);
+    let mut stalled = connect_small_buffer(a).await;
+    let mut slow = connect_small_buffer(a).await;
+    let id = start(&mut boss, plan("sem", "max")).await;
+    let slow_reader =
+        tokio::spawn(async move { read_to_finished(&mut slow, Duration::from_millis(50)).await });
+    // While the run goes: the API answers, the reading client gets steps and run frames.
+    let (mut steps, mut run_frames, mut frame_bytes, mut ks) = (0u64, 0u64, 0usize, Vec::new());
+    let mut status_during_run = None;
+    let fin = loop {
+        let m = tokio::time::timeout(WAIT, boss.next())
+            .await
+            .expect("the controller gets messages")
+            .unwrap()
+            .unwrap();
+        let t = match m {
+            Message::Text(t) => t,
+            Message::Binary(b) => {
+                frame_bytes += b.len();
+                continue;
+            }
+            _ => continue,
+        };
+        let v: Value = serde_json::from_str(t.as_str()).unwrap();
+        match v["type"].as_str() {
+            Some("step") => {
+                steps += 1;
+                ks.push(v["k"].as_u64().unwrap());
+                if steps == 1 {
+                    status_during_run = Some(
+                        tokio::task::spawn_blocking(move || get(a, "/api/status").json())
+                            .await
+                            .unwrap(),
+                    );
+                }
+            }
+            Some("frame") if v["source"] == "run" => run_frames += 1,
+            Some("lagged") => panic!("the reading controller lagged: {v}"),
+            Some("finished") => break v,
+            _ => {}
+        }
+    };
+    assert_eq!(fin["outcomes"], json!(["completed"]), "{fin}");
+    let status = status_during_run.expect("a step");
+    assert_eq!(status["running"]["run_id"], id.as_str(), "{status}");
+    let stalled_counts = read_to_finished(&mut stalled, Duration::ZERO).await;
+    let slow_counts = slow_reader.await.unwrap();
+    let dir = data.path().join(&id);
+    let table_steps = table(&dir, "steps").height() as u64;
+    println!(
+        "steps: {table_steps} in the table, {steps} to the controller; (lagged messages, \
+         events skipped, steps received): stalled client {stalled_counts:?}, slow client \
+         {slow_counts:?}; {run_frames} run frames ({frame_bytes} bytes of PNG) to the controller"
+    );
+    assert_eq!(steps, table_steps, "the reading client sees every step");
+    assert!(ks.windows(2).all(|w| w[1] > w[0]), "steps in order");
+    assert!(run_frames > 0, "run frames reach the reading client");
+    // More PNG than the socket buffers hold (≤ 4 MiB on Linux): the stalled client's sends blocked.
+    assert!(frame_bytes > 8 << 20, "{frame_bytes} bytes of frames");
+    let (lagged, skipped, _) = stalled_counts;
+    assert!(
+        lagged > 0 && skipped > 0,
+        "the stalled client is told it lagged"
+    );
+    for (lagged, skipped, got) in [stalled_counts, slow_counts] {
+        assert_eq!(lagged > 0, skipped > 0);
+        // Skipped events are steps and at most the `started` message.
+        assert!(
+            got + skipped >= table_steps && got + skipped <= table_steps + 1,
+            "{got} steps + {skipped} skipped of {table_steps}"
+        );
+    }
+    let out = tempfile::tempdir().unwrap();
+    assert_plan_reruns_to_same_tables(&dir, out.path());
+}
+
+/// The WebSocket handshake over a raw TCP socket, as the first (controlling) client; returns
+/// the socket after the server's `hello`.
+fn raw_ws(addr: SocketAddr) -> TcpStream {
+    let mut s = TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(WAIT)).unwrap();
+    write!(
+        s,
+        "GET /ws HTTP/1.1\r\nHost: {addr}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n\
+         Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n"
+    )
+    .unwrap();
+    let mut got = Vec::new();
+    let mut buf = [0u8; 4096];
+    // The hello follows the registration: once it is here, this client controls.
+    while !String::from_utf8_lossy(&got).contains("\"hello\"") {
+        let n = s.read(&mut buf).unwrap();
+        assert!(n > 0, "closed during the handshake");
+        got.extend_from_slice(&buf[..n]);
+    }
+    let text = String::from_utf8_lossy(&got);
+    assert!(text.starts_with("HTTP/1.1 101"), "{text:.200}");
+    assert!(text.contains("\"controller\":true"), "{text:.400}");
+    s
+}
+
+/// A masked client text frame (RFC 6455 §5.2).
+fn ws_text_frame(payload: &[u8]) -> Vec<u8> {
+    let mask = [0x37u8, 0xfa, 0x21, 0x3d];
+    let mut f = vec![0x81];
+    match payload.len() {
+        n if n < 126 => f.push(0x80 | n as u8),
+        n if n <= 0xffff => {
+            f.push(0x80 | 126);
+            f.extend_from_slice(&(n as u16).to_be_bytes());
+        }
+        n => {
+            f.push(0x80 | 127);
+            f.extend_from_slice(&(n as u64).to_be_bytes());
+        }
+    }
+    f.extend_from_slice(&mask);
+    f.extend(payload.iter().enumerate().map(|(i, b)| b ^ mask[i % 4]));
+    f
+}
+
+/// A controlling client whose network vanished without a FIN: it starts a run, then neither
+/// reads nor answers pings. The server drops it after the client timeout (1 s here, pings every
+/// 0.2 s) and the run ends `aborted` by the stop path, while a client that keeps reading (and
+/// so answers pings) stays connected well past the timeout.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_silent_controlling_connection_is_dropped_and_its_run_stops() {
+    let data = tempfile::tempdir().unwrap();
+    let timeout = Duration::from_secs(1);
+    let s = server_timed(data.path(), Duration::from_millis(200), timeout);
+    let a = s.addr();
+    let mut raw = raw_ws(a);
+    let (mut watcher, hello) = joined(a).await;
+    assert_eq!(hello["controller"], false);
+    let start = json!({"type": "start", "plan": plan("ideal", "x1")}).to_string();
+    // Before the server hears the start (a lower bound of the drop time).
+    let t0 = std::time::Instant::now();
+    raw.write_all(&ws_text_frame(start.as_bytes())).unwrap();
+    // From here the raw client is silent: no reads, no pongs, no FIN.
+    let id = run_id(&until(&mut watcher, "started", is("started")).await);
+    let lost = until(&mut watcher, "the controller's loss", is("error")).await;
+    let message = lost["message"].as_str().unwrap();
+    assert!(
+        message.contains("sent nothing") && message.contains(&id),
+        "{message}"
+    );
+    let fin = until(&mut watcher, "finished", is("finished")).await;
+    let silent_s = t0.elapsed().as_secs_f64();
+    println!("silent controller dropped, run finished {silent_s:.2} s after the start");
+    assert!(
+        silent_s >= timeout.as_secs_f64(),
+        "dropped before the timeout"
+    );
+    assert_eq!(fin["run_id"], id.as_str());
+    assert_eq!(fin["outcomes"], json!(["aborted"]));
+    let trials = table(&data.path().join(&id), "trials");
+    assert_eq!(strings(&trials, "outcome"), vec!["aborted"]);
+    assert_eq!(strings(&trials, "reason"), vec!["stop requested"]);
+    // The watcher answered every ping while reading: still connected, it may now take control.
+    send(&mut watcher, json!({"type": "claim"})).await;
+    assert_eq!(
+        until(&mut watcher, "control", is("control")).await["controller"],
+        true
+    );
+    drop(raw);
+}
+
+/// A socket message above the protocol limit (1 MiB) closes that socket without a reply; from
+/// the controlling client during a run it is a lost connection, so the run stops `aborted`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_message_above_the_protocol_limit_closes_the_socket_and_stops_the_run() {
+    let data = tempfile::tempdir().unwrap();
+    let s = server(data.path(), None);
+    let a = s.addr();
+    let (mut boss, _) = joined(a).await;
+    let (mut watcher, _) = joined(a).await;
+    let id = start(&mut boss, plan("ideal", "x1")).await;
+    until(&mut boss, "a step", is("step")).await;
+    let huge = " ".repeat(nanompc::serve::PROTOCOL_MAX_MESSAGE_BYTES + 512 * 1024);
+    // The server may close while the client is still writing.
+    let _ = boss.send(Message::Text(huge.into())).await;
+    let closed = tokio::time::timeout(WAIT, async {
+        loop {
+            match boss.next().await {
+                None | Some(Err(_)) | Some(Ok(Message::Close(_))) => return,
+                Some(Ok(Message::Text(t))) => {
+                    let v: Value = serde_json::from_str(t.as_str()).unwrap();
+                    assert_ne!(v["type"], "error", "no reply above the limit: {v}");
+                }
+                Some(Ok(_)) => {}
+            }
+        }
+    })
+    .await;
+    assert!(closed.is_ok(), "the socket closes");
+    let lost = until(&mut watcher, "the controller's loss", is("error")).await;
+    assert!(
+        lost["message"]
+            .as_str()
+            .unwrap()
+            .contains("closed the connection"),
+        "{lost}"
+    );
+    let fin = until(&mut watcher, "finished", is("finished")).await;
+    assert_eq!(fin["run_id"], id.as_str());
+    assert_eq!(fin["outcomes"], json!(["aborted"]));
+}
+
+/// "Propose zones" on the idle simulated SEM finds the idle scene's particles (the objects the
+/// simulated microscope draws) at their true centres, covering their radii, and not the probe
+/// at the stage origin.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn detection_proposes_the_idle_particles_and_not_the_probe() {
+    let data = tempfile::tempdir().unwrap();
+    let s = server(data.path(), None);
+    let a = s.addr();
+    let mut ws = connect(a, "").await.unwrap();
+    until(&mut ws, "an idle frame", |v| {
+        v["type"] == "frame" && v["source"] == "idle"
+    })
+    .await;
+    let r = tokio::task::spawn_blocking(move || get(a, "/api/detect"))
+        .await
+        .unwrap();
+    assert_eq!(r.status, 200, "{}", r.text());
+    let zones = r.json()["zones"].as_array().unwrap().clone();
+    let truth = nanompc::serve::idle_particles();
+    assert_eq!(zones.len(), truth.len(), "{zones:?}");
+    // The probe's tip rests at the stage origin.
+    for z in &zones {
+        let c = &z["center_um"];
+        let d = c[0].as_f64().unwrap().hypot(c[1].as_f64().unwrap());
+        assert!(d > 30.0, "a zone on the probe: {z}");
+    }
+    for p in &truth {
+        let (d_um, r_c_um) = zones
+            .iter()
+            .map(|z| {
+                let c = &z["center_um"];
+                let d = (c[0].as_f64().unwrap() - p.center_um[0])
+                    .hypot(c[1].as_f64().unwrap() - p.center_um[1]);
+                (d, z["r_c_um"].as_f64().unwrap())
+            })
+            .min_by(|x, y| x.0.total_cmp(&y.0))
+            .unwrap();
+        println!(
+            "particle at {:?} (radius {} µm): zone {d_um:.2} µm away, r_c {r_c_um:.2} µm",
+            p.center_um, p.radius_um
+        );
+        assert!(d_um < 1.0, "particle {:?}: zone {d_um} µm off", p.center_um);
+        assert!(
+            r_c_um >= p.radius_um - 1.0 && r_c_um <= p.radius_um + 3.0,
+            "particle {:?} of radius {}: r_c {r_c_um}",
+            p.center_um,
+            p.radius_um
+        );
+    }
+}
+
+/// Without a frame from the microscope (a platform whose folder stays empty) detection answers
+/// 503 and says why.
+#[test]
+fn detection_without_a_frame_says_so() {
+    let data = tempfile::tempdir().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::create_dir_all(dir.path().join("frames")).unwrap();
+    let plat = dir.path().join("folder.toml");
+    folder_platform(&plat, "frames");
+    let s = start_on(data.path(), plat).unwrap();
+    let r = get(s.addr(), "/api/detect");
+    assert_eq!(r.status, 503, "{}", r.text());
+    let e = r.json()["error"].as_str().unwrap().to_string();
+    assert!(
+        e.contains("no image") && e.contains("folder") && e.contains("not delivered a frame"),
+        "{e}"
+    );
+}
+
+/// `nanompc serve` as a process: its printed URL, stdout read line by line on a thread.
+struct Served {
+    child: std::process::Child,
+    url: String,
+    addr: SocketAddr,
+}
+
+impl Served {
+    fn spawn(args: &[&str]) -> Served {
+        use std::io::BufRead;
+        let mut child = common::bin()
+            .arg("serve")
+            .args(args)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let stdout = child.stdout.take().unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for line in std::io::BufReader::new(stdout)
+                .lines()
+                .map_while(Result::ok)
+            {
+                let _ = tx.send(line);
+            }
+        });
+        let line = rx.recv_timeout(WAIT).expect("nanompc serve prints its URL");
+        let url = line
+            .strip_prefix("nanompc workspace: ")
+            .unwrap_or_else(|| panic!("first line: {line}"))
+            .to_string();
+        let port: u16 = url
+            .trim_start_matches("http://")
+            .split(['/', '?'])
+            .next()
+            .and_then(|hp| hp.rsplit_once(':'))
+            .and_then(|(_, p)| p.parse().ok())
+            .unwrap_or_else(|| panic!("no port in {url}"));
+        assert_ne!(port, 0, "the bound port is printed, not 0: {url}");
+        let addr = SocketAddr::from(([127, 0, 0, 1], port));
+        Served { child, url, addr }
+    }
+
+    /// Ctrl-C; returns the exit code and stderr.
+    fn interrupt(mut self) -> (Option<i32>, String) {
+        let st = std::process::Command::new("kill")
+            .args(["-INT", &self.child.id().to_string()])
+            .status()
+            .unwrap();
+        assert!(st.success());
+        let mut err = String::new();
+        self.child
+            .stderr
+            .take()
+            .unwrap()
+            .read_to_string(&mut err)
+            .unwrap();
+        let code = self.child.wait().unwrap().code();
+        (code, err)
+    }
+}
+
+impl Drop for Served {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// The command itself: loopback by default; port 0 binds a free port and prints it; a
+/// non-loopback address prints a token and refuses requests without it; a port in use is an
+/// error naming it; Ctrl-C exits 130.
+#[test]
+fn nanompc_serve_prints_its_url_and_needs_a_token_off_loopback() {
+    let help = common::bin().args(["serve", "--help"]).output().unwrap();
+    let help = String::from_utf8_lossy(&help.stdout).into_owned();
+    assert!(help.contains("[default: 127.0.0.1:8080]"), "{help}");
+
+    let data = tempfile::tempdir().unwrap();
+    let d = data.path().to_str().unwrap();
+    let local = Served::spawn(&["--listen", "127.0.0.1:0", "--data", d]);
+    assert_eq!(
+        local.url,
+        format!("http://{}/", local.addr),
+        "no token on loopback"
+    );
+    assert_eq!(get(local.addr, "/").status, 200);
+    assert_eq!(
+        get(local.addr, "/api/status").json()["token_required"],
+        false
+    );
+    // The same port again: refused, naming the address.
+    let port = local.addr.port().to_string();
+    let busy = common::bin()
+        .args(["serve", "--data", d, "--listen"])
+        .arg(format!("127.0.0.1:{port}"))
+        .output()
+        .unwrap();
+    assert!(!busy.status.success());
+    let e = common::stderr(&busy);
+    assert!(e.contains(&format!("--listen 127.0.0.1:{port}")), "{e}");
+    let (code, err) = local.interrupt();
+    assert_eq!(code, Some(130), "{err}");
+
+    let open = Served::spawn(&["--listen", "0.0.0.0:0", "--data", d]);
+    let token = open
+        .url
+        .split_once("?token=")
+        .map(|(_, t)| t.to_string())
+        .unwrap_or_else(|| panic!("no token in {}", open.url));
+    assert_eq!(token.len(), 32, "{}", open.url);
+    assert_eq!(get(open.addr, "/").status, 401);
+    assert_eq!(get(open.addr, "/api/status").status, 401);
+    assert_eq!(get(open.addr, "/api/status?token=0123").status, 401);
+    let ok = get(open.addr, &format!("/api/status?token={token}"));
+    assert_eq!(ok.status, 200);
+    assert_eq!(ok.json()["token_required"], true);
+}
+
+/// A served run whose server dies mid-run (SIGKILL: no stop, no tables written) is an
+/// ordinary unfinished run: `nanompc run plan.rhai --resume RUN` completes it to the same
+/// tables as the plan run from the command line without interruption.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_served_run_killed_mid_run_resumes_from_the_command_line() {
+    let data = tempfile::tempdir().unwrap();
+    let served = Served::spawn(&[
+        "--listen",
+        "127.0.0.1:0",
+        "--data",
+        data.path().to_str().unwrap(),
+    ]);
+    let (mut ws, _) = joined(served.addr).await;
+    let id = start(&mut ws, plan("sem", "x10")).await;
+    until(&mut ws, "a few steps", |v| {
+        v["type"] == "step" && v["k"].as_u64() >= Some(5)
+    })
+    .await;
+    drop(served); // SIGKILL
+    let dir = data.path().join(&id);
+    let (_, status) = nanompc::store::open_manifest(&dir).unwrap();
+    assert_ne!(status, RunStatus::Completed, "killed before the end");
+    assert!(
+        !dir.join("trials.parquet").exists(),
+        "no trial recorded yet"
+    );
+    let o = common::bin()
+        .args(["run", "-q"])
+        .arg(dir.join("plan.rhai"))
+        .arg("--resume")
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", common::stderr(&o));
+    let (m, status) = nanompc::store::open_manifest(&dir).unwrap();
+    assert_eq!(status, RunStatus::Completed);
+    assert_eq!(m.resumes.len(), 1);
+    assert_eq!(
+        strings(&table(&dir, "trials"), "outcome"),
+        vec!["completed"]
+    );
+    let out = tempfile::tempdir().unwrap();
+    assert_plan_reruns_to_same_tables(&dir, out.path());
 }

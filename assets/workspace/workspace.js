@@ -479,11 +479,23 @@
       const tr = t.insertRow();
       tr.insertCell().textContent = run.run_id;
       const st = tr.insertCell(); st.textContent = run.status; st.className = "st-" + run.status;
+      trialsCell(tr.insertCell(), run);
       tr.insertCell().textContent = run.duration_s === null ? "–" : fmt(run.duration_s, 1) + " s";
       tr.dataset.run = run.run_id;
       tr.onclick = () => showRun(run.run_id);
     }
     $("runs").textContent = ""; $("runs").appendChild(t);
+  }
+  // The trials of a runs-list row: their outcomes (a `completed` run may hold an `aborted`
+  // trial), the last one's reason as the tooltip.
+  function trialsCell(c, run) {
+    const counts = Object.entries(run.outcomes || {});
+    c.textContent = counts.length === 0 ? "–"
+      : counts.map(([o, n]) => (counts.length === 1 && n === 1 ? o : `${n} ${o}`)).join(", ");
+    c.dataset.outcomes = counts.map(([o]) => o).join(",");
+    if (counts.length) c.className = counts.every(([o]) => o === "completed") ? "st-completed" : "st-interrupted";
+    const last = run.last_trial;
+    if (last) c.title = "last trial " + last.outcome + (last.reason ? ": " + last.reason : "");
   }
   const fileUrl = (id, f) => withToken(`/api/runs/${encodeURIComponent(id)}/files/${f.split("/").map(encodeURIComponent).join("/")}`);
   async function showRun(id) {

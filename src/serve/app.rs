@@ -26,9 +26,6 @@ use std::sync::{Arc, Condvar, Mutex};
 use std::time::Duration;
 use tokio::sync::{broadcast, watch};
 
-/// Events kept for slow clients before they lag (and lose the oldest).
-const EVENT_BUFFER: usize = 512;
-
 /// The localized tip as the page overlays it.
 #[derive(Debug, Clone, Serialize)]
 pub struct TipMeta {
@@ -204,6 +201,7 @@ pub struct App {
     /// error (cleared by the next frame).
     idle_source: String,
     idle_error: Mutex<Option<String>>,
+    socket: super::SocketTiming,
     shutting_down: AtomicBool,
 }
 
@@ -298,7 +296,7 @@ impl App {
             IdleMicroscope::Live { config, .. } => config.source().to_string(),
         };
         let (frames, _) = watch::channel(None);
-        let (events, _) = broadcast::channel(EVENT_BUFFER);
+        let (events, _) = broadcast::channel(cfg.event_buffer);
         let app = Arc::new(App {
             data_dir,
             platform,
@@ -313,6 +311,7 @@ impl App {
             idle_scan_mode,
             idle_source,
             idle_error: Mutex::new(None),
+            socket: cfg.socket,
             shutting_down: AtomicBool::new(false),
         });
         let a = app.clone();
@@ -491,6 +490,11 @@ impl App {
         (id, c.controller == Some(id))
     }
 
+    /// Pings and client timeout of the socket.
+    pub fn socket_timing(&self) -> super::SocketTiming {
+        self.socket
+    }
+
     pub fn is_controller(&self, id: u64) -> bool {
         self.control.lock().unwrap().controller == Some(id)
     }
@@ -504,8 +508,9 @@ impl App {
         c.controller == Some(id)
     }
 
-    /// A client left: if it controlled, control is free and a run in progress stops safely.
-    pub fn unregister(&self, id: u64) {
+    /// A client left (`why`: how, for the log and the other pages): if it controlled, control
+    /// is free and a run in progress stops safely.
+    pub fn unregister(&self, id: u64, why: &str) {
         let was = {
             let mut c = self.control.lock().unwrap();
             let was = c.controller == Some(id);
@@ -514,8 +519,17 @@ impl App {
             }
             was
         };
-        if was && self.request_stop().is_some() {
-            tracing::warn!("the controlling client left during a run: stopping it safely");
+        if !was {
+            return;
+        }
+        if let Some(run_id) = self.request_stop() {
+            let message = format!("the controlling page {why}: run {run_id} stopped safely");
+            tracing::warn!("{message}");
+            let _ = self.events.send(
+                json!({"type": "error", "message": message})
+                    .to_string()
+                    .into(),
+            );
         }
     }
 
@@ -553,7 +567,15 @@ impl App {
     pub fn detect(&self) -> Result<Value, String> {
         let idle = self.idle_frame.lock().unwrap().clone();
         let Some((frame, m)) = idle else {
-            return Err("no idle frame yet".into());
+            return Err(format!(
+                "no image to detect obstacles on yet: the microscope ({}) has not delivered a \
+                 frame since the server started{}",
+                self.idle_source,
+                match self.idle_error.lock().unwrap().as_deref() {
+                    Some(e) => format!(" (last error: {e})"),
+                    None => String::new(),
+                }
+            ));
         };
         // The probe is bright too: keep its tip region out of the proposals (where the
         // localizer found it, else at the stage origin where a trial starts).
@@ -681,19 +703,47 @@ impl App {
     }
 }
 
-/// Outcomes of a run's trials (table `trials`), empty when it has none.
-pub fn trial_outcomes(dir: &Path) -> Vec<String> {
-    let Ok(df) = store::parquet::read_table(&dir.join("trials.parquet")) else {
+/// A text column of a run's `trials` table (null as empty), empty when
+/// the run has no trials.
+fn trials_column(dir: &Path, column: &str) -> Vec<String> {
+    let name = crate::mpc::tables::TRIALS_TABLE.name;
+    let file = dir.join(format!("{name}.parquet"));
+    let path = if file.is_file() { file } else { dir.join(name) };
+    let Ok(df) = store::parquet::read_table(&path) else {
         return Vec::new();
     };
-    df.column("outcome")
+    df.column(column)
         .ok()
         .and_then(|c| {
-            c.str()
-                .ok()
-                .map(|s| s.iter().flatten().map(str::to_string).collect())
+            c.str().ok().map(|s| {
+                s.iter()
+                    .map(|v| v.unwrap_or_default().to_string())
+                    .collect()
+            })
         })
         .unwrap_or_default()
+}
+
+/// Outcomes of a run's trials (table `trials`), empty when it has none.
+pub fn trial_outcomes(dir: &Path) -> Vec<String> {
+    trials_column(dir, crate::mpc::tables::col::OUTCOME.name)
+}
+
+/// What the runs list shows of a run's trials: `outcomes` (trials per outcome) and
+/// `last_trial` (`outcome`, `reason`; null without trials) — a run whose status is
+/// `completed` may hold an `aborted` trial.
+pub fn trial_summary(dir: &Path) -> Value {
+    let outcomes = trial_outcomes(dir);
+    let reasons = trials_column(dir, crate::mpc::tables::col::REASON.name);
+    let mut counts = std::collections::BTreeMap::<&str, usize>::new();
+    for o in &outcomes {
+        *counts.entry(o.as_str()).or_default() += 1;
+    }
+    let last = outcomes.last().map(|o| {
+        let reason = reasons.last().filter(|r| !r.is_empty());
+        json!({ "outcome": o, "reason": reason })
+    });
+    json!({ "outcomes": counts, "last_trial": last })
 }
 
 fn idle_sem(scan_mode: u8) -> Result<(Sem, Localizer), ServeError> {

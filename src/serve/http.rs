@@ -5,7 +5,8 @@
 //! same-origin `Origin` otherwise, against DNS rebinding and cross-site sockets); a run id is a
 //! single plain name of a folder holding a manifest directly under the data folder; a file path
 //! is made of plain components only and its canonical form (symlinks resolved) stays inside
-//! its run folder; bodies above [`MAX_BODY_BYTES`](super::MAX_BODY_BYTES) are refused (413).
+//! its run folder; bodies above [`MAX_BODY_BYTES`](super::MAX_BODY_BYTES) are refused (413);
+//! disk and image work runs on the blocking pool ([`blocking`]), never on the async workers.
 
 use super::app::App;
 use super::plan::Plan;
@@ -185,10 +186,22 @@ async fn status(State(app): State<Arc<App>>) -> Json<Value> {
     Json(app.status())
 }
 
+/// Blocking work (the disk, image processing) on tokio's blocking pool, not the async workers.
+async fn blocking<T: Send + 'static>(
+    f: impl FnOnce() -> ApiResult<T> + Send + 'static,
+) -> ApiResult<T> {
+    tokio::task::spawn_blocking(f)
+        .await
+        .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
+}
+
 async fn detect(State(app): State<Arc<App>>) -> ApiResult<Json<Value>> {
-    app.detect()
-        .map(Json)
-        .map_err(|e| ApiError::new(StatusCode::SERVICE_UNAVAILABLE, e))
+    blocking(move || {
+        app.detect()
+            .map(Json)
+            .map_err(|e| ApiError::new(StatusCode::SERVICE_UNAVAILABLE, e))
+    })
+    .await
 }
 
 /// Validates a plan and returns the script it becomes (nothing is run).
@@ -208,19 +221,27 @@ async fn plan_preview(
 }
 
 async fn runs(State(app): State<Arc<App>>) -> ApiResult<Json<Value>> {
-    let list = crate::store::list_runs(&app.data_dir)
-        .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
-    Ok(Json(json!({
-        "runs": list.iter().rev().map(|r| json!({
-            "run_id": r.run_id,
-            "script": r.script,
-            "started_at": r.started_at,
-            "duration_s": r.duration_s,
-            "status": r.status.as_str(),
-            "tables": r.tables.iter().map(|t| json!({"name": t.name, "rows": t.rows, "damage": t.damage})).collect::<Vec<_>>(),
-            "problem": r.problem,
-        })).collect::<Vec<_>>()
-    })))
+    blocking(move || {
+        let list = crate::store::list_runs(&app.data_dir)
+            .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
+        Ok(Json(json!({
+            "runs": list.iter().rev().map(|r| {
+                let trials = super::app::trial_summary(&r.dir);
+                json!({
+                    "run_id": r.run_id,
+                    "script": r.script,
+                    "started_at": r.started_at,
+                    "duration_s": r.duration_s,
+                    "status": r.status.as_str(),
+                    "outcomes": trials["outcomes"],
+                    "last_trial": trials["last_trial"],
+                    "tables": r.tables.iter().map(|t| json!({"name": t.name, "rows": t.rows, "damage": t.damage})).collect::<Vec<_>>(),
+                    "problem": r.problem,
+                })
+            }).collect::<Vec<_>>()
+        })))
+    })
+    .await
 }
 
 /// A run id: one plain file name (letters, digits, `-`, `_`, `.`, not starting with `.`).
@@ -334,8 +355,8 @@ async fn run_detail(
     State(app): State<Arc<App>>,
     UrlPath(id): UrlPath<String>,
 ) -> ApiResult<Json<Value>> {
-    let dir = run_dir(&app, &id)?;
-    tokio::task::spawn_blocking(move || {
+    blocking(move || {
+        let dir = run_dir(&app, &id)?;
         let (m, status) = crate::store::open_manifest(&dir)
             .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
         let small = |name: &str| {
@@ -377,7 +398,6 @@ async fn run_detail(
         })))
     })
     .await
-    .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
 }
 
 /// `nanompc report` for one run: metrics, figures and report.md, written into the run folder.
@@ -385,8 +405,8 @@ async fn report(
     State(app): State<Arc<App>>,
     UrlPath(id): UrlPath<String>,
 ) -> ApiResult<Json<Value>> {
-    let dir = run_dir(&app, &id)?;
-    tokio::task::spawn_blocking(move || {
+    blocking(move || {
+        let dir = run_dir(&app, &id)?;
         let r = crate::report::build_report(&dir)
             .map_err(|e| ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, e.to_string()))?;
         let rel = |p: &Path| {
@@ -403,7 +423,6 @@ async fn report(
         })))
     })
     .await
-    .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
 }
 
 fn mime_of(path: &Path) -> &'static str {
@@ -420,13 +439,14 @@ async fn run_file(
     State(app): State<Arc<App>>,
     UrlPath((id, rel)): UrlPath<(String, String)>,
 ) -> ApiResult<Response> {
-    let dir = run_dir(&app, &id)?;
-    let path = file_in(&dir, &rel)?;
-    let p = path.clone();
-    let bytes = tokio::task::spawn_blocking(move || std::fs::read(p))
-        .await
-        .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
-        .map_err(|e| ApiError::new(StatusCode::NOT_FOUND, e.to_string()))?;
+    let id2 = id.clone();
+    let (path, bytes) = blocking(move || {
+        let path = file_in(&run_dir(&app, &id2)?, &rel)?;
+        let bytes = std::fs::read(&path)
+            .map_err(|e| ApiError::new(StatusCode::NOT_FOUND, e.to_string()))?;
+        Ok((path, bytes))
+    })
+    .await?;
     let mut headers = HeaderMap::new();
     headers.insert(
         header::CONTENT_TYPE,

@@ -15,11 +15,13 @@ mod http;
 pub mod plan;
 mod ws;
 
+pub use app::idle_particles;
 pub use plan::{Plan, SensorKind, Speed, Zone};
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
+use std::time::Duration;
 
 /// Largest accepted HTTP request body [bytes].
 pub const MAX_BODY_BYTES: usize = 64 * 1024;
@@ -28,6 +30,14 @@ pub const MAX_MESSAGE_BYTES: usize = 64 * 1024;
 /// Largest WebSocket message read at all [bytes]; a larger one closes the socket (and, from
 /// the controlling client during a run, stops the run like any lost connection).
 pub const PROTOCOL_MAX_MESSAGE_BYTES: usize = 1024 * 1024;
+/// Interval of the server's WebSocket pings (a browser answers each with a pong by itself).
+pub const PING_INTERVAL: Duration = Duration::from_secs(2);
+/// A client from which nothing (no message, no pong) has arrived for this long is dropped; the
+/// controlling client's drop stops a run in progress safely.
+pub const CLIENT_TIMEOUT: Duration = Duration::from_secs(10);
+/// Events (steps, run messages) kept per client before a slow one lags and loses the oldest
+/// (it then gets a `lagged` message).
+pub const EVENT_BUFFER: usize = 512;
 /// Seed of served runs: the default seed of `nanompc run`, so that `nanompc run plan.rhai`
 /// reproduces a served run's tables.
 pub const RUN_SEED: u64 = 20_240_601;
@@ -63,6 +73,29 @@ pub struct Config {
     pub token: Option<String>,
     /// Scan mode of the idle live view (1–9).
     pub idle_scan_mode: u8,
+    /// Pings and the silence after which a client is dropped (default [`PING_INTERVAL`],
+    /// [`CLIENT_TIMEOUT`]).
+    pub socket: SocketTiming,
+    /// Events kept per client before it lags (default [`EVENT_BUFFER`]; ≥ 1).
+    pub event_buffer: usize,
+}
+
+/// Liveness of the socket's clients.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SocketTiming {
+    /// Interval of the server's pings.
+    pub ping_interval: Duration,
+    /// Silence (no message, no pong) after which a client is dropped.
+    pub client_timeout: Duration,
+}
+
+impl Default for SocketTiming {
+    fn default() -> Self {
+        SocketTiming {
+            ping_interval: PING_INTERVAL,
+            client_timeout: CLIENT_TIMEOUT,
+        }
+    }
 }
 
 impl Config {
@@ -74,6 +107,8 @@ impl Config {
             platform: None,
             token: None,
             idle_scan_mode: 1,
+            socket: SocketTiming::default(),
+            event_buffer: EVENT_BUFFER,
         }
     }
 }
@@ -100,6 +135,18 @@ impl Server {
     pub fn start(cfg: Config) -> Result<Server, ServeError> {
         if !cfg.listen.ip().is_loopback() && cfg.token.is_none() {
             return Err(ServeError::TokenRequired(cfg.listen));
+        }
+        if cfg.event_buffer == 0 {
+            return Err(ServeError::Runtime(
+                "the event buffer must hold ≥ 1 event".into(),
+            ));
+        }
+        let t = cfg.socket;
+        if t.ping_interval.is_zero() || t.client_timeout <= t.ping_interval {
+            return Err(ServeError::Runtime(format!(
+                "socket timing: the client timeout ({:?}) must exceed the ping interval ({:?}) > 0",
+                t.client_timeout, t.ping_interval
+            )));
         }
         let app = app::App::new(&cfg)?;
         let listener = std::net::TcpListener::bind(cfg.listen).map_err(|e| ServeError::Listen {

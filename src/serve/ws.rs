@@ -1,11 +1,16 @@
 //! The workspace socket: live frames (a JSON `frame` message followed by the PNG as a binary
-//! message), steps and run events out; `start`, `stop`, `claim`, `ping` in.
+//! message), steps and run events out; `start`, `stop`, `claim`, `ping` in; a WebSocket ping
+//! every [`PING_INTERVAL`](super::PING_INTERVAL).
 //!
 //! Invariants: frames come from a latest-only watch channel and events from a bounded
 //! broadcast, so a slow socket skips data and never holds up the engine; a message that is not
 //! a known JSON command (or is too large, or binary) gets an `error` reply and the connection
-//! and any run go on; only the controlling client may start or stop; when the controlling
-//! client goes away during a run, the run is stopped safely.
+//! and any run go on; only the controlling client may start or stop; a client from which
+//! nothing (no message, no pong) has arrived for [`CLIENT_TIMEOUT`](super::CLIENT_TIMEOUT) is
+//! dropped — also while a send to it is stuck — so a vanished network (no FIN) is noticed in
+//! seconds, not at the TCP retransmission timeout; when the controlling client goes away
+//! during a run, the run is stopped safely. Blocking work (the run folder) runs off the async
+//! workers.
 
 use super::app::App;
 use super::plan::Plan;
@@ -16,6 +21,7 @@ use serde::Deserialize;
 use serde_json::{json, Value};
 use std::sync::Arc;
 use tokio::sync::broadcast::error::RecvError;
+use tokio::time::Instant;
 
 /// Commands a client may send.
 #[derive(Debug, Deserialize)]
@@ -39,7 +45,7 @@ fn error(msg: impl std::fmt::Display) -> Value {
     json!({ "type": "error", "message": msg.to_string() })
 }
 
-fn handle(app: &Arc<App>, id: u64, text: &str) -> Value {
+async fn handle(app: &Arc<App>, id: u64, text: &str) -> Value {
     let cmd: Command = match serde_json::from_str(text) {
         Ok(c) => c,
         Err(e) => {
@@ -58,15 +64,34 @@ fn handle(app: &Arc<App>, id: u64, text: &str) -> Value {
             Some(run_id) => json!({ "type": "stopping", "run_id": run_id }),
             None => error("no run in progress"),
         },
-        Command::Start { plan } => match app.start_run(*plan) {
-            Ok(_) => json!({ "type": "accepted" }),
-            Err(e) => error(e),
-        },
+        // Creating the run folder and writing the plan touch the disk: off the async workers.
+        Command::Start { plan } => {
+            let app = app.clone();
+            match tokio::task::spawn_blocking(move || app.start_run(*plan)).await {
+                Ok(Ok(_)) => json!({ "type": "accepted" }),
+                Ok(Err(e)) => error(e),
+                Err(e) => error(format!("starting the run: {e}")),
+            }
+        }
     }
+}
+
+fn text(v: Value) -> Message {
+    Message::Text(v.to_string().into())
+}
+
+/// Why a client's loop ended.
+enum Gone {
+    /// Closed the socket, or a read or write failed (a reset, a message above the protocol
+    /// limit).
+    Closed,
+    /// Nothing arrived for the client timeout.
+    Silent,
 }
 
 async fn client(mut socket: WebSocket, app: Arc<App>) {
     let (id, controller) = app.register();
+    let timing = app.socket_timing();
     let mut hello = app.status();
     hello["type"] = json!("hello");
     hello["client"] = json!(id);
@@ -74,33 +99,41 @@ async fn client(mut socket: WebSocket, app: Arc<App>) {
     let mut frames = app.frames.subscribe();
     frames.mark_changed();
     let mut events = app.events.subscribe();
-    if socket
-        .send(Message::Text(hello.to_string().into()))
-        .await
-        .is_ok()
-    {
+    let mut ping =
+        tokio::time::interval_at(Instant::now() + timing.ping_interval, timing.ping_interval);
+    ping.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut last_heard = Instant::now();
+    let gone = 'serve: {
+        if socket.send(text(hello)).await.is_err() {
+            break 'serve Gone::Closed;
+        }
         loop {
+            let deadline = last_heard + timing.client_timeout;
             let out: Vec<Message> = tokio::select! {
-                msg = socket.recv() => match msg {
-                    None | Some(Err(_)) | Some(Ok(Message::Close(_))) => break,
-                    Some(Ok(Message::Text(t))) if t.as_str().len() > super::MAX_MESSAGE_BYTES => {
-                        vec![Message::Text(error(format!(
-                            "message of {} bytes refused (at most {} bytes)",
-                            t.as_str().len(),
-                            super::MAX_MESSAGE_BYTES
-                        )).to_string().into())]
+                msg = socket.recv() => {
+                    last_heard = Instant::now();
+                    match msg {
+                        None | Some(Err(_)) | Some(Ok(Message::Close(_))) => break 'serve Gone::Closed,
+                        Some(Ok(Message::Text(t))) if t.as_str().len() > super::MAX_MESSAGE_BYTES => {
+                            vec![text(error(format!(
+                                "message of {} bytes refused (at most {} bytes)",
+                                t.as_str().len(),
+                                super::MAX_MESSAGE_BYTES
+                            )))]
+                        }
+                        Some(Ok(Message::Text(t))) => vec![text(handle(&app, id, t.as_str()).await)],
+                        Some(Ok(Message::Binary(_))) => {
+                            vec![text(error("binary messages are not accepted"))]
+                        }
+                        // Pongs (and the client's pings, answered by the socket itself).
+                        Some(Ok(_)) => Vec::new(),
                     }
-                    Some(Ok(Message::Text(t))) => {
-                        vec![Message::Text(handle(&app, id, t.as_str()).to_string().into())]
-                    }
-                    Some(Ok(Message::Binary(_))) => {
-                        vec![Message::Text(error("binary messages are not accepted").to_string().into())]
-                    }
-                    Some(Ok(_)) => Vec::new(),
                 },
+                _ = tokio::time::sleep_until(deadline) => break 'serve Gone::Silent,
+                _ = ping.tick() => vec![Message::Ping(Default::default())],
                 changed = frames.changed() => {
                     if changed.is_err() {
-                        break;
+                        break 'serve Gone::Closed;
                     }
                     let frame = frames.borrow_and_update().clone();
                     match frame {
@@ -114,23 +147,28 @@ async fn client(mut socket: WebSocket, app: Arc<App>) {
                 ev = events.recv() => match ev {
                     Ok(text) => vec![Message::Text(text.to_string().into())],
                     // This client fell behind: the oldest events are gone, carry on.
-                    Err(RecvError::Lagged(n)) => {
-                        vec![Message::Text(json!({"type": "lagged", "skipped": n}).to_string().into())]
-                    }
-                    Err(RecvError::Closed) => break,
+                    Err(RecvError::Lagged(n)) => vec![text(json!({"type": "lagged", "skipped": n}))],
+                    Err(RecvError::Closed) => break 'serve Gone::Closed,
                 },
             };
-            let mut failed = false;
+            // A send stuck on a full socket (a client that stopped reading, a network gone
+            // without FIN) ends at the same deadline.
+            let deadline = last_heard + timing.client_timeout;
             for m in out {
-                if socket.send(m).await.is_err() {
-                    failed = true;
-                    break;
+                match tokio::time::timeout_at(deadline, socket.send(m)).await {
+                    Ok(Ok(())) => {}
+                    Ok(Err(_)) => break 'serve Gone::Closed,
+                    Err(_) => break 'serve Gone::Silent,
                 }
             }
-            if failed {
-                break;
-            }
         }
-    }
-    app.unregister(id);
+    };
+    let why = match gone {
+        Gone::Closed => "closed the connection".to_string(),
+        Gone::Silent => format!(
+            "sent nothing (no message, no pong) for {:.1} s",
+            timing.client_timeout.as_secs_f64()
+        ),
+    };
+    app.unregister(id, &why);
 }

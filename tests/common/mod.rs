@@ -162,6 +162,14 @@ pub fn assert_plan_reruns_to_same_tables(run: &Path, out: &Path) -> PathBuf {
         assert!(x.height() > 0, "{name} is empty");
         assert_eq!(signature(&x), signature(&y), "table {name} differs");
     }
+    // The SEM sensor's localizations (no such table with the ideal sensor: then in neither).
+    let name = "trial_localization";
+    let has = |d: &Path| d.join(name).exists() || d.join(format!("{name}.parquet")).exists();
+    assert_eq!(has(run), has(&rerun), "table {name} in one run only");
+    if has(run) {
+        let (x, y) = (table(run, name), table(&rerun, name));
+        assert_eq!(signature(&x), signature(&y), "table {name} differs");
+    }
     rerun
 }
 
