@@ -219,6 +219,29 @@ fn a_non_loopback_address_needs_a_token() {
     );
 }
 
+#[test]
+fn socket_settings_are_checked() {
+    let data = tempfile::tempdir().unwrap();
+    let bad = |ping_ms: u64, timeout_ms: u64, buffer: usize| {
+        let mut cfg = Config::local(0, data.path());
+        cfg.socket = SocketTiming {
+            ping_interval: Duration::from_millis(ping_ms),
+            client_timeout: Duration::from_millis(timeout_ms),
+        };
+        cfg.event_buffer = buffer;
+        Server::start(cfg).err().map(|e| e.to_string())
+    };
+    for (ping, timeout, buffer, what) in [
+        (0, 1000, 4, "ping interval"),
+        (2000, 2000, 4, "client timeout"),
+        (200, 1000, 0, "event buffer"),
+    ] {
+        let e = bad(ping, timeout, buffer).expect("refused");
+        assert!(e.contains(what), "{e}");
+    }
+    assert_eq!(bad(200, 1000, 1), None);
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_token_is_checked_on_every_request_and_on_the_socket() {
     let data = tempfile::tempdir().unwrap();

@@ -57,6 +57,8 @@ pub enum ServeError {
     Vision(#[from] crate::vision::VisionError),
     #[error("server runtime: {0}")]
     Runtime(String),
+    #[error("workspace settings: {0}")]
+    Settings(String),
 }
 
 /// Settings of [`Server::start`].
@@ -137,14 +139,14 @@ impl Server {
             return Err(ServeError::TokenRequired(cfg.listen));
         }
         if cfg.event_buffer == 0 {
-            return Err(ServeError::Runtime(
-                "the event buffer must hold ≥ 1 event".into(),
+            return Err(ServeError::Settings(
+                "the event buffer must hold at least 1 event".into(),
             ));
         }
         let t = cfg.socket;
         if t.ping_interval.is_zero() || t.client_timeout <= t.ping_interval {
-            return Err(ServeError::Runtime(format!(
-                "socket timing: the client timeout ({:?}) must exceed the ping interval ({:?}) > 0",
+            return Err(ServeError::Settings(format!(
+                "the client timeout ({:?}) must exceed the ping interval ({:?}), which must be > 0",
                 t.client_timeout, t.ping_interval
             )));
         }
