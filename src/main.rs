@@ -165,6 +165,14 @@ fn cmd_serve(platform: Option<PathBuf>, listen: std::net::SocketAddr, data: Path
         ..nanompc::serve::Config::local(0, "")
     })?;
     println!("nanompc workspace: {}", server.url());
+    if listen.ip().is_unspecified() {
+        // 0.0.0.0 / [::] listens on every interface but is no address to open from elsewhere.
+        println!(
+            "  listening on every interface: from another machine, open this URL with this \
+             machine's host name or address in place of {}",
+            listen.ip()
+        );
+    }
     let (tx, rx) = std::sync::mpsc::channel();
     ctrlc::set_handler(move || {
         let _ = tx.send(());

@@ -696,6 +696,31 @@ fn folder_platform(plat: &Path, folder: &str) {
 /// A platform whose microscope is a recording (`source = "replay"`): between runs the live view
 /// plays the recorded frames, localized, at the frame period and from the start again at the
 /// end; the status names the source.
+/// A sim platform's `[microscope] scan_mode` is the idle view's and the plans' default (a plan
+/// writes its scan mode into the script, so the page must offer the platform's).
+#[test]
+fn a_sim_platform_scan_mode_is_the_plans_default() {
+    let data = tempfile::tempdir().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let root = common::root().join("characterization/platforms");
+    let text = std::fs::read_to_string(root.join("sim.toml"))
+        .unwrap()
+        .replace("scan_mode = 1", "scan_mode = 2")
+        .replace(
+            "\"isir-robotex-sim.toml\"",
+            &format!("{:?}", root.join("isir-robotex-sim.toml").to_str().unwrap()),
+        );
+    assert!(text.contains("scan_mode = 2"), "{text}");
+    let plat = dir.path().join("mode2.toml");
+    std::fs::write(&plat, text).unwrap();
+    let s = start_on(data.path(), plat).unwrap();
+    let status = get(s.addr(), "/api/status").json();
+    assert_eq!(status["idle_scan_mode"], 2, "{status}");
+    assert_eq!(status["defaults"]["scan_mode"], 2, "{status}");
+    assert_eq!(status["defaults"]["sensor"], "sem", "{status}");
+    assert_eq!(status["stage"], "sim", "{status}");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_idle_view_shows_the_platform_microscope() {
     use nanompc::vision::{BitDepth, FrameRecorder, SceneConfig, Sem, SemConfig};
@@ -741,6 +766,26 @@ async fn the_idle_view_shows_the_platform_microscope() {
     );
     let status = get(s.addr(), "/api/status").json();
     assert!(status["microscope"]["error"].is_null(), "{status}");
+    // Its stage is simulated and the replay cannot image it: the page's default sensor is the
+    // true position, a plan with the SEM sensor is refused before a run folder is made, and
+    // one with the default sensor runs.
+    assert_eq!(status["stage"], "sim", "{status}");
+    assert_eq!(status["defaults"]["sensor"], "ideal", "{status}");
+    let runs_before = std::fs::read_dir(data.path()).unwrap().count();
+    send(&mut ws, json!({"type": "start", "plan": plan("sem", "max")})).await;
+    let e = until(&mut ws, "error", is("error")).await;
+    let msg = e["message"].as_str().unwrap();
+    assert!(
+        msg.contains("sensor `sem`") && msg.contains("allowed sensor is `ideal`"),
+        "{e}"
+    );
+    assert_eq!(std::fs::read_dir(data.path()).unwrap().count(), runs_before);
+    let mut p = plan("ideal", "max");
+    p["points_um"] = json!([[0, 0], [10, 0], [20, 0]]);
+    p["zones"] = json!([]);
+    start(&mut ws, p).await;
+    let fin = until(&mut ws, "finished", is("finished")).await;
+    assert_eq!(fin["outcomes"], json!(["completed"]), "{fin}");
     // A platform whose microscope cannot open is refused at start, naming the problem.
     let bad = dir.path().join("bad.toml");
     folder_platform(&bad, "nowhere");
@@ -809,7 +854,7 @@ async fn read_to_finished(ws: &mut Ws, delay: Duration) -> (u64, u64, u64) {
 }
 
 /// The "a slow browser drops frames, never delays control": during a simulated-SEM run
-/// at full speed (≈ 40 frames of ≈ 280 KB PNG) one client reads nothing until the run has
+/// at full speed (≈ 110 frames of ≈ 280 KB PNG) one client reads nothing until the run has
 /// ended and another reads one message per 50 ms, both with a 4 KiB receive buffer and an
 /// event buffer of 4 per client. The run completes, the reading controller gets every step and
 /// frames, the API answers during the run; the stalled client (whose sends blocked once the
@@ -833,7 +878,19 @@ async fn stalled_and_slow_clients_drop_data_and_never_delay_the_run() {
     assert_eq!(hello["controller"], true);
     let mut stalled = connect_small_buffer(a).await;
     let mut slow = connect_small_buffer(a).await;
-    let id = start(&mut boss, plan("sem", "max")).await;
+    // A 400 µm path (≈ 110 frames, ≈ 30 MB of PNG): even when a busy machine's encoder skips
+    // frames, more than the socket buffers hold reaches the stalled client.
+    let mut long = plan("sem", "max");
+    long["points_um"] = json!([
+        [0, 0],
+        [50, 0],
+        [100, 0],
+        [150, 0],
+        [250, 0],
+        [350, 0],
+        [400, 0]
+    ]);
+    let id = start(&mut boss, long).await;
     let slow_reader =
         tokio::spawn(async move { read_to_finished(&mut slow, Duration::from_millis(50)).await });
     // While the run goes: the API answers, the reading client gets steps and run frames.
@@ -1113,6 +1170,8 @@ struct Served {
     child: std::process::Child,
     url: String,
     addr: SocketAddr,
+    /// The lines it printed after the URL.
+    rest: std::sync::mpsc::Receiver<String>,
 }
 
 impl Served {
@@ -1149,7 +1208,12 @@ impl Served {
             .unwrap_or_else(|| panic!("no port in {url}"));
         assert_ne!(port, 0, "the bound port is printed, not 0: {url}");
         let addr = SocketAddr::from(([127, 0, 0, 1], port));
-        Served { child, url, addr }
+        Served {
+            child,
+            url,
+            addr,
+            rest: rx,
+        }
     }
 
     /// Ctrl-C; returns the exit code and stderr.
@@ -1220,6 +1284,11 @@ fn nanompc_serve_prints_its_url_and_needs_a_token_off_loopback() {
         .map(|(_, t)| t.to_string())
         .unwrap_or_else(|| panic!("no token in {}", open.url));
     assert_eq!(token.len(), 32, "{}", open.url);
+    let hint = open.rest.recv_timeout(WAIT).expect("a second line");
+    assert!(
+        hint.contains("every interface") && hint.contains("0.0.0.0"),
+        "{hint}"
+    );
     assert_eq!(get(open.addr, "/").status, 401);
     assert_eq!(get(open.addr, "/api/status").status, 401);
     assert_eq!(get(open.addr, "/api/status?token=0123").status, 401);

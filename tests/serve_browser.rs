@@ -928,7 +928,9 @@ async fn editing_then_stop_esc_and_closing_the_window_each_abort_a_run() {
     .unwrap();
     let pts = plan["points_um"].as_array().unwrap();
     assert_eq!(pts.len(), 4);
-    assert!(dist(xy(&pts[0]), tip) < 1e-3, "{} vs tip {tip:?}", pts[0]);
+    // The tip of the idle frame shown at the click: a newer frame may have arrived since the
+    // test read it (localization noise ≈ 0.1 µm between frames of the still probe).
+    assert!(dist(xy(&pts[0]), tip) < 0.5, "{} vs tip {tip:?}", pts[0]);
     assert!(dist(xy(&pts[1]), [30.0, 0.0]) < 1.5);
 
     // Closing the window mid-run: the server loses its controller and stops the run safely.

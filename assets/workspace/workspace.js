@@ -334,6 +334,8 @@
       const r = await fetch(withToken("/api/runs/" + encodeURIComponent(m.run_id)));
       if (r.ok) reasons = (await r.json()).trials.map((t) => t.reason).filter((x) => x);
     } catch (e) { /* the reason stays unknown */ }
+    // A new run may have started while the reasons were fetched: its display wins.
+    if (S.run) return;
     const reason = reasons.join("; ") || m.error || (outcome === "completed" ? "end of the path reached" : "–");
     const last = S.steps[S.steps.length - 1];
     const ok = outcome === "completed";
@@ -433,11 +435,20 @@
           if (!S.defaults) applyDefaults(m.defaults || {});
           S.defaults = m.defaults; setRole(m.controller); setRun(m.running);
           S.microscope = (m.microscope && m.microscope.source) || "sim";
+          S.stage = m.stage || "sim";
           document.body.dataset.microscope = S.microscope;
-          // A platform's own microscope: the simulated SEM's choices do not apply.
-          for (const id of ["sensor", "scan", "speed"]) {
-            $(id).disabled = S.microscope !== "sim";
-            $(id).title = S.microscope !== "sim" ? "set by the platform file (" + S.microscope + " microscope)" : "";
+          // What the platform file fixes: the sensor (a physical stage has no truth for `ideal`;
+          // a replay/folder/capture microscope cannot image a simulated stage), the simulated
+          // SEM's scan mode (its own microscope only) and the simulation speed (simulations only).
+          {
+            const why = `set by the platform file (stage ${S.stage}, ${S.microscope} microscope)`;
+            const fixed = { sensor: S.stage !== "sim" || S.microscope !== "sim", scan: S.microscope !== "sim", speed: S.stage !== "sim" };
+            for (const id of ["sensor", "scan", "speed"]) {
+              $(id).disabled = fixed[id];
+              $(id).title = fixed[id] ? why : "";
+            }
+            // The fixed sensor is the server's default for this platform.
+            if (fixed.sensor && m.defaults && m.defaults.sensor) $("sensor").value = m.defaults.sensor;
           }
           if (m.microscope && m.microscope.error) say(m.microscope.error, true);
           if (m.running && m.running.plan) { S.lastPlan = m.running; }

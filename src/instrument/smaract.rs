@@ -478,6 +478,11 @@ impl SmaractStage {
                 first.get_or_insert(e);
             }
         }
+        if first.is_some() && self.link.is_none() && !self.unreachable {
+            // The last channel's stop lost the link: a reconnection stops every channel,
+            // including the one whose stop did not arrive.
+            let _ = self.ensure_link();
+        }
         first.map_or(Ok(()), Err)
     }
 

@@ -197,6 +197,8 @@ pub struct App {
     last_run: Mutex<Option<Value>>,
     idle_frame: Mutex<Option<(Frame, Option<Measurement>)>>,
     idle_scan_mode: u8,
+    /// The platform's stage driver (`sim` without a platform file or with a physics file).
+    stage_driver: &'static str,
     /// The microscope of the idle view (`sim`, `replay`, `folder`, `capture`) and its last
     /// error (cleared by the next frame).
     idle_source: String,
@@ -270,6 +272,7 @@ impl App {
         // The idle view shows the platform's microscope: its own frames when it has a live or
         // recorded source (opened now, so a wrong `[microscope]` table fails at start), else
         // the simulated SEM at the platform's (or the configured) scan mode.
+        let stage_driver = devices.as_ref().map_or("sim", |d| d.stage_driver());
         let (idle, idle_scan_mode) = match devices.map(|d| d.microscope) {
             Some(config @ crate::device::MicroscopeConfig::Live { .. }) => {
                 let (source, localizer, _) =
@@ -309,6 +312,7 @@ impl App {
             last_run: Mutex::new(None),
             idle_frame: Mutex::new(None),
             idle_scan_mode,
+            stage_driver,
             idle_source,
             idle_error: Mutex::new(None),
             socket: cfg.socket,
@@ -552,13 +556,14 @@ impl App {
             "last_run": self.last_run.lock().unwrap().clone(),
             "token_required": self.token.is_some(),
             "idle_scan_mode": self.idle_scan_mode,
+            "stage": self.stage_driver,
             "microscope": {
                 "source": self.idle_source,
                 "error": self.idle_error.lock().unwrap().clone(),
             },
             "platform": self.platform.as_ref().map(|p| p.path().display().to_string()),
             "data_dir": self.data_dir.display().to_string(),
-            "defaults": plan_defaults(),
+            "defaults": self.plan_defaults(),
             "limits": limits_json(&limits),
         })
     }
@@ -599,6 +604,24 @@ impl App {
     /// Writes the plan into a new run folder and runs it on an engine thread.
     pub fn start_run(self: &Arc<App>, plan: Plan) -> Result<Value, String> {
         let plan = plan.validate()?;
+        match self.required_sensor() {
+            Some(required) if required != plan.sensor => {
+                return Err(format!(
+                    "sensor `{}` cannot run on this platform (stage `{}`, microscope `{}`): the \
+                     allowed sensor is `{}` — {}",
+                    plan.sensor.name(),
+                    self.stage_driver,
+                    self.idle_source,
+                    required.name(),
+                    if self.stage_driver != "sim" {
+                        "a physical stage has no true position for `ideal`"
+                    } else {
+                        "the platform's microscope cannot image the simulated stage"
+                    }
+                ))
+            }
+            _ => {}
+        }
         let mut slot = self.run.lock().unwrap();
         if slot.is_some() {
             return Err("a run is in progress: stop it or wait for it to end".into());
@@ -791,19 +814,43 @@ fn limits_json(l: &InputLimits) -> Value {
 }
 
 /// The run settings a plan gets when it leaves them out (the page fills its fields with them).
-fn plan_defaults() -> Value {
-    let m = crate::mpc::MpcConfig::default();
-    // The plan's own serde defaults (sensor, scan mode, speed), from the smallest plan.
-    let p: Plan = serde_json::from_value(json!({ "points_um": [] })).expect("a plan with defaults");
-    json!({
-        "sensor": p.sensor,
-        "scan_mode": p.scan_mode,
-        "speed": p.speed,
-        "desired_speed_um_s": p.desired_speed_um_s,
-        "horizon_steps": m.horizon_steps,
-        "th_min_s": m.th_min_s,
-        "th_max_s": m.th_max_s,
-        "avoidance_side": m.avoidance_side,
-        "bypass_axis_off": m.bypass_axis_off,
-    })
+impl App {
+    /// The plan's defaults on this server's platform: the sensor the platform can use (`sem` on
+    /// a physical stage; `ideal` on a simulated stage whose microscope is `replay`, `folder` or
+    /// `capture`, which cannot image it), the platform's scan mode, the controller's defaults.
+    fn plan_defaults(&self) -> Value {
+        let m = crate::mpc::MpcConfig::default();
+        // The plan's own serde defaults (sensor, scan mode, speed), from the smallest plan.
+        let p: Plan =
+            serde_json::from_value(json!({ "points_um": [] })).expect("a plan with defaults");
+        let sensor = match self.required_sensor() {
+            Some(s) => s,
+            None => p.sensor,
+        };
+        json!({
+            "sensor": sensor,
+            "scan_mode": self.idle_scan_mode,
+            "speed": p.speed,
+            "desired_speed_um_s": p.desired_speed_um_s,
+            "horizon_steps": m.horizon_steps,
+            "th_min_s": m.th_min_s,
+            "th_max_s": m.th_max_s,
+            "avoidance_side": m.avoidance_side,
+            "bypass_axis_off": m.bypass_axis_off,
+        })
+    }
+
+    /// The only sensor this platform's trials can use, if it allows one only: the platform's
+    /// microscope (`sem`) on a physical stage, which has no true position for `ideal`; the
+    /// true position (`ideal`) on a simulated stage whose microscope shows other frames.
+    fn required_sensor(&self) -> Option<super::plan::SensorKind> {
+        use super::plan::SensorKind;
+        if self.stage_driver != "sim" {
+            Some(SensorKind::Sem)
+        } else if self.idle_source != "sim" {
+            Some(SensorKind::Ideal)
+        } else {
+            None
+        }
+    }
 }

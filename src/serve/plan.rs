@@ -54,6 +54,16 @@ pub enum SensorKind {
     Ideal,
 }
 
+impl SensorKind {
+    /// The name in plans and scripts (`sem`, `ideal`).
+    pub fn name(self) -> &'static str {
+        match self {
+            SensorKind::Sem => "sem",
+            SensorKind::Ideal => "ideal",
+        }
+    }
+}
+
 /// Simulation speed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
