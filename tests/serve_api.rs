@@ -772,7 +772,11 @@ async fn the_idle_view_shows_the_platform_microscope() {
     assert_eq!(status["stage"], "sim", "{status}");
     assert_eq!(status["defaults"]["sensor"], "ideal", "{status}");
     let runs_before = std::fs::read_dir(data.path()).unwrap().count();
-    send(&mut ws, json!({"type": "start", "plan": plan("sem", "max")})).await;
+    send(
+        &mut ws,
+        json!({"type": "start", "plan": plan("sem", "max")}),
+    )
+    .await;
     let e = until(&mut ws, "error", is("error")).await;
     let msg = e["message"].as_str().unwrap();
     assert!(
