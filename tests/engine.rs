@@ -449,7 +449,7 @@ fn kill_9_then_resume_gives_the_tables_of_an_uninterrupted_run() {
     let m = manifest(&run);
     assert_eq!(m["status"], "completed");
     let reused = m["resumes"][0]["reused_units"].as_u64().unwrap();
-    assert!(reused >= 8 && reused < 40, "reused {reused}");
+    assert!((8..40).contains(&reused), "reused {reused}");
     assert_eq!(table(&run, "samples"), table(&reference, "samples"));
     assert_eq!(table(&run, "summary"), table(&reference, "summary"));
     assert_eq!(table(&run, "samples").height(), 200);

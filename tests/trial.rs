@@ -37,7 +37,7 @@ const LIMIT_TOL: f64 = 1e-6;
 /// Every applied (non-stopped) input inside (15): a_x ∈ [34, 80] V, a_y ∈ [30, 80] V,
 /// f ∈ [5, 20] Hz; and |Δa| ≤ 1 V, |Δf| ≤ 5 Hz between consecutive control steps (13).
 fn assert_inputs_within_bounds(run: &Path, experiment: &str) {
-    let steps = common::table(&run, "steps")
+    let steps = common::table(run, "steps")
         .lazy()
         .filter(col("experiment").eq(lit(experiment)))
         .sort(["trial", "k"], Default::default())
@@ -162,7 +162,7 @@ fn trials_are_deterministic_and_independent_of_parallelism() {
     let args = ["--seed", "11", "--set", "step_trials=3"];
     let (_a, run_a) = run_paper_threads("step.rhai", &args, Some(2));
     let (_b, run_b) = run_paper_threads("step.rhai", &args, Some(1)); // sequential
-    let steps = |r: &Path| common::table(&r, "steps").drop_many(["step_us", "solve_us"]);
+    let steps = |r: &Path| common::table(r, "steps").drop_many(["step_us", "solve_us"]);
     // Solver wall times differ between runs; every other column is identical.
     assert_eq!(steps(&run_a), steps(&run_b));
     let ta = trials(&run_a).drop_many(["mean_solve_us", "max_solve_us"]);

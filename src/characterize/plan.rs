@@ -291,8 +291,9 @@ impl SweepPlan {
             ));
         }
         let rc = &self.recentre;
-        if !rc.amplitude_v.is_finite()
-            || !(rc.amplitude_v > 0.0 && rc.amplitude_v <= MAX_AMPLITUDE_V)
+        if !(rc.amplitude_v.is_finite()
+            && rc.amplitude_v > 0.0
+            && rc.amplitude_v <= MAX_AMPLITUDE_V)
         {
             return Err(invalid(
                 "recentre.amplitude_v",

@@ -401,7 +401,7 @@ fn parse_stage(t: &toml::Table, path: &str, base: &Path) -> Result<StageConfig, 
                             "an ideal stage needs a velocity map file".into(),
                         )
                     })?;
-                    let maps = crate::velocity_map::MapSet::load(&base.join(map))
+                    let maps = crate::velocity_map::MapSet::load(base.join(map))
                         .map_err(|e| setting(path, S, "map", e.to_string()))?;
                     let max_f = number(t, "max_frequency_hz", path, S)?.unwrap_or(1000.0);
                     if !(max_f > 0.0 && max_f <= 1e6) {

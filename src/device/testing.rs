@@ -537,6 +537,18 @@ impl<S: PositionSensor> PositionSensor for FaultySensor<S> {
     }
 }
 
+/// The configuration of every property test in the crate's unit tests: `cases` cases drawn from
+/// a fixed seed (the same draws on every run and machine), no persistence file.
+#[cfg(test)]
+pub(crate) fn proptest_config(cases: u32) -> proptest::test_runner::Config {
+    proptest::test_runner::Config {
+        cases,
+        rng_seed: proptest::test_runner::RngSeed::Fixed(0x6e_616e_6f6d_7063),
+        failure_persistence: None,
+        ..proptest::test_runner::Config::default()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -603,17 +615,5 @@ mod tests {
         assert_eq!(st.advances, 2);
         assert_eq!(st.true_position_um(), Some([4.0, -2.0, 0.0]));
         assert_eq!(DriftStage::without_truth().true_position_um(), None);
-    }
-}
-
-/// The configuration of every property test in the crate's unit tests: `cases` cases drawn from
-/// a fixed seed (the same draws on every run and machine), no persistence file.
-#[cfg(test)]
-pub(crate) fn proptest_config(cases: u32) -> proptest::test_runner::Config {
-    proptest::test_runner::Config {
-        cases,
-        rng_seed: proptest::test_runner::RngSeed::Fixed(0x6e61_6e6f_6d70_63),
-        failure_persistence: None,
-        ..proptest::test_runner::Config::default()
     }
 }

@@ -648,7 +648,7 @@ mod tests {
             4.000_000_1,
             1e6 + 0.5,
         ] {
-            assert_eq!(ceil_count(q), (q as f64).ceil().max(1.0) as usize, "{q}");
+            assert_eq!(ceil_count(q), q.ceil().max(1.0) as usize, "{q}");
         }
     }
 

@@ -434,7 +434,7 @@ fn clip_segment(
             }
         }
     }
-    (t0 <= t1).then(|| {
+    (t0 <= t1).then_some({
         (
             (a.0 + t0 * dx, a.1 + t0 * dy),
             (a.0 + t1 * dx, a.1 + t1 * dy),
@@ -561,7 +561,7 @@ where
                             Stroke::Dotted => (2, 3),
                         };
                         DashedPathElement::new(
-                            vec![(x, y), (x + 21, y)].into_iter(),
+                            vec![(x, y), (x + 21, y)],
                             dash,
                             gap,
                             style_of(color, w),

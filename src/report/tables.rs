@@ -206,7 +206,7 @@ fn experiment_of_trial(steps: &DataFrame) -> PolarsResult<Option<DataFrame>> {
         .collect()?;
     let counts = map.column("__n")?.cast(&DataType::UInt64)?;
     let unique = counts.u64()?.iter().all(|n| n.unwrap_or(0) <= 1);
-    Ok(unique.then(|| map.drop("__n")).transpose()?)
+    unique.then(|| map.drop("__n")).transpose()
 }
 
 fn find_maps(dir: &Path, notes: &mut Vec<String>) -> Option<LoadedMaps> {

@@ -445,8 +445,8 @@ fn run_campaign(
     let drawn: std::cell::RefCell<Vec<Option<Drawn>>> =
         std::cell::RefCell::new((0..keys.len()).map(|_| None).collect());
     // What the workers need of each draw (the `scenario` maps are script values, not Sync).
-    let jobs: std::sync::OnceLock<Vec<Option<(Experiment, Option<SensorExtra>)>>> =
-        std::sync::OnceLock::new();
+    type Job = (Experiment, Option<SensorExtra>);
+    let jobs: std::sync::OnceLock<Vec<Option<Job>>> = std::sync::OnceLock::new();
     let seed_of = |k: usize| derived_seed(run_seed, &keys[k]);
     let mut prepare = |pending: &[usize]| -> RhaiResult<()> {
         let mut d = drawn.borrow_mut();

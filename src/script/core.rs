@@ -42,39 +42,6 @@ impl ScriptRng {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn unit_results_round_trip_exactly() {
-        let mut m = Map::new();
-        m.insert("v".into(), Dynamic::from(0.1_f64 + 0.2));
-        m.insert("n".into(), Dynamic::from(3_i64));
-        let arr: Array = vec![
-            Dynamic::from(1.0 / 3.0),
-            Dynamic::from("s"),
-            Dynamic::UNIT,
-            m.into(),
-        ];
-        let d = Dynamic::from_array(arr);
-        let text = serde_json::to_string(&to_json_exact(&d).unwrap()).unwrap();
-        let back = from_json_exact(&serde_json::from_str(&text).unwrap());
-        assert_eq!(back.to_string(), d.to_string());
-        let a = back.into_array().unwrap();
-        assert_eq!(
-            a[0].as_float().unwrap().to_bits(),
-            (1.0_f64 / 3.0).to_bits()
-        );
-        let m = a[3].clone().cast::<Map>();
-        assert_eq!(
-            m["v"].as_float().unwrap().to_bits(),
-            (0.1_f64 + 0.2).to_bits()
-        );
-        assert_eq!(m["n"].as_int().unwrap(), 3);
-    }
-}
-
 /// Seed of the named random stream `name` of a run with seed `seed`: streams are independent of
 /// each other and of the order in which they are created (so skipping a unit on resume does not
 /// shift any other stream).
@@ -722,5 +689,38 @@ impl ScriptModule for CoreModule {
             let id = sess.borrow().run().id().to_string();
             id.into()
         });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unit_results_round_trip_exactly() {
+        let mut m = Map::new();
+        m.insert("v".into(), Dynamic::from(0.1_f64 + 0.2));
+        m.insert("n".into(), Dynamic::from(3_i64));
+        let arr: Array = vec![
+            Dynamic::from(1.0 / 3.0),
+            Dynamic::from("s"),
+            Dynamic::UNIT,
+            m.into(),
+        ];
+        let d = Dynamic::from_array(arr);
+        let text = serde_json::to_string(&to_json_exact(&d).unwrap()).unwrap();
+        let back = from_json_exact(&serde_json::from_str(&text).unwrap());
+        assert_eq!(back.to_string(), d.to_string());
+        let a = back.into_array().unwrap();
+        assert_eq!(
+            a[0].as_float().unwrap().to_bits(),
+            (1.0_f64 / 3.0).to_bits()
+        );
+        let m = a[3].clone().cast::<Map>();
+        assert_eq!(
+            m["v"].as_float().unwrap().to_bits(),
+            (0.1_f64 + 0.2).to_bits()
+        );
+        assert_eq!(m["n"].as_int().unwrap(), 3);
     }
 }

@@ -103,7 +103,7 @@ fn make_stage(session: &SessionRef, opts: &Map) -> RhaiResult<StageHandle> {
             let Some(map) = o.text_opt("map")? else {
                 return fail("stage(): an ideal stage needs option `map` (a velocity map file)");
             };
-            let maps = crate::velocity_map::MapSet::load(&sess.resolve_path(&map))
+            let maps = crate::velocity_map::MapSet::load(sess.resolve_path(&map))
                 .map_err(lib_err("stage"))?;
             StageSpec::Ideal {
                 model: Arc::new(maps),

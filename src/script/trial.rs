@@ -87,6 +87,7 @@ fn centred_tip_offset_px(path: &Path, obstacles: &[Obstacle]) -> [f64; 2] {
 }
 
 /// A built sensor: kept concrete so that the SEM's localizations can be tabled after the trial.
+#[allow(clippy::large_enum_variant)] // one per trial
 enum Sensor {
     Ideal(IdealSensor),
     Sem(Box<crate::feedback::SemSensor>),

@@ -209,6 +209,7 @@ pub struct App {
 
 /// The microscope between runs: the simulated SEM scanning a still probe, or the platform's
 /// recorded or live frames (`[microscope]` source `replay`, `folder`, `capture`).
+#[allow(clippy::large_enum_variant)] // one per server
 enum IdleMicroscope {
     Sim(Sem, Localizer),
     Live {

@@ -254,9 +254,8 @@ mod tests {
                 std::thread::spawn(move || {
                     barrier.wait();
                     // Hold a won lock long past the losers' retries.
-                    RunLock::acquire(&dir).map(|l| {
+                    RunLock::acquire(&dir).inspect(|_lock| {
                         std::thread::sleep(RETRY * (ATTEMPTS as u32 + 10));
-                        l
                     })
                 })
             })

@@ -601,6 +601,36 @@ impl RunSpec {
     }
 }
 
+/// Checks that the recorded platform file `r` is still there with the recorded contents.
+pub fn verify_platform(r: &ScriptRecord) -> Result<(), StoreError> {
+    verify_file(&r.path, &r.sha256)
+}
+
+/// Checks every file of `m.platform_files` (opened by `platform()`, named by a platform file)
+/// like [`verify_platform`].
+pub fn verify_platform_files(m: &Manifest) -> Result<(), StoreError> {
+    m.platform_files
+        .iter()
+        .try_for_each(|r| verify_file(&r.path, &r.sha256))
+}
+
+/// The file at `path` must have SHA-256 `sha256`; else [`StoreError::PlatformChanged`].
+fn verify_file(path: &str, sha256: &str) -> Result<(), StoreError> {
+    let changed = |reason: String| StoreError::PlatformChanged {
+        path: path.to_string(),
+        reason,
+        sha256: sha256.to_string(),
+    };
+    let text = std::fs::read(path).map_err(|e| changed(format!("cannot be read ({e})")))?;
+    if sha256_hex(&text) != sha256 {
+        return Err(changed(format!(
+            "changed since (sha256 now {})",
+            sha256_hex(&text)
+        )));
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -872,7 +902,7 @@ mod tests {
                     barrier.wait();
                     let run = Run::resume(&dir, "")?;
                     std::thread::sleep(std::time::Duration::from_millis(800));
-                    run.finish(RunStatus::Completed, None).map(|()| ())
+                    run.finish(RunStatus::Completed, None)
                 })
             })
             .collect();
@@ -891,34 +921,4 @@ mod tests {
         assert!(matches!(e, StoreError::AlreadyCompleted { .. }), "{e}");
         assert_eq!(read_manifest(&dir).unwrap().status, RunStatus::Completed);
     }
-}
-
-/// Checks that the recorded platform file `r` is still there with the recorded contents.
-pub fn verify_platform(r: &ScriptRecord) -> Result<(), StoreError> {
-    verify_file(&r.path, &r.sha256)
-}
-
-/// Checks every file of `m.platform_files` (opened by `platform()`, named by a platform file)
-/// like [`verify_platform`].
-pub fn verify_platform_files(m: &Manifest) -> Result<(), StoreError> {
-    m.platform_files
-        .iter()
-        .try_for_each(|r| verify_file(&r.path, &r.sha256))
-}
-
-/// The file at `path` must have SHA-256 `sha256`; else [`StoreError::PlatformChanged`].
-fn verify_file(path: &str, sha256: &str) -> Result<(), StoreError> {
-    let changed = |reason: String| StoreError::PlatformChanged {
-        path: path.to_string(),
-        reason,
-        sha256: sha256.to_string(),
-    };
-    let text = std::fs::read(path).map_err(|e| changed(format!("cannot be read ({e})")))?;
-    if sha256_hex(&text) != sha256 {
-        return Err(changed(format!(
-            "changed since (sha256 now {})",
-            sha256_hex(&text)
-        )));
-    }
-    Ok(())
 }

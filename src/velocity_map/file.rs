@@ -383,7 +383,7 @@ mod tests {
             !Path::new(&name).is_absolute() && name.ends_with("s.parquet"),
             "{name}"
         );
-        let prov = Provenance::from_sweep_file(&run.join("sweep.parquet"), None).unwrap();
+        let prov = Provenance::from_sweep_file(run.join("sweep.parquet"), None).unwrap();
         assert_eq!(prov.sweep_file.as_deref(), Some("sweep.parquet"));
     }
 

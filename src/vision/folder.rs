@@ -198,7 +198,7 @@ impl FolderSource {
         let mut src = FolderSource {
             dir: dir.to_path_buf(),
             cfg,
-            watcher: watcher,
+            watcher,
             events,
             files: HashMap::new(),
             ready: Vec::new(),

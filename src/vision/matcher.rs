@@ -969,7 +969,7 @@ mod tests {
             .map(|k| {
                 let (x, y) = ((k % 11) as f64 - 5.0, (k / 11) as f64 - 4.0);
                 let r = x.hypot(y);
-                r <= 4.5 && r >= 1.2
+                (1.2..=4.5).contains(&r)
             })
             .collect();
         let t = t.with_mask(mask).unwrap();

@@ -218,7 +218,7 @@ pub fn detect_obstacles(
             },
         });
     }
-    out.sort_by(|a, b| b.area_px.cmp(&a.area_px));
+    out.sort_by_key(|o| std::cmp::Reverse(o.area_px));
     Ok(out)
 }
 

@@ -725,7 +725,8 @@ mod tests {
 
     #[test]
     fn every_setting_is_validated() {
-        let bad: Vec<(&str, Box<dyn Fn(&mut SemConfig)>)> = vec![
+        type Spoil = Box<dyn Fn(&mut SemConfig)>;
+        let bad: Vec<(&str, Spoil)> = vec![
             ("width_px", Box::new(|c| c.width_px = 0)),
             ("scale_um_per_px", Box::new(|c| c.scale_um_per_px = -1.0)),
             (

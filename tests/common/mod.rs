@@ -219,4 +219,4 @@ pub fn proptest_config(cases: u32) -> proptest::test_runner::Config {
 }
 
 /// Seed of the property tests' draws.
-pub const PROPTEST_SEED: u64 = 0x6e61_6e6f_6d70_63;
+pub const PROPTEST_SEED: u64 = 0x6e_616e_6f6d_7063;

@@ -74,15 +74,17 @@ fn solver_err(e: impl std::fmt::Display) -> MpcError {
 
 impl ClarabelBackend {
     pub fn new(s: &QpSettings) -> ClarabelBackend {
-        let mut settings = DefaultSettings::<f64>::default();
-        settings.verbose = false;
-        settings.presolve_enable = false;
-        settings.input_sparse_dropzeros = false;
-        settings.max_iter = s.max_iter;
-        settings.tol_gap_abs = s.tol;
-        settings.tol_gap_rel = s.tol;
-        settings.tol_feas = s.tol;
-        settings.iterative_refinement_enable = s.iterative_refinement;
+        let settings = DefaultSettings::<f64> {
+            verbose: false,
+            presolve_enable: false,
+            input_sparse_dropzeros: false,
+            max_iter: s.max_iter,
+            tol_gap_abs: s.tol,
+            tol_gap_rel: s.tol,
+            tol_feas: s.tol,
+            iterative_refinement_enable: s.iterative_refinement,
+            ..DefaultSettings::default()
+        };
         ClarabelBackend {
             settings,
             solver: None,
