@@ -362,22 +362,9 @@ fn sim_platform_file_gives_the_embedded_platform_tables() {
 /// The shipped sim platform with its `[microscope]` table replaced by `microscope` (TOML), in
 /// `dir`.
 fn sim_platform_with(dir: &std::path::Path, microscope: &str) -> PathBuf {
-    let shipped =
-        std::fs::read_to_string(root().join("characterization/platforms/sim.toml")).unwrap();
+    let shipped = common::sim_platform_text();
     let i = shipped.find("[microscope]").expect("a [microscope] table");
-    let text = format!(
-        "{}{microscope}",
-        shipped[..i].replace(
-            "parameters = \"isir-robotex-sim.toml\"",
-            &format!(
-                "parameters = {:?}",
-                root()
-                    .join("characterization/platforms/isir-robotex-sim.toml")
-                    .display()
-                    .to_string()
-            )
-        )
-    );
+    let text = format!("{}{microscope}", &shipped[..i]);
     let p = dir.join("platform.toml");
     std::fs::write(&p, text).unwrap();
     p
@@ -531,15 +518,9 @@ fn physical_platform_refuses_a_simulated_stage_or_microscope() {
 #[test]
 fn a_realtime_platform_paces_its_trials_to_the_wall_clock() {
     let d = tempfile::tempdir().unwrap();
-    let sim = std::fs::read_to_string(root().join("characterization/platforms/sim.toml")).unwrap();
     let plat = d.path().join("paced.toml");
-    let params = root().join("characterization/platforms/isir-robotex-sim.toml");
-    let text = sim
-        .replace("name = \"sim\"", "name = \"paced\"\nrealtime = true")
-        .replace(
-            "\"isir-robotex-sim.toml\"",
-            &format!("{:?}", params.to_str().unwrap()),
-        );
+    let text =
+        common::sim_platform_text().replace("name = \"sim\"", "name = \"paced\"\nrealtime = true");
     std::fs::write(&plat, text).unwrap();
     let short = "let p = path(#{ kind: \"line\", start_um: [0.0, 0.0], end_um: [3.0, 0.0] });\n\
                  let r = trial(#{ path: p, max_duration_s: 10.0 });\nprint(r.outcome);";

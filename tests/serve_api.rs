@@ -702,14 +702,7 @@ fn folder_platform(plat: &Path, folder: &str) {
 fn a_sim_platform_scan_mode_is_the_plans_default() {
     let data = tempfile::tempdir().unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let root = common::root().join("characterization/platforms");
-    let text = std::fs::read_to_string(root.join("sim.toml"))
-        .unwrap()
-        .replace("scan_mode = 1", "scan_mode = 2")
-        .replace(
-            "\"isir-robotex-sim.toml\"",
-            &format!("{:?}", root.join("isir-robotex-sim.toml").to_str().unwrap()),
-        );
+    let text = common::sim_platform_text().replace("scan_mode = 1", "scan_mode = 2");
     assert!(text.contains("scan_mode = 2"), "{text}");
     let plat = dir.path().join("mode2.toml");
     std::fs::write(&plat, text).unwrap();

@@ -21,6 +21,21 @@ pub fn skip_missing(why: &str) {
     let _ = writeln!(std::io::stderr(), "skipped: {why}");
 }
 
+/// The text of the shipped sim platform (`characterization/platforms/sim.toml`) with its
+/// `parameters` file named by absolute path, so that an edited copy works from any folder.
+pub fn sim_platform_text() -> String {
+    let dir = root().join("characterization/platforms");
+    std::fs::read_to_string(dir.join("sim.toml"))
+        .unwrap()
+        .replace(
+            "parameters = \"isir-robotex-sim.toml\"",
+            &format!(
+                "parameters = {:?}",
+                dir.join("isir-robotex-sim.toml").display().to_string()
+            ),
+        )
+}
+
 /// The repository root.
 pub fn root() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))
